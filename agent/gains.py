@@ -1,0 +1,124 @@
+"""Time-varying gains of the outer-loop laws: eq. (15), eq. (23) with eq. (20), and the prescribed-time
+variant. Pure functions of time, no I/O.
+
+Every law here reduces, per agent and per axis, to the error dynamics ξ̈ = −k1(t) ξ − k2(t) ξ̇
+(eqs. 18, 24; ``research/theory.md`` §3.4). The laws differ only in (k1, k2):
+
+``benchmark``  Theorem 1, eq. (15): k1 = kp, k2 = kv, for all t.
+``paper``      Theorem 2, eq. (23): k1 = k2 = α + β μ̇/μ with the blow-up function μ = (T/(T−t))^h,
+               so μ̇/μ = h/(T−t). Eq. (20) prints μ = ((T−t)/T)^h; that sign makes the gain negative
+               (theory.md §2.1), so fcswarm reads eq. (20) as its reciprocal. Even so the error at T
+               is not zero: 0.73 % of ξ(0) remains with α = 0.05, β = 0.4, h = 5, T = 20 s (§2.2-2.3),
+               because the proof step (26) does not hold.
+``paper-printed``  eq. (23) with eq. (20) exactly as printed: k = α − βh/(T−t) < 0. Kept only to show
+               that it diverges.
+``prescribed`` fcswarm's variant (theory.md §2.6): k1 = c1/(T−t)², k2 = c2/(T−t). From rest the error
+               is ξ0 [4(s/T)³ − 3(s/T)⁴], s = T−t, for c1 = 12, c2 = 6: zero, with zero velocity and zero
+               command, at t = T.
+
+For t ≥ T the fixed-time laws switch to constant gains (kp_after, kv_after) (theory.md §2.7). A window
+can be re-armed at a later time t0 (a formation-scale change): the law then restarts at t − t0, and
+while re-armed the gains never fall below the constant ones. Gains are clipped at (k1_max, k2_max) so a
+loop sampled every dt stays stable; ``paper`` and ``paper-printed`` keep k1 = k2 and clip their one
+gain at min(k1_max, k2_max).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from fcswarm.scenario import Controller
+
+_TINY = 1e-12
+
+
+def default_clips(dt: float) -> tuple[float, float]:
+    """(k1_max, k2_max) for a loop sampled every ``dt`` seconds: k2·dt ≤ 0.5 and k1 ≤ k2²/4
+    (theory.md §2.7; a zero-order-hold loop goes unstable near k·dt ≈ 2)."""
+    k2_max = 0.5 / dt
+    return k2_max**2 / 4.0, k2_max
+
+
+@dataclass(frozen=True)
+class GainSchedule:
+    """(k1, k2) of one law as a function of the time since its window opened. See the module docstring."""
+
+    law: str
+    T: float
+    alpha: float = 0.05
+    beta: float = 0.4
+    h: float = 5.0
+    kp: float = 0.05
+    kv: float = 0.05
+    c1: float = 12.0
+    c2: float = 6.0
+    kp_after: float = 1.0
+    kv_after: float = 2.0
+    k1_max: float = math.inf
+    k2_max: float = math.inf
+
+    @classmethod
+    def from_controller(cls, c: Controller, dt: float) -> GainSchedule:
+        """The schedule a scenario's controller asks for, with clips defaulting to :func:`default_clips`."""
+        k1_default, k2_default = default_clips(dt)
+        return cls(
+            law=c.law,
+            T=c.T,
+            alpha=c.alpha,
+            beta=c.beta,
+            h=c.h,
+            kp=c.kp,
+            kv=c.kv,
+            c1=c.c1,
+            c2=c.c2,
+            kp_after=c.kp_after,
+            kv_after=c.kv_after,
+            k1_max=k1_default if c.k1_max is None else c.k1_max,
+            k2_max=k2_default if c.k2_max is None else c.k2_max,
+        )
+
+    @property
+    def fixed_time(self) -> bool:
+        """Whether the law has a window of length T (every law but ``benchmark``)."""
+        return self.law != "benchmark"
+
+    def gains(self, t: float, t0: float = 0.0, rearmed: bool = False) -> tuple[float, float]:
+        """(k1, k2) at time ``t`` for a window that opened at ``t0``.
+
+        ``rearmed`` marks a window re-opened after a reference jump; its gains are at least
+        (kp_after, kv_after).
+        """
+        if self.law == "benchmark":
+            return self.kp, self.kv
+        tau = max(t - t0, 0.0)
+        if tau >= self.T:
+            return self.kp_after, self.kv_after
+        s = max(self.T - tau, _TINY)
+        if self.law == "paper":
+            k = min(self.alpha + self.beta * self.h / s, self.k1_max, self.k2_max)
+            k1, k2 = k, k
+        elif self.law == "paper-printed":
+            k = max(self.alpha - self.beta * self.h / s, -min(self.k1_max, self.k2_max))
+            k1, k2 = k, k
+        elif self.law == "prescribed":
+            k1 = min(self.c1 / s**2, self.k1_max)
+            k2 = min(self.c2 / s, self.k2_max)
+        else:
+            raise ValueError(f"unknown law {self.law!r}")
+        if rearmed:
+            return max(k1, self.kp_after), max(k2, self.kv_after)
+        return k1, k2
+
+    def step_bound(self, t: float, t0: float = 0.0, accuracy: float = 0.05) -> float:
+        """The longest integration step that resolves the closed loop near ``t`` to ``accuracy``:
+        a fraction of 1/k2, 1/√k1 and of the time left in the window (the gains' own time scale),
+        never below the fraction of 1/k at the clip."""
+        k1, k2 = self.gains(t, t0)
+        rate = max(abs(k2), math.sqrt(abs(k1)), _TINY)
+        bound = accuracy / rate
+        tau = t - t0
+        if self.fixed_time and 0.0 <= tau < self.T:
+            clip_rate = max(min(self.k2_max, 1e6), math.sqrt(min(self.k1_max, 1e12)))
+            bound = min(bound, max(2 * accuracy * (self.T - tau), accuracy / clip_rate))
+        return bound

@@ -1,0 +1,160 @@
+"""The distributed formation-containment protocol: errors of eqs. (3)–(6) and commands of eqs. (15)/(23).
+
+Two forms of the same maths, tested equal on random inputs:
+
+- :func:`local_errors` and :func:`local_command` are what one agent computes from its own state and its
+  in-neighbours' shared states (what an agent process calls every tick);
+- :class:`SwarmOperator` evaluates all agents at once with the sparse Laplacian (what the reference runner
+  calls), and can solve the algebraic loop of the acceleration feed-forward exactly.
+
+Symbols (all 3-vectors per agent, world frame ENU, SI units):
+
+- p_i, v_i [m, m/s]: position and velocity of agent i; p_{N+1}, v_{N+1}: the virtual leader's;
+- ĥ_i = s ∘ h_i [m]: leader i's formation offset scaled by s (eq. 39); δ̂_ij = ĥ_i − ĥ_j (eq. 8), with
+  ĥ_{N+1} = 0. Followers have no offset and use δ = 0 (eq. 4);
+- ξ_i = Σ_j a_ij (p_i − p_j − δ̂_ij) (eqs. 3, 4), ζ_i = Σ_j a_ij (v_i − v_j) (eqs. 5, 6);
+- u_i = (1/γ_i) (−k1 ξ_i − k2 ζ_i + Σ_j a_ij v̇_j) (eq. 15 with k1 = kp, k2 = kv; eq. 23 with
+  k1 = k2 = α + βμ̇/μ), γ_i = Σ_j a_ij.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from fcswarm.topology import Topology
+
+
+def local_errors(
+    p_i: np.ndarray,
+    v_i: np.ndarray,
+    p_nb: np.ndarray,
+    v_nb: np.ndarray,
+    weights: np.ndarray,
+    delta: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """ξ_i and ζ_i of eqs. (3)–(6) for one agent.
+
+    ``p_nb``, ``v_nb``: (n, 3) states of the n in-neighbours; ``weights``: (n,) a_ij; ``delta``: (n, 3)
+    the scaled offsets δ̂_ij = ĥ_i − ĥ_j for a leader, ``None`` (zero) for a follower. Returns two
+    3-vectors [m, m/s].
+    """
+    w = np.asarray(weights, float)[:, None]
+    rel = p_i[None, :] - p_nb
+    if delta is not None:
+        rel = rel - delta
+    return (w * rel).sum(axis=0), (w * (v_i[None, :] - v_nb)).sum(axis=0)
+
+
+def local_command(
+    xi: np.ndarray,
+    zeta: np.ndarray,
+    weights: np.ndarray,
+    a_nb: np.ndarray,
+    k1: float,
+    k2: float,
+) -> np.ndarray:
+    """u_i of eq. (15)/(23): (1/γ_i)(−k1 ξ_i − k2 ζ_i + Σ_j a_ij v̇_j) [m/s²].
+
+    ``a_nb``: (n, 3) the in-neighbours' accelerations v̇_j (for the virtual leader, its reference
+    acceleration), ``weights``: (n,) a_ij.
+    """
+    w = np.asarray(weights, float)
+    feedforward = (w[:, None] * a_nb).sum(axis=0)
+    u: np.ndarray = (-k1 * xi - k2 * zeta + feedforward) / w.sum()
+    return u
+
+
+def limit_command(u: np.ndarray, v: np.ndarray, dt: float, u_max: float, v_max: float) -> np.ndarray:
+    """Saturate commands: ‖u_i‖ ≤ u_max (direction kept), then keep ‖v_i + u_i dt‖ ≤ v_max.
+
+    Works on one agent ((3,) arrays) or many ((N, 3)).
+    """
+    u = np.asarray(u, float)
+    if np.isfinite(u_max):
+        norm = np.linalg.norm(u, axis=-1, keepdims=True)
+        u = u * np.minimum(1.0, u_max / np.maximum(norm, 1e-300))
+    if np.isfinite(v_max):
+        v_next = v + u * dt
+        speed = np.linalg.norm(v_next, axis=-1, keepdims=True)
+        over = speed > v_max
+        if np.any(over):
+            capped = v_next * (v_max / np.maximum(speed, 1e-300))
+            u = np.where(over, (capped - v) / dt, u)
+    return u
+
+
+def scaled_offsets(h: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """ĥ = s ∘ h of eq. (39) for offsets h (…, 3) and scaling vector s = [s_x, s_y, s_z]."""
+    return np.asarray(h, float) * np.asarray(s, float)  # type: ignore[no-any-return]
+
+
+@dataclass(frozen=True, eq=False)
+class SwarmOperator:
+    """All agents' errors and commands at once, from the sparse Laplacian of a :class:`Topology`.
+
+    States are stacked as (N+1, 3) arrays whose last row is the virtual leader (node N+1).
+    """
+
+    topology: Topology
+
+    @cached_property
+    def _L(self) -> sp.csr_matrix:
+        return self.topology.laplacian
+
+    @cached_property
+    def _L_leaders(self) -> sp.csr_matrix:
+        keep = sp.diags(np.array(self.topology.is_leader, float))
+        return sp.csr_matrix(keep @ self._L)
+
+    @cached_property
+    def _A(self) -> sp.csr_matrix:
+        return self.topology.adjacency
+
+    @cached_property
+    def _gamma(self) -> np.ndarray:
+        return self.topology.in_degree[:, None]
+
+    @cached_property
+    def _lu(self) -> spla.SuperLU:
+        n = self.topology.n
+        # L_NN is a non-singular M-matrix (Assumption 1), so diagonal pivots are stable; a symmetric
+        # fill-reducing order on its nearly symmetric pattern halves the factor's size.
+        return spla.splu(
+            sp.csc_matrix(self._L[:, :n]),
+            permc_spec="MMD_AT_PLUS_A",
+            diag_pivot_thresh=0.0,
+            options={"SymmetricMode": True},
+        )
+
+    def errors(self, p: np.ndarray, v: np.ndarray, h_hat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(ξ, ζ), each (N, 3), of eqs. (3)–(6).
+
+        ``p``, ``v``: (N+1, 3) with the virtual leader last; ``h_hat``: (N+1, 3) scaled offsets ĥ with
+        zero rows for followers and the virtual leader.
+        """
+        xi = self._L @ p - self._L_leaders @ h_hat
+        return xi, self._L @ v
+
+    def commands(
+        self, xi: np.ndarray, zeta: np.ndarray, accel: np.ndarray, k1: float, k2: float
+    ) -> np.ndarray:
+        """u (N, 3) of eq. (15)/(23) with given neighbour accelerations ``accel`` (N+1, 3), e.g. the
+        previous tick's (``delayed`` feedback)."""
+        u: np.ndarray = (-k1 * xi - k2 * zeta + self._A @ accel) / self._gamma
+        return u
+
+    def commands_solved(
+        self, xi: np.ndarray, zeta: np.ndarray, a_virtual: np.ndarray, k1: float, k2: float
+    ) -> np.ndarray:
+        """u (N, 3) of eq. (15)/(23) with the feed-forward v̇_j = u_j of the same instant: the algebraic
+        loop γ_i u_i − Σ_j a_ij u_j = −k1 ξ_i − k2 ζ_i + a_{i,N+1} v̇_{N+1}, i.e. L_NN u = rhs, solved
+        exactly (theory.md §3.4; L_NN is the agents' block of eq. (2), non-singular under Assumption 1).
+        """
+        n = self.topology.n
+        rhs = -k1 * xi - k2 * zeta + self._A[:, n].toarray() * np.asarray(a_virtual)[None, :]
+        return np.asarray(self._lu.solve(np.ascontiguousarray(rhs)))

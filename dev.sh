@@ -1,0 +1,49 @@
+#!/usr/bin/env bash
+# fcswarm's developer entry point. Needs only python3 (3.11+); creates ./.venv on first use.
+#
+#   ./dev.sh run     set up, then run the main job: the Fig. 4 study on paper-sim (writes runs/...)
+#   ./dev.sh test    set up, then lint (ruff), format check, type check (mypy on fcswarm/) and pytest
+#   ./dev.sh bench   set up, then print the reference runner's throughput table
+#
+# FCSWARM_VENV=DIR chooses another virtual environment folder.
+set -euo pipefail
+cd "$(dirname "$0")"
+venv="${FCSWARM_VENV:-.venv}"
+
+setup() {
+    if [ ! -x "$venv/bin/python" ]; then
+        echo "dev.sh: creating virtual environment $venv" >&2
+        python3 -m venv "$venv"
+    fi
+    # reinstall when pyproject.toml changed since the last install
+    if [ ! -f "$venv/.fcswarm-installed" ] || [ pyproject.toml -nt "$venv/.fcswarm-installed" ]; then
+        echo "dev.sh: installing fcswarm with its test and hardware extras into $venv" >&2
+        "$venv/bin/python" -m pip install --quiet --upgrade pip
+        "$venv/bin/python" -m pip install --quiet -e ".[test,hw]"
+        touch "$venv/.fcswarm-installed"
+    fi
+}
+
+cmd="${1:-}"
+[ $# -gt 0 ] && shift
+case "$cmd" in
+    run)
+        setup
+        exec "$venv/bin/fcswarm" compare paper-sim "$@"
+        ;;
+    test)
+        setup
+        "$venv/bin/ruff" check .
+        "$venv/bin/ruff" format --check .
+        "$venv/bin/mypy"
+        exec "$venv/bin/python" -m pytest "$@"
+        ;;
+    bench)
+        setup
+        exec "$venv/bin/fcswarm" bench "$@"
+        ;;
+    *)
+        sed -n '2,9p' "$0" | sed 's/^# \{0,1\}//'
+        exit 2
+        ;;
+esac

@@ -1,0 +1,302 @@
+"""The ``fcswarm`` command: one sub-command per user task.
+
+    fcswarm scenarios                   list the shipped scenarios
+    fcswarm check SCENARIO              Assumption 1, eq. (2), Lemma 1, containment weights W, targets
+    fcswarm simulate SCENARIO           fly it in the in-process reference runner; writes a run folder
+    fcswarm compare SCENARIO            the Fig. 4 study: several laws side by side
+    fcswarm bench                       reference-runner throughput (agent-steps per second)
+
+SCENARIO is a path to a TOML file or the name of a shipped scenario. ``--set KEY=VALUE`` overrides any
+field (``--set controller.T=7 --set controller.law=prescribed``). Errors print one line naming the
+problem and exit non-zero.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from fcswarm.errors import FcswarmError
+from fcswarm.scenario import LAWS, Scenario, load, shipped
+
+EXIT_INTERRUPTED = 130
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line (plus argparse's usage) and exit code 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.print_usage(sys.stderr)
+        self.exit(2, f"fcswarm: error: {message}\n")
+
+
+def _scenario_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", help="a scenario file (.toml) or a shipped scenario's name, e.g. paper-sim")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        metavar="KEY=VALUE",
+        action="append",
+        default=[],
+        help="override a scenario field (repeatable), e.g. --set controller.T=7 "
+        "--set agents.L1.position=[0,0,1]",
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="fcswarm",
+        description="Distributed fixed-time formation-containment control for quadcopter swarms "
+        "(Su, Bhowmick & Lanzon, IEEE TVT 2024).",
+        epilog="Run 'fcswarm COMMAND --help' for a command's options.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    sub.add_parser("scenarios", help="list the shipped scenarios")
+
+    p = sub.add_parser(
+        "check",
+        help="check a scenario's graph: Assumption 1, eq. (2), Lemma 1, W, target spacing",
+        description="Check Assumption 1 (a spanning tree rooted at the virtual leader V; leaders hear "
+        "only V and leaders; every follower reachable from a leader), that L_ll and L_ff are "
+        "non-singular, Lemma 1 (-L_ll^-1 L_lv = 1), the containment weights W = -L_ff^-1 L_fl "
+        "(non-negative, rows sum to 1) and the spacing of the formation targets. Prints the "
+        "partition of eq. (2), W and each follower's target. Exit 1 with one line per violation.",
+    )
+    _scenario_args(p)
+
+    p = sub.add_parser(
+        "simulate",
+        help="fly a scenario in the in-process reference runner",
+        description="Fly a scenario in the reference runner (laws, virtual leader and bodies in one "
+        "process) and write a run folder: scenario.toml (resolved), metrics.json, trajectory.npz and "
+        "the Fig. 4 / Fig. 5 analogue plots.",
+    )
+    _scenario_args(p)
+    p.add_argument("--law", choices=LAWS, help="shorthand for --set controller.law=LAW")
+    p.add_argument(
+        "--feedback",
+        choices=("solve", "delayed"),
+        help="shorthand for --set controller.acceleration_feedback=...: 'solve' the algebraic loop "
+        "exactly (continuous-time law) or use last tick's accelerations (sampled, as the processes do)",
+    )
+    p.add_argument("--out", help="run folder to write (must be new or empty; default runs/NAME-LAW-TIME)")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+
+    p = sub.add_parser(
+        "compare",
+        help="the Fig. 4 study: fly one scenario with several laws and tabulate them",
+        description="Fly one scenario with each law and write, besides a run folder per law, "
+        "comparison.md / comparison.json (max error at T relative to t = 0, the time to enter and stay "
+        "in a 2 %% band, peak command, containment at T) and fig4_comparison.png.",
+    )
+    _scenario_args(p)
+    p.add_argument(
+        "--laws",
+        default=",".join(LAWS),
+        help=f"comma-separated laws to compare (default {','.join(LAWS)})",
+    )
+    p.add_argument("--out", help="folder to write (must be new or empty; default runs/NAME-compare-TIME)")
+
+    p = sub.add_parser(
+        "bench",
+        help="reference-runner throughput in agent-steps per second",
+        description="Print the reference runner's agent-steps per second for generated swarms (leaders "
+        "on a sphere, followers inside) in both acceleration-feedback modes, and how the cost grows with "
+        "the number of edges.",
+    )
+    p.add_argument("--sizes", default="16,256,4096", help="swarm sizes (default 16,256,4096)")
+    p.add_argument(
+        "--neighbours",
+        default="3,6,12",
+        help="neighbour counts for the edge sweep at the largest size (default 3,6,12; '' to skip)",
+    )
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    try:
+        handler = {
+            "scenarios": _scenarios,
+            "check": _check,
+            "simulate": _simulate,
+            "compare": _compare,
+            "bench": _bench,
+        }[args.command]
+        return int(handler(args))
+    except FcswarmError as exc:
+        for line in str(exc).splitlines():
+            print(f"fcswarm: error: {line}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("fcswarm: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+def _load(args: argparse.Namespace, extra: list[str] | None = None) -> Scenario:
+    return load(args.scenario, [*args.overrides, *(extra or [])])
+
+
+def _scenarios(args: argparse.Namespace) -> int:
+    for name, path in sorted(shipped().items()):
+        s = load(str(path))
+        print(f"{name:16s} {s.description}")
+    return 0
+
+
+def _check(args: argparse.Namespace) -> int:
+    from fcswarm.topology import Topology, analyse
+
+    s = _load(args)
+    topo = Topology.from_scenario(s)
+    print(
+        f"scenario {s.name}: {topo.n} agents ({len(s.leaders)} leaders, {len(s.followers)} followers), "
+        f"{len(topo.edges)} directed edges"
+    )
+    result = analyse(s)  # raises TopologyError with every violation
+    print(
+        "Assumption 1: holds (spanning tree rooted at V; leaders hear only V and leaders; "
+        "every follower reachable from a leader)"
+    )
+    f_names = [a.name for a in s.followers]
+    l_names = [a.name for a in s.leaders]
+    print(f"partition of eq. (2): F = {{{', '.join(f_names)}}}, L = {{{', '.join(l_names)}}}, V")
+    part = result.partition
+    if topo.n <= 24:
+        _matrix("L_ff", part.L_ff, f_names, f_names)
+        _matrix("L_fl", part.L_fl, f_names, l_names)
+        _matrix("L_ll", part.L_ll, l_names, l_names)
+        _matrix("L_lv", part.L_lv[:, None], l_names, ["V"])
+    eig = np.linalg.eigvals(part.L_ll).real.min() if part.L_ll.size else float("nan")
+    print(f"L_ll non-singular (smallest real part of an eigenvalue {eig:.4g}); L_ff non-singular")
+    dev = float(np.abs(result.lemma1 - 1).max()) if result.lemma1.size else 0.0
+    print(f"Lemma 1: -L_ll^-1 L_lv = 1 (largest deviation {dev:.2g})")
+    if f_names:
+        _matrix("W = -L_ff^-1 L_fl (rows sum to 1, all >= 0)", result.W, f_names, l_names)
+        print("follower targets relative to V with the leaders in formation (sum_j W_kj h_j) [m]:")
+        for name, target in zip(f_names, result.follower_targets, strict=True):
+            print(f"  {name:>6s}  [{target[0]:+.3f}, {target[1]:+.3f}, {target[2]:+.3f}]")
+    a, b = result.closest_pair
+    print(
+        f"target spacing: closest pair {a}-{b} at {result.min_target_spacing:.3f} m "
+        f"(>= checks.min_target_spacing = {s.checks.min_target_spacing} m)"
+    )
+    print("check passed")
+    return 0
+
+
+def _matrix(title: str, m: np.ndarray, rows: list[str], cols: list[str]) -> None:
+    print(f"{title}:")
+    width = max(6, *(len(c) + 1 for c in cols))
+    print("  " + " " * 6 + "".join(f"{c:>{width}s}" for c in cols))
+    for name, row in zip(rows, m, strict=True):
+        cells = "".join(f"{(0.0 if abs(x) < 5e-13 else x):>{width}.3g}" for x in row)
+        print(f"  {name:>6s}{cells}")
+
+
+def _require_assumption1(s: Scenario) -> None:
+    from fcswarm.topology import analyse
+
+    analyse(s)
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    from fcswarm import metrics
+    from fcswarm.progress import Progress
+    from fcswarm.runfolder import new_folder, write_run
+    from simworld.reference import ReferenceRunner
+
+    extra = []
+    if args.law:
+        extra.append(f"controller.law={args.law}")
+    if args.feedback:
+        extra.append(f"controller.acceleration_feedback={args.feedback}")
+    s = _load(args, extra)
+    _require_assumption1(s)
+    folder = new_folder(args.out, f"{s.name}-{s.controller.law}")
+    bar = Progress(f"{s.name}/{s.controller.law}", s.run.duration)
+    try:
+        tr = ReferenceRunner(s).run(bar)
+    finally:
+        bar.close()
+    m = metrics.compute(s, tr)
+    write_run(folder, s, tr, m, with_plots=not args.no_plots)
+    _summary(m, folder)
+    return EXIT_INTERRUPTED if tr.interrupted else 0
+
+
+def _summary(m: dict[str, Any], folder: object) -> None:
+    def fmt(x: object) -> str:
+        return "n/a" if x is None else f"{x:.3g}" if isinstance(x, float) else str(x)
+
+    print(
+        f"{m['scenario']} / {m['law']} ({m['acceleration_feedback']}): "
+        f"max formation error {fmt(m['max_formation_error_0'])} -> {fmt(m['max_formation_error_T'])} m, "
+        f"max containment error {fmt(m['max_containment_error_0'])} -> "
+        f"{fmt(m['max_containment_error_T'])} m at T = {m['T']:g} s; "
+        f"followers inside hull at T: {'yes' if m['followers_inside_hull_T'] else 'no'}; "
+        f"min separation {fmt(m['min_agent_separation'])} m"
+        + (" (INTERRUPTED: partial run)" if m["interrupted"] else "")
+    )
+    print(f"run folder: {folder}")
+
+
+def _compare(args: argparse.Namespace) -> int:
+    from fcswarm.progress import Progress
+    from fcswarm.runfolder import new_folder
+    from simworld import study
+
+    laws = tuple(x.strip() for x in args.laws.split(",") if x.strip())
+    unknown = [x for x in laws if x not in LAWS]
+    if unknown or not laws:
+        raise FcswarmError(
+            f"--laws: unknown law {', '.join(unknown) or '(none)'}; choose from {', '.join(LAWS)}"
+        )
+    s = _load(args)
+    _require_assumption1(s)
+    folder = new_folder(args.out, f"{s.name}-compare")
+    bars: list[Progress] = []
+
+    def progress(law: str) -> Progress:
+        if bars:
+            bars[-1].close()
+        bars.append(Progress(f"{s.name}/{law}", s.run.duration))
+        return bars[-1]
+
+    try:
+        rows = study.run(s, laws, folder, progress)
+    finally:
+        if bars:
+            bars[-1].close()
+    print((folder / "comparison.md").read_text(encoding="utf-8"), end="")
+    print(f"run folder: {folder}")
+    interrupted = len(rows) < len(laws)
+    return EXIT_INTERRUPTED if interrupted else 0
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from simworld import bench
+
+    try:
+        sizes = tuple(int(x) for x in args.sizes.split(",") if x.strip())
+        sweep = tuple(int(x) for x in args.neighbours.split(",") if x.strip())
+    except ValueError:
+        raise FcswarmError("--sizes and --neighbours take comma-separated whole numbers") from None
+    if not sizes or min(sizes) < 2 or (sweep and min(sweep) < 3):
+        raise FcswarmError("--sizes must be >= 2 agents and --neighbours >= 3")
+    for line in bench.table(sizes, sweep, max(sizes)):
+        print(line, flush=True)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

@@ -1,0 +1,65 @@
+"""One folder per run: the resolved scenario, ``metrics.json``, the time series and the plots.
+
+Layout::
+
+    runs/<scenario>-<law>-<YYYYmmdd-HHMMSS>/
+        scenario.toml      the resolved scenario (start positions drawn, overrides applied); re-runnable
+        metrics.json       see fcswarm.metrics
+        trajectory.npz     see fcswarm.trajectory
+        fig4_errors.png    ‖ξ_i‖ against time (Fig. 4 analogue)
+        fig5_positions.png positions at t = 0 and t = T with the leaders' hull (Fig. 5 analogue)
+
+A run never writes into a folder that already holds files, so nothing recorded earlier is lost.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+from fcswarm import plots
+from fcswarm.errors import FcswarmError
+from fcswarm.scenario import Scenario, to_toml
+from fcswarm.trajectory import Trajectory
+
+DEFAULT_ROOT = Path("runs")
+
+
+def new_folder(out: str | Path | None, label: str) -> Path:
+    """An empty folder for a run: ``out`` if given (it must be empty or absent), else a fresh
+    time-stamped folder under ``runs/``."""
+    if out is not None:
+        folder = Path(out)
+        if folder.exists() and (not folder.is_dir() or any(folder.iterdir())):
+            raise FcswarmError(f"{folder}: already exists and is not an empty folder; choose another --out")
+    else:
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        folder = DEFAULT_ROOT / f"{label}-{stamp}"
+        k = 1
+        while folder.exists():
+            k += 1
+            folder = DEFAULT_ROOT / f"{label}-{stamp}-{k}"
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise FcswarmError(f"{folder}: cannot create the run folder: {exc.strerror or exc}") from None
+    return folder
+
+
+def write_json(path: Path, data: Any) -> None:
+    path.write_text(json.dumps(data, indent=2, allow_nan=True) + "\n", encoding="utf-8")
+
+
+def write_run(
+    folder: Path, s: Scenario, tr: Trajectory, metrics: dict[str, Any], with_plots: bool = True
+) -> None:
+    """Write everything a run produced into ``folder`` (data first, plots last)."""
+    (folder / "scenario.toml").write_text(to_toml(s), encoding="utf-8")
+    tr.save(folder / "trajectory.npz")
+    write_json(folder / "metrics.json", metrics)
+    if with_plots:
+        title = f"{s.name}: law {s.controller.law}, T = {s.controller.T:g} s"
+        plots.fig4(tr, s.controller.T, title, folder / "fig4_errors.png")
+        plots.fig5(tr, s.controller.T, title, folder / "fig5_positions.png")

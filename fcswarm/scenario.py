@@ -1,0 +1,441 @@
+"""Scenario files: the TOML schema, its validation and the loader every process shares.
+
+A scenario describes one mission: the agents (leaders with their formation offsets h_i, followers), the
+weighted directed graph of Sec. II-A (edges j → i with weight a_ij; the virtual leader is node ``V``),
+the controller of Sec. III (eqs. 15, 20, 23 and fcswarm's prescribed-time variant), the virtual leader's
+motion, the bodies and the run length. Files are read with :mod:`tomllib` and validated into frozen
+dataclasses; every error names the offending entry. See ``docs/scenarios.md`` and the shipped files in
+``fcswarm/scenarios/``.
+
+Units are SI and positions are in one world frame (ENU, z up).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from fcswarm import schema
+from fcswarm.errors import ScenarioError
+from fcswarm.schema import Vec3
+
+SCHEMA_VERSION = 1
+MAX_AGENT_ID = 65535
+"""Agent ids are positive 16-bit numbers; the wire maps them onto MAVLink (system, component) ids."""
+VIRTUAL_LEADER = "V"
+"""The name of the virtual leader, node N+1 of the graph."""
+
+Role = Literal["leader", "follower"]
+Law = Literal["benchmark", "paper", "paper-printed", "prescribed"]
+LAWS: tuple[str, ...] = ("benchmark", "paper", "paper-printed", "prescribed")
+Feedback = Literal["solve", "delayed"]
+
+_INF = {"allow_inf": True}
+
+
+@dataclass(frozen=True)
+class Region:
+    """An axis-aligned box ``center ± half_size`` from which start positions are drawn uniformly."""
+
+    center: Vec3
+    half_size: Vec3
+
+
+@dataclass(frozen=True)
+class Start:
+    """Where agents start when they give no ``position``: a seeded uniform draw per role."""
+
+    seed: int = 0
+    leader_region: Region | None = None
+    follower_region: Region | None = None
+
+
+@dataclass(frozen=True)
+class Agent:
+    """One UAV. ``offset`` is h_i of Sec. II-B (leaders only); ``id`` identifies it on the wire."""
+
+    name: str
+    id: int
+    role: Role
+    offset: Vec3 | None = None
+    position: Vec3 | None = None
+    velocity: Vec3 = (0.0, 0.0, 0.0)
+
+
+_EDGE = re.compile(r"^\s*(\S+)\s*(<->|->)\s*(\S+?)\s*(?:\(\s*([^)]*?)\s*\))?\s*$")
+
+
+@dataclass(frozen=True)
+class Edge:
+    """An edge e_ji of the graph: ``src`` is an in-neighbour of ``dst`` with weight a_ij.
+
+    Written in a scenario as ``"L1 -> F1"``, ``"L1 -> F1 (2)"`` for a_ij = 2, or ``"L1 <-> L2"`` for
+    the two edges L1 → L2 and L2 → L1 of equal weight.
+    """
+
+    src: str
+    dst: str
+    weight: float = 1.0
+    mutual: bool = False
+
+    @classmethod
+    def from_toml(cls, value: object, path: str) -> Edge:
+        if not isinstance(value, str):
+            raise ScenarioError(f'{path}: expected an edge like "L1 -> L2", got {value!r}')
+        m = _EDGE.match(value)
+        if not m:
+            raise ScenarioError(
+                f'{path}: cannot read edge {value!r}; write "A -> B", "A -> B (2.5)" or "A <-> B"'
+            )
+        src, arrow, dst, weight_text = m.groups()
+        weight = 1.0
+        if weight_text is not None:
+            try:
+                weight = float(weight_text)
+            except ValueError:
+                raise ScenarioError(f"{path}: edge weight {weight_text!r} is not a number") from None
+        if not math.isfinite(weight) or weight <= 0:
+            raise ScenarioError(f"{path}: edge {src} -> {dst} needs a finite weight > 0, got {weight}")
+        return cls(src, dst, weight, arrow == "<->")
+
+    def to_toml(self) -> str:
+        arrow = "<->" if self.mutual else "->"
+        weight = "" if self.weight == 1.0 else f" ({self.weight!r})"
+        return f"{self.src} {arrow} {self.dst}{weight}"
+
+    def directed(self) -> list[tuple[str, str, float]]:
+        """The directed edges (src, dst, a_ij) this entry stands for."""
+        pairs = [(self.src, self.dst, self.weight)]
+        if self.mutual:
+            pairs.append((self.dst, self.src, self.weight))
+        return pairs
+
+
+@dataclass(frozen=True)
+class Controller:
+    """The outer-loop law of every agent (Sec. III-B/C) and its limits.
+
+    ``law``: ``benchmark`` (eq. 15, constant ``kp``, ``kv``); ``paper`` (eq. 23 with μ = (T/(T−t))^h, i.e.
+    gain ``alpha + beta*h/(T−t)``, the reading of ``research/theory.md`` §2.1); ``paper-printed`` (eq. 23 with
+    eq. 20 exactly as printed, μ = ((T−t)/T)^h, which diverges); ``prescribed`` (k1 = c1/(T−t)²,
+    k2 = c2/(T−t), reaches zero error at T). After the window ``T`` every fixed-time law switches to the
+    constant gains ``kp_after``, ``kv_after``. ``k1_max``/``k2_max`` clip the gains (default: k2 ≤ 0.5/dt,
+    k1 ≤ k2²/4, stable for a loop sampled at the bodies' dt). ``u_max`` [m/s²] and ``v_max`` [m/s] bound the
+    norm of each agent's command and velocity. ``acceleration_feedback`` chooses where the neighbours'
+    accelerations v̇_j of eqs. 15/23 come from in the reference runner: ``solve`` (the algebraic loop
+    solved exactly, continuous-time law) or ``delayed`` (last tick's accelerations, sampled law, as the
+    agent processes do).
+    """
+
+    law: Law = "paper"
+    T: float = 20.0
+    alpha: float = 0.05
+    beta: float = 0.4
+    h: float = 5.0
+    kp: float = 0.05
+    kv: float = 0.05
+    c1: float = 12.0
+    c2: float = 6.0
+    kp_after: float = 1.0
+    kv_after: float = 2.0
+    k1_max: float | None = field(default=None, metadata=_INF)
+    k2_max: float | None = field(default=None, metadata=_INF)
+    u_max: float = field(default=math.inf, metadata=_INF)
+    v_max: float = field(default=math.inf, metadata=_INF)
+    acceleration_feedback: Feedback = "solve"
+
+
+@dataclass(frozen=True)
+class VirtualLeader:
+    """Node N+1: the reference the formation tracks (for now a constant velocity, Sec. IV)."""
+
+    position: Vec3 = (0.0, 0.0, 0.0)
+    velocity: Vec3 = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class Bodies:
+    """The simulated vehicles: eq. (1) sampled at ``dt`` [s], with an optional first-order lag
+    ``acceleration_lag`` [s] of the inner loop and Gaussian measurement noise (std, m and m/s)."""
+
+    dt: float = 0.01
+    acceleration_lag: float = 0.0
+    position_noise: float = 0.0
+    velocity_noise: float = 0.0
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Run:
+    """How long the mission runs [s]."""
+
+    duration: float
+
+
+@dataclass(frozen=True)
+class Checks:
+    """Thresholds of ``fcswarm check``: the smallest allowed distance between formation targets [m]."""
+
+    min_target_spacing: float = 0.25
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A whole, validated mission. Build it with :func:`load` or :func:`parse`."""
+
+    schema: int
+    name: str
+    run: Run
+    agents: tuple[Agent, ...]
+    edges: tuple[Edge, ...]
+    description: str = ""
+    controller: Controller = Controller()
+    virtual_leader: VirtualLeader = VirtualLeader()
+    bodies: Bodies = Bodies()
+    start: Start = Start()
+    checks: Checks = Checks()
+
+    @property
+    def leaders(self) -> tuple[Agent, ...]:
+        return tuple(a for a in self.agents if a.role == "leader")
+
+    @property
+    def followers(self) -> tuple[Agent, ...]:
+        return tuple(a for a in self.agents if a.role == "follower")
+
+    def agent(self, name: str) -> Agent:
+        for a in self.agents:
+            if a.name == name:
+                return a
+        raise KeyError(name)
+
+    def directed_edges(self) -> list[tuple[str, str, float]]:
+        """Every directed edge (src, dst, a_ij), the ``<->`` entries expanded."""
+        return [e for entry in self.edges for e in entry.directed()]
+
+    def replace(self, **changes: Any) -> Scenario:
+        return dataclasses.replace(self, **changes)
+
+    def with_controller(self, **changes: Any) -> Scenario:
+        return dataclasses.replace(self, controller=dataclasses.replace(self.controller, **changes))
+
+
+# --------------------------------------------------------------------------------------------------
+# Loading
+
+
+def shipped() -> dict[str, Path]:
+    """The scenarios that ship with fcswarm, by name."""
+    folder = resources.files("fcswarm.scenarios")
+    return {
+        Path(str(p)).stem: Path(str(p))
+        for p in folder.iterdir()
+        if str(p).endswith(".toml") and not Path(str(p)).name.startswith("_")
+    }
+
+
+def locate(ref: str) -> Path:
+    """A scenario path from a file path or a shipped scenario's name (``paper-sim``)."""
+    path = Path(ref)
+    if path.is_file() or path.suffix == ".toml" or "/" in ref:
+        return path
+    ships = shipped()
+    if ref in ships:
+        return ships[ref]
+    names = ", ".join(sorted(ships))
+    raise ScenarioError(f"{ref}: no such scenario file or shipped scenario (shipped: {names})")
+
+
+def load(ref: str, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
+    """Read, override (``KEY=VALUE`` strings as for ``--set``), validate and resolve a scenario."""
+    path = locate(ref)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot read scenario: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise ScenarioError(f"{path}: cannot read scenario: not UTF-8 text") from None
+    return loads(text, overrides, source=path.name)
+
+
+def loads(text: str, overrides: list[str] | tuple[str, ...] = (), source: str = "scenario") -> Scenario:
+    """Like :func:`load`, from TOML text."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
+    try:
+        apply_overrides(data, overrides)
+        return resolve(parse(data))
+    except ScenarioError as exc:
+        raise ScenarioError(f"{source}: {exc}{_misplaced_key_hint(str(exc))}") from None
+
+
+def _misplaced_key_hint(message: str) -> str:
+    """TOML puts a key written after ``[[agents]]`` into that agent; say so when that is what happened."""
+    m = re.match(r"(\w+)\[\d+\]\.(\w+): unknown key", message)
+    top = {f.name for f in dataclasses.fields(Scenario)}
+    if m and m.group(2) in top:
+        return f"; top-level keys such as {m.group(2)!r} must come before the first [[{m.group(1)}]] table"
+    return ""
+
+
+def parse(data: dict[str, Any]) -> Scenario:
+    """Validate plain TOML data into a :class:`Scenario` (start positions not yet drawn)."""
+    if "schema" not in data:
+        raise ScenarioError(f"schema: missing required key (this fcswarm reads schema = {SCHEMA_VERSION})")
+    if data["schema"] != SCHEMA_VERSION:
+        raise ScenarioError(
+            f"schema: this fcswarm reads schema = {SCHEMA_VERSION}, the file has {data['schema']!r}"
+        )
+    scenario = schema.build(Scenario, data)
+    validate(scenario)
+    return scenario
+
+
+def apply_overrides(data: dict[str, Any], overrides: list[str] | tuple[str, ...]) -> None:
+    """Apply ``KEY=VALUE`` overrides in place. Keys are dotted paths; an element of a list of tables is
+    chosen by its ``name`` (``agents.L1.position=[0,0,1]``). Values are TOML (``7``, ``[0,0,1]``, ``"x"``);
+    a bare word is a string. Types are checked afterwards, by validation."""
+    from fcswarm.tomlio import parse_value
+
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ScenarioError(f"--set {item!r}: expected KEY=VALUE, e.g. controller.T=7")
+        parts = key.split(".")
+        node: Any = data
+        for depth, part in enumerate(parts[:-1]):
+            here = ".".join(parts[: depth + 1])
+            if isinstance(node, dict):
+                node = node.setdefault(part, {})
+            elif isinstance(node, list):
+                matches = [x for x in node if isinstance(x, dict) and x.get("name") == part]
+                if not matches:
+                    raise ScenarioError(f"--set {key}: no entry named {part!r} at {here}")
+                node = matches[0]
+            else:
+                raise ScenarioError(f"--set {key}: {here} is a value, not a table")
+        if not isinstance(node, dict):
+            raise ScenarioError(f"--set {key}: {'.'.join(parts[:-1])} is not a table")
+        node[parts[-1]] = parse_value(raw.strip())
+
+
+def validate(s: Scenario) -> None:
+    """Checks that need more than one field's type. Raises ScenarioError naming the entry."""
+    c, b = s.controller, s.bodies
+    _positive("run.duration", s.run.duration)
+    _positive("bodies.dt", b.dt)
+    if b.dt > s.run.duration:
+        raise ScenarioError(f"bodies.dt: the tick {b.dt} s is longer than run.duration {s.run.duration} s")
+    for name in ("acceleration_lag", "position_noise", "velocity_noise"):
+        if getattr(b, name) < 0:
+            raise ScenarioError(f"bodies.{name}: must be >= 0, got {getattr(b, name)}")
+    for name in ("T", "beta", "h", "kp", "kv", "c1", "kp_after", "kv_after", "u_max", "v_max"):
+        _positive(f"controller.{name}", getattr(c, name))
+    if c.alpha < 0:
+        raise ScenarioError(f"controller.alpha: must be >= 0, got {c.alpha}")
+    if c.c2 <= -1:
+        raise ScenarioError(f"controller.c2: must be > -1 for the error to vanish at T, got {c.c2}")
+    for name in ("k1_max", "k2_max"):
+        value = getattr(c, name)
+        if value is not None:
+            _positive(f"controller.{name}", value)
+    if not s.name.strip():
+        raise ScenarioError("name: must not be empty")
+    _positive("checks.min_target_spacing", s.checks.min_target_spacing, allow_zero=True)
+
+    if not s.agents:
+        raise ScenarioError("agents: a scenario needs at least one agent")
+    if not s.leaders:
+        raise ScenarioError("agents: no leaders; a scenario needs at least one leader")
+    names: dict[str, int] = {}
+    ids: dict[int, str] = {}
+    for k, a in enumerate(s.agents):
+        where = f"agents[{k}] ({a.name})"
+        if a.name == VIRTUAL_LEADER:
+            raise ScenarioError(f"{where}: the name {VIRTUAL_LEADER!r} is the virtual leader's")
+        if not re.fullmatch(r"[A-Za-z0-9_-]+", a.name):
+            raise ScenarioError(f"{where}: names may use letters, digits, '-' and '_' only")
+        if a.name in names:
+            raise ScenarioError(f"{where}: duplicate agent name {a.name!r} (also agents[{names[a.name]}])")
+        names[a.name] = k
+        if not 1 <= a.id <= MAX_AGENT_ID:
+            raise ScenarioError(f"{where}: id must be 1..{MAX_AGENT_ID}, got {a.id}")
+        if a.id in ids:
+            raise ScenarioError(f"{where}: duplicate agent id {a.id} (also {ids[a.id]})")
+        ids[a.id] = a.name
+        if a.role == "leader" and a.offset is None:
+            raise ScenarioError(f"{where}: a leader needs a formation offset h_i ('offset')")
+        if a.role == "follower" and a.offset is not None:
+            raise ScenarioError(f"{where}: followers have no formation offset; remove 'offset'")
+        region = s.start.leader_region if a.role == "leader" else s.start.follower_region
+        if a.position is None and region is None:
+            raise ScenarioError(f"{where}: no 'position' and no start.{a.role}_region to draw one from")
+    for region_name in ("leader_region", "follower_region"):
+        region = getattr(s.start, region_name)
+        if region is not None and any(x < 0 for x in region.half_size):
+            raise ScenarioError(f"start.{region_name}.half_size: must be >= 0")
+
+    seen: dict[tuple[str, str], int] = {}
+    for k, e in enumerate(s.edges):
+        where = f"edges[{k}] ({e.to_toml()})"
+        for end in (e.src, e.dst):
+            if end != VIRTUAL_LEADER and end not in names:
+                raise ScenarioError(f"{where}: unknown agent {end!r}")
+        if e.src == e.dst:
+            raise ScenarioError(f"{where}: an agent cannot be its own neighbour")
+        for src, dst, _ in e.directed():
+            if dst == VIRTUAL_LEADER:
+                raise ScenarioError(
+                    f"{where}: the virtual leader is the root and hears no one (edge {src} -> V)"
+                )
+            if (src, dst) in seen:
+                raise ScenarioError(
+                    f"{where}: duplicate edge {src} -> {dst} (also edges[{seen[(src, dst)]}])"
+                )
+            seen[(src, dst)] = k
+
+
+def resolve(s: Scenario) -> Scenario:
+    """Draw the start positions that the file leaves to ``start.*_region`` (seeded, in file order)."""
+    rng = np.random.default_rng(s.start.seed)
+    agents = []
+    for a in s.agents:
+        if a.position is None:
+            region = s.start.leader_region if a.role == "leader" else s.start.follower_region
+            assert region is not None  # validate() made sure
+            lo = np.subtract(region.center, region.half_size)
+            hi = np.add(region.center, region.half_size)
+            pos = rng.uniform(lo, hi)
+            a = dataclasses.replace(a, position=(float(pos[0]), float(pos[1]), float(pos[2])))
+        agents.append(a)
+    return s.replace(agents=tuple(agents))
+
+
+def to_toml(s: Scenario) -> str:
+    """The scenario as a TOML document that :func:`loads` reads back to the same scenario."""
+    from fcswarm.tomlio import dumps
+
+    data = schema.to_plain(s)
+    order = ["schema", "name", "description"]
+    data = {
+        **{k: data[k] for k in order if k in data},
+        **{k: v for k, v in data.items() if k not in order},
+    }
+    return dumps(data)
+
+
+def _positive(path: str, value: float, allow_zero: bool = False) -> None:
+    if value < 0 or (value == 0 and not allow_zero):
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ScenarioError(f"{path}: must be {bound}, got {value}")

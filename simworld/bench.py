@@ -1,0 +1,80 @@
+"""Throughput of the reference runner: agent-steps per second against swarm size and edge count.
+
+An agent-step is one agent advanced by one control tick. Scenarios come from
+:func:`fcswarm.generate.sphere_swarm` (leaders on a sphere, followers inside), run away from T so the
+figures measure the steady cost per tick, with nothing recorded but the last sample.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+from fcswarm.generate import sphere_swarm
+from simworld.reference import ReferenceRunner
+
+
+@dataclass(frozen=True)
+class BenchRow:
+    agents: int
+    edges: int
+    feedback: str
+    ticks: int
+    seconds: float
+
+    @property
+    def agent_steps_per_second(self) -> float:
+        return self.agents * self.ticks / self.seconds
+
+    @property
+    def nanoseconds_per_edge_step(self) -> float:
+        return 1e9 * self.seconds / (self.edges * self.ticks)
+
+
+def measure(agents: int, feedback: str, neighbours: int = 4, ticks: int = 200, repeat: int = 3) -> BenchRow:
+    """Best of ``repeat`` runs of ``ticks`` ticks (dt = 0.01 s, paper law, T = 20 s)."""
+    s = sphere_swarm(agents, neighbours=neighbours, duration=ticks * 0.01)
+    s = s.with_controller(acceleration_feedback=feedback)
+    best = float("inf")
+    for _ in range(repeat):
+        runner = ReferenceRunner(s)
+        runner.run(record=False)  # warm: factorisation and caches are built on first use
+        runner = ReferenceRunner(s)
+        start = time.perf_counter()
+        runner.run(record=False)
+        best = min(best, time.perf_counter() - start)
+    return BenchRow(agents, len(s.directed_edges()), feedback, ticks, best)
+
+
+def table(sizes: tuple[int, ...], neighbour_sweep: tuple[int, ...], sweep_agents: int) -> Iterator[str]:
+    """Lines of the benchmark report (markdown), yielded as each measurement finishes."""
+    yield (
+        f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
+        f"{platform.system()}"
+    )
+    yield ""
+    yield "| agents | edges | feedback | agent-steps/s | ns per edge-step |"
+    yield "| ---: | ---: | --- | ---: | ---: |"
+    for n in sizes:
+        for fb in ("solve", "delayed"):
+            r = measure(n, fb)
+            yield (
+                f"| {r.agents} | {r.edges} | {fb} | {r.agent_steps_per_second:,.0f} | "
+                f"{r.nanoseconds_per_edge_step:.1f} |"
+            )
+    if neighbour_sweep:
+        yield ""
+        yield f"cost against edges at N = {sweep_agents} (neighbours per agent varied):"
+        yield ""
+        yield "| neighbours | edges | feedback | agent-steps/s | ns per edge-step |"
+        yield "| ---: | ---: | --- | ---: | ---: |"
+        for k in neighbour_sweep:
+            for fb in ("solve", "delayed"):
+                r = measure(sweep_agents, fb, neighbours=k)
+                yield (
+                    f"| {k} | {r.edges} | {fb} | {r.agent_steps_per_second:,.0f} | "
+                    f"{r.nanoseconds_per_edge_step:.1f} |"
+                )

@@ -1,0 +1,202 @@
+"""The in-process reference runner: the agents' laws, the virtual leader and the bodies in one loop.
+
+It composes the same pieces the processes run (:mod:`agent.protocol`, :mod:`agent.gains`,
+:mod:`planner.virtual_leader`, :mod:`simworld.bodies`), in one of two modes chosen by the scenario's
+``controller.acceleration_feedback``:
+
+``solve``    the paper's continuous-time closed loop. The neighbours' accelerations v̇_j of eqs. (15)/(23)
+             are the commands of the same instant, found by solving the algebraic loop exactly
+             (``research/theory.md`` §3.4). The state is integrated with classical Runge–Kutta steps no
+             longer than :meth:`GainSchedule.step_bound`, which shrink with 1/k and with the time left
+             to T, and a step always ends on T, so the integration stays accurate as the gains grow.
+``delayed``  the sampled loop the agent processes run: at each tick t_k every agent computes u_i from the
+             states measured at t_k and its neighbours' accelerations of that same sample (one tick old,
+             Remark 2), and the body holds u_i until t_k+1 (exact zero-order-hold step).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from agent.gains import GainSchedule
+from agent.protocol import SwarmOperator, limit_command, scaled_offsets
+from fcswarm.scenario import Scenario
+from fcswarm.topology import Topology
+from fcswarm.trajectory import Trajectory
+from planner.virtual_leader import ConstantVelocity
+from simworld.bodies import hold_step
+
+Progress = Callable[[float, str], None]
+"""Called with (simulated time [s], a short status line) now and then during a run."""
+
+
+class ReferenceRunner:
+    """One scenario, ready to run. ``run()`` may be called once."""
+
+    def __init__(self, s: Scenario) -> None:
+        self.scenario = s
+        self.topology = Topology.from_scenario(s)
+        self.operator = SwarmOperator(self.topology)
+        self.schedule = GainSchedule.from_controller(s.controller, s.bodies.dt)
+        self.leader = ConstantVelocity.from_scenario(s.virtual_leader)
+        n = self.topology.n
+        self.offsets = np.zeros((n + 1, 3))
+        for k, a in enumerate(s.agents):
+            if a.offset is not None:
+                self.offsets[k] = a.offset
+        self.set_scale(np.ones(3))
+        self.rng = np.random.default_rng(s.bodies.seed)
+
+    def set_scale(self, scale: np.ndarray) -> None:
+        """Set the scaling vector s of eq. (39); leaders then track ĥ = s ∘ h."""
+        self.scale = np.asarray(scale, float)
+        self.h_hat = scaled_offsets(self.offsets, self.scale)
+
+    # -- the laws ----------------------------------------------------------------------------------
+
+    def _errors(self, t: float, p: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """ξ, ζ (N, 3) of eqs. (3)–(6) for agent states p, v at time t."""
+        p_v, v_v, _ = self.leader.state(t)
+        return self.operator.errors(np.vstack([p, p_v]), np.vstack([v, v_v]), self.h_hat)
+
+    def _command(
+        self,
+        t: float,
+        errors: tuple[np.ndarray, np.ndarray],
+        v_meas: np.ndarray,
+        accel: np.ndarray | None,
+    ) -> np.ndarray:
+        """u (N, 3) of eq. (15)/(23), limited. ``accel``: the neighbours' accelerations (N, 3) of the
+        previous tick (``delayed``), or ``None`` to solve the algebraic loop (``solve``)."""
+        c = self.scenario.controller
+        xi, zeta = errors
+        k1, k2 = self.schedule.gains(t)
+        _, _, a_v = self.leader.state(t)
+        if accel is None:
+            u = self.operator.commands_solved(xi, zeta, a_v, k1, k2)
+        else:
+            u = self.operator.commands(xi, zeta, np.vstack([accel, a_v]), k1, k2)
+        return limit_command(u, v_meas, self.scenario.bodies.dt, c.u_max, c.v_max)
+
+    def _solved_command(self, t: float, p_meas: np.ndarray, v_meas: np.ndarray) -> np.ndarray:
+        return self._command(t, self._errors(t, p_meas, v_meas), v_meas, None)
+
+    # -- integration ----------------------------------------------------------------------------------
+
+    def _continuous_tick(
+        self,
+        t: float,
+        dt: float,
+        state: tuple[np.ndarray, np.ndarray, np.ndarray],
+        u_start: np.ndarray,
+        noise: tuple[np.ndarray, np.ndarray],
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Integrate the continuous closed loop from t to t + dt with bounded RK4 steps.
+
+        ``u_start`` is the command at t (the first stage of the first step). The state is stacked as
+        one (2N, 3) array [p; v], or (3N, 3) [p; v; a] with an acceleration lag.
+        """
+        lag = self.scenario.bodies.acceleration_lag
+        n = self.topology.n
+        n_p, n_v = noise
+
+        def rhs(tau: float, x: np.ndarray, u: np.ndarray | None = None) -> np.ndarray:
+            p, v = x[:n], x[n : 2 * n]
+            if u is None:
+                u = self._solved_command(tau, p + n_p, v + n_v)
+            if lag > 0:
+                a = x[2 * n :]
+                return np.concatenate([v, a, (u - a) / lag])
+            return np.concatenate([v, u])
+
+        x = np.concatenate(state if lag > 0 else state[:2])
+        t_end = t + dt
+        window_end = self.schedule.T if self.schedule.fixed_time else np.inf
+        tau = t
+        first: np.ndarray | None = u_start
+        while tau < t_end - 1e-12:
+            h = min(t_end - tau, self.schedule.step_bound(tau))
+            if tau < window_end - 1e-12 < tau + h:
+                h = window_end - tau
+            k1 = rhs(tau, x, first)
+            k2 = rhs(tau + h / 2, x + (h / 2) * k1)
+            k3 = rhs(tau + h / 2, x + (h / 2) * k2)
+            k4 = rhs(tau + h, x + h * k3)
+            x = x + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
+            tau += h
+            first = None
+        a = x[2 * n :] if lag > 0 else state[2]
+        return x[:n], x[n : 2 * n], a
+
+    # -- the run ----------------------------------------------------------------------------------------
+
+    def run(self, progress: Progress | None = None, record: bool = True) -> Trajectory:
+        """Simulate ``run.duration`` seconds. Ctrl-C stops early and returns what was recorded, marked
+        ``interrupted``. With ``record=False`` only the last sample is kept (for benchmarks)."""
+        s = self.scenario
+        b = s.bodies
+        n = self.topology.n
+        dt = b.dt
+        ticks = round(s.run.duration / dt)
+        p = np.array([a.position for a in s.agents], float)
+        v = np.array([a.velocity for a in s.agents], float)
+        accel = np.zeros((n, 3))
+        solve = s.controller.acceleration_feedback == "solve"
+        noisy = b.position_noise > 0 or b.velocity_noise > 0
+        zero = np.zeros((n, 3))
+
+        samples = ticks + 1 if record else 1
+        rec = {name: np.zeros((samples, n, 3)) for name in ("p", "v", "u", "xi", "zeta")}
+        rec_t = np.zeros(samples)
+        rec_pv = np.zeros((samples, 3))
+        rec_vv = np.zeros((samples, 3))
+        done = 0
+        interrupted = False
+        every = max(1, ticks // 100)
+        try:
+            for k in range(ticks + 1):
+                t = k * dt
+                n_p = self.rng.normal(0.0, b.position_noise, (n, 3)) if noisy else zero
+                n_v = self.rng.normal(0.0, b.velocity_noise, (n, 3)) if noisy else zero
+                measured = self._errors(t, p + n_p, v + n_v)
+                u = self._command(t, measured, v + n_v, None if solve else accel)
+                xi, zeta = self._errors(t, p, v) if noisy else measured
+                row = k if record else 0
+                p_v, v_v, _ = self.leader.state(t)
+                rec_t[row] = t
+                rec["p"][row], rec["v"][row], rec["u"][row] = p, v, u
+                rec["xi"][row], rec["zeta"][row] = xi, zeta
+                rec_pv[row], rec_vv[row] = p_v, v_v
+                done = k + 1
+                if k == ticks:
+                    break
+                if solve:
+                    p, v, accel = self._continuous_tick(t, dt, (p, v, accel), u, (n_p, n_v))
+                else:
+                    p, v, accel = hold_step(p, v, accel, u, dt, b.acceleration_lag)
+                if progress is not None and k % every == 0:
+                    worst = float(np.linalg.norm(xi, axis=1).max())
+                    progress(t, f"max |xi| {worst:.3g} m")
+        except KeyboardInterrupt:
+            interrupted = True
+        keep = done if record else 1
+        return Trajectory(
+            names=self.topology.names,
+            is_leader=self.topology.is_leader,
+            t=rec_t[:keep],
+            p=rec["p"][:keep],
+            v=rec["v"][:keep],
+            u=rec["u"][:keep],
+            xi=rec["xi"][:keep],
+            zeta=rec["zeta"][:keep],
+            p_v=rec_pv[:keep],
+            v_v=rec_vv[:keep],
+            interrupted=interrupted,
+        )
+
+
+def simulate(s: Scenario, progress: Progress | None = None) -> Trajectory:
+    """Run a scenario in the reference runner and return its trajectory."""
+    return ReferenceRunner(s).run(progress)

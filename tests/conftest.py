@@ -1,0 +1,38 @@
+"""Shared fixtures: the shipped scenarios and a runner of the ``fcswarm`` command in-process."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import pytest
+
+from fcswarm import cli
+from fcswarm.scenario import Scenario, load
+
+
+@dataclasses.dataclass
+class CommandResult:
+    code: int
+    out: str
+    err: str
+
+
+@pytest.fixture
+def fcswarm(capsys: pytest.CaptureFixture[str]) -> Callable[..., CommandResult]:
+    """Run ``fcswarm ARGS...`` in this process and return its exit code and output."""
+
+    def run(*args: str) -> CommandResult:
+        try:
+            code = cli.main(list(args))
+        except SystemExit as exc:  # argparse usage errors
+            code = int(exc.code or 0)
+        captured = capsys.readouterr()
+        return CommandResult(code, captured.out, captured.err)
+
+    return run
+
+
+@pytest.fixture(scope="session")
+def paper_sim() -> Scenario:
+    return load("paper-sim")

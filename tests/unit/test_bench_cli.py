@@ -1,0 +1,19 @@
+"""The benchmark command prints a table (its figures are for the README, not asserted as speeds)."""
+
+from __future__ import annotations
+
+import re
+
+
+def test_bench_prints_a_row_per_size_and_mode(fcswarm):
+    r = fcswarm("bench", "--sizes", "16,32", "--neighbours", "")
+    assert r.code == 0, r.err
+    rows = [line for line in r.out.splitlines() if re.match(r"\| (16|32) \|", line)]
+    assert [row.split("|")[3].strip() for row in rows] == ["solve", "delayed", "solve", "delayed"]
+    assert all(float(row.split("|")[4].replace(",", "")) > 0 for row in rows)
+    assert r.out.startswith("machine: ")
+
+
+def test_bench_rejects_bad_sizes(fcswarm):
+    r = fcswarm("bench", "--sizes", "16,x")
+    assert r.code == 2 and "comma-separated whole numbers" in r.err
