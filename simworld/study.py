@@ -26,7 +26,7 @@ from simworld.reference import Progress, ReferenceRunner
 COLUMNS = (
     ("law", "law"),
     ("relative_error_T", "max ‖ξ(T)‖ / max ‖ξ(0)‖"),
-    ("scalar_xi_T", "1-D loop |ξ(T)|, ξ(0)=1"),
+    ("scalar_xi_T", "1-D loop: abs ξ(T) from ξ(0) = 1"),
     ("settling_time_2pct", "enters and stays in 2 % band [s]"),
     ("peak_command", "peak ‖u‖ [m/s²]"),
     ("followers_inside_hull_T", "followers in hull at T"),
