@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 from fcswarm.scenario import Controller
 
@@ -42,19 +43,10 @@ def default_clips(dt: float) -> tuple[float, float]:
 
 @dataclass(frozen=True)
 class GainSchedule:
-    """(k1, k2) of one law as a function of the time since its window opened. See the module docstring."""
+    """(k1, k2) of a scenario's controller as a function of the time since its window opened, with the
+    clips resolved. See the module docstring."""
 
-    law: str
-    T: float
-    alpha: float = 0.05
-    beta: float = 0.4
-    h: float = 5.0
-    kp: float = 0.05
-    kv: float = 0.05
-    c1: float = 12.0
-    c2: float = 6.0
-    kp_after: float = 1.0
-    kv_after: float = 2.0
+    controller: Controller
     k1_max: float = math.inf
     k2_max: float = math.inf
 
@@ -63,20 +55,23 @@ class GainSchedule:
         """The schedule a scenario's controller asks for, with clips defaulting to :func:`default_clips`."""
         k1_default, k2_default = default_clips(dt)
         return cls(
-            law=c.law,
-            T=c.T,
-            alpha=c.alpha,
-            beta=c.beta,
-            h=c.h,
-            kp=c.kp,
-            kv=c.kv,
-            c1=c.c1,
-            c2=c.c2,
-            kp_after=c.kp_after,
-            kv_after=c.kv_after,
+            c,
             k1_max=k1_default if c.k1_max is None else c.k1_max,
             k2_max=k2_default if c.k2_max is None else c.k2_max,
         )
+
+    @classmethod
+    def of(cls, law: str, k1_max: float = math.inf, k2_max: float = math.inf, **fields: Any) -> GainSchedule:
+        """A schedule from controller fields given by name (``GainSchedule.of("paper", T=20)``)."""
+        return cls(Controller(law=law, **fields), k1_max, k2_max)  # type: ignore[arg-type]
+
+    @property
+    def law(self) -> str:
+        return self.controller.law
+
+    @property
+    def T(self) -> float:
+        return self.controller.T
 
     @property
     def fixed_time(self) -> bool:
@@ -89,25 +84,26 @@ class GainSchedule:
         ``rearmed`` marks a window re-opened after a reference jump; its gains are at least
         (kp_after, kv_after).
         """
-        if self.law == "benchmark":
-            return self.kp, self.kv
+        c = self.controller
+        if c.law == "benchmark":
+            return c.kp, c.kv
         tau = max(t - t0, 0.0)
-        if tau >= self.T:
-            return self.kp_after, self.kv_after
-        s = max(self.T - tau, _TINY)
-        if self.law == "paper":
-            k = min(self.alpha + self.beta * self.h / s, self.k1_max, self.k2_max)
+        if tau >= c.T:
+            return c.kp_after, c.kv_after
+        s = max(c.T - tau, _TINY)
+        if c.law == "paper":
+            k = min(c.alpha + c.beta * c.h / s, self.k1_max, self.k2_max)
             k1, k2 = k, k
-        elif self.law == "paper-printed":
-            k = max(self.alpha - self.beta * self.h / s, -min(self.k1_max, self.k2_max))
+        elif c.law == "paper-printed":
+            k = max(c.alpha - c.beta * c.h / s, -min(self.k1_max, self.k2_max))
             k1, k2 = k, k
-        elif self.law == "prescribed":
-            k1 = min(self.c1 / s**2, self.k1_max)
-            k2 = min(self.c2 / s, self.k2_max)
+        elif c.law == "prescribed":
+            k1 = min(c.c1 / s**2, self.k1_max)
+            k2 = min(c.c2 / s, self.k2_max)
         else:
-            raise ValueError(f"unknown law {self.law!r}")
+            raise ValueError(f"unknown law {c.law!r}")
         if rearmed:
-            return max(k1, self.kp_after), max(k2, self.kv_after)
+            return max(k1, c.kp_after), max(k2, c.kv_after)
         return k1, k2
 
     def step_bound(self, t: float, t0: float = 0.0, accuracy: float = 0.05) -> float:
