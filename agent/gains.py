@@ -49,16 +49,23 @@ class GainSchedule:
     controller: Controller
     k1_max: float = math.inf
     k2_max: float = math.inf
+    rearm_T: float | None = None
+    """Length of a re-armed window [s] (default: the controller's T)."""
 
     @classmethod
-    def from_controller(cls, c: Controller, dt: float) -> GainSchedule:
+    def from_controller(cls, c: Controller, dt: float, rearm_T: float | None = None) -> GainSchedule:
         """The schedule a scenario's controller asks for, with clips defaulting to :func:`default_clips`."""
         k1_default, k2_default = default_clips(dt)
         return cls(
             c,
             k1_max=k1_default if c.k1_max is None else c.k1_max,
             k2_max=k2_default if c.k2_max is None else c.k2_max,
+            rearm_T=rearm_T,
         )
+
+    def window(self, rearmed: bool = False) -> float:
+        """The length of the fixed-time window [s]: T, or ``rearm_T`` once re-armed."""
+        return self.rearm_T if rearmed and self.rearm_T is not None else self.controller.T
 
     @classmethod
     def of(cls, law: str, k1_max: float = math.inf, k2_max: float = math.inf, **fields: Any) -> GainSchedule:
@@ -88,9 +95,10 @@ class GainSchedule:
         if c.law == "benchmark":
             return c.kp, c.kv
         tau = max(t - t0, 0.0)
-        if tau >= c.T:
+        T = self.window(rearmed)
+        if tau >= T:
             return c.kp_after, c.kv_after
-        s = max(c.T - tau, _TINY)
+        s = max(T - tau, _TINY)
         if c.law == "paper":
             k = min(c.alpha + c.beta * c.h / s, self.k1_max, self.k2_max)
             k1, k2 = k, k
@@ -106,15 +114,16 @@ class GainSchedule:
             return max(k1, c.kp_after), max(k2, c.kv_after)
         return k1, k2
 
-    def step_bound(self, t: float, t0: float = 0.0, accuracy: float = 0.05) -> float:
+    def step_bound(self, t: float, t0: float = 0.0, rearmed: bool = False, accuracy: float = 0.05) -> float:
         """The longest integration step that resolves the closed loop near ``t`` to ``accuracy``:
         a fraction of 1/k2, 1/√k1 and of the time left in the window (the gains' own time scale),
         never below the fraction of 1/k at the clip."""
-        k1, k2 = self.gains(t, t0)
+        k1, k2 = self.gains(t, t0, rearmed)
         rate = max(abs(k2), math.sqrt(abs(k1)), _TINY)
         bound = accuracy / rate
         tau = t - t0
-        if self.fixed_time and 0.0 <= tau < self.T:
+        T = self.window(rearmed)
+        if self.fixed_time and 0.0 <= tau < T:
             clip_rate = max(min(self.k2_max, 1e6), math.sqrt(min(self.k1_max, 1e12)))
-            bound = min(bound, max(2 * accuracy * (self.T - tau), accuracy / clip_rate))
+            bound = min(bound, max(2 * accuracy * (T - tau), accuracy / clip_rate))
         return bound

@@ -36,18 +36,22 @@ def local_errors(
     v_nb: np.ndarray,
     weights: np.ndarray,
     delta: np.ndarray | None = None,
+    delta_dot: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """ξ_i and ζ_i of eqs. (3)–(6) for one agent.
 
     ``p_nb``, ``v_nb``: (n, 3) states of the n in-neighbours; ``weights``: (n,) a_ij; ``delta``: (n, 3)
-    the scaled offsets δ̂_ij = ĥ_i − ĥ_j for a leader, ``None`` (zero) for a follower. Returns two
-    3-vectors [m, m/s].
+    the scaled offsets δ̂_ij = ĥ_i − ĥ_j for a leader, ``None`` (zero) for a follower; ``delta_dot``
+    their rate while the scale changes (``None``: constant). Returns two 3-vectors [m, m/s].
     """
     w = np.asarray(weights, float)[:, None]
     rel = p_i[None, :] - p_nb
     if delta is not None:
         rel = rel - delta
-    return (w * rel).sum(axis=0), (w * (v_i[None, :] - v_nb)).sum(axis=0)
+    vrel = v_i[None, :] - v_nb
+    if delta_dot is not None:
+        vrel = vrel - delta_dot
+    return (w * rel).sum(axis=0), (w * vrel).sum(axis=0)
 
 
 def local_command(
@@ -131,14 +135,20 @@ class SwarmOperator:
             options={"SymmetricMode": True},
         )
 
-    def errors(self, p: np.ndarray, v: np.ndarray, h_hat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def errors(
+        self, p: np.ndarray, v: np.ndarray, h_hat: np.ndarray, h_hat_dot: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(ξ, ζ), each (N, 3), of eqs. (3)–(6).
 
         ``p``, ``v``: (N+1, 3) with the virtual leader last; ``h_hat``: (N+1, 3) scaled offsets ĥ with
-        zero rows for followers and the virtual leader.
+        zero rows for followers and the virtual leader. ``h_hat_dot``: their rate ṡ ∘ h while s changes;
+        it enters ζ as Σ a_ij (v_i − v_j − δ̂̇_ij), the term the paper omits (theory.md §3.4, item 4).
         """
         xi = self._L @ p - self._L_leaders @ h_hat
-        return xi, self._L @ v
+        zeta = self._L @ v
+        if h_hat_dot is not None:
+            zeta = zeta - self._L_leaders @ h_hat_dot
+        return xi, zeta
 
     def commands(
         self, xi: np.ndarray, zeta: np.ndarray, accel: np.ndarray, k1: float, k2: float

@@ -164,9 +164,11 @@ class VirtualLeader:
 @dataclass(frozen=True)
 class Bodies:
     """The simulated vehicles: eq. (1) sampled at ``dt`` [s], with an optional first-order lag
-    ``acceleration_lag`` [s] of the inner loop and Gaussian measurement noise (std, m and m/s)."""
+    ``acceleration_lag`` [s] of the inner loop and Gaussian measurement noise (std, m and m/s). ``radius``
+    [m] is the body radius for collisions (a Crazyflie 2.1 is about 0.05 m)."""
 
     dt: float = 0.01
+    radius: float = 0.05
     acceleration_lag: float = 0.0
     position_noise: float = 0.0
     velocity_noise: float = 0.0
@@ -178,6 +180,97 @@ class Run:
     """How long the mission runs [s]."""
 
     duration: float
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """An axis-aligned box with corners ``min`` and ``max`` [m] (walls, pillars, the pieces of a cave)."""
+
+    name: str
+    min: Vec3
+    max: Vec3
+
+    def overlaps(self, other: Obstacle) -> bool:
+        """Whether the two boxes share a volume (touching faces do not count)."""
+        return all(self.min[k] < other.max[k] and other.min[k] < self.max[k] for k in range(3))
+
+    def contains(self, p: Vec3, margin: float = 0.0) -> bool:
+        """Whether ``p`` lies inside this box grown by ``margin`` on every side."""
+        return all(self.min[k] - margin < p[k] < self.max[k] + margin for k in range(3))
+
+
+@dataclass(frozen=True)
+class Goal:
+    """Where the virtual leader must go (p_g of eqs. 30–32), and the region every agent must reach."""
+
+    position: Vec3
+    radius: float = 1.0
+    """An agent within this distance of ``position`` at the end has reached the goal [m]."""
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Algorithms 1 and 2 (Sec. III-D) with fcswarm's readings of their gaps (``research/theory.md`` §4).
+
+    ``k_a`` [1/s], ``d_goal`` [m]: eqs. (30)–(31); cruise speed k_a·d_goal. ``k_b`` [m³/s], ``Q`` [m]:
+    eqs. (33)–(34). ``r_s`` [m]: the safe radius of Assumption 2 (scaled by max(s)); ``Q`` must exceed it.
+    ``P`` [m/s]: the trap threshold P* of Algorithm 1; the rotated field (eq. 38) it switches on stays
+    latched until the obstacle is behind. ``v_max`` [m/s] and
+    ``a_max`` [m/s²] cap and smooth v_ref; a_ref = dv_ref/dt feeds the agents. ``d_clear`` [m]: the
+    front leader's forward beam must read beyond this for Algorithm 2 to call an obstruction a choke
+    point. ``shrink_rate`` / ``restore_rate`` [1/s], ``s_min``: how s of eq. (39) changes; it shrinks
+    only while every leader's ‖ξ_i‖ < ``settle_error`` [m]. ``margin`` [m]: how much further a blocked
+    leader is pulled in once its beam clears. ``rearm_T`` [s]: the fixed-time window restarted at each
+    change of s. ``map_expiry`` [s], ``map_cell`` [m]: the obstacle map's memory and resolution.
+    ``arrive_tolerance`` [m]: the virtual leader has arrived within this distance of the goal.
+    ``stall_time`` [s], ``stall_progress`` [m]: within Q* of an obstacle, less progress than this toward
+    the goal over that time also counts as trapped (a trap where the field circles rather than stops).
+    """
+
+    k_a: float = 0.4
+    d_goal: float = 0.5
+    k_b: float = 0.3
+    Q: float = 1.2
+    r_s: float = 0.6
+    P: float = 0.02
+    v_max: float = 0.3
+    a_max: float = 0.5
+    d_clear: float = 1.5
+    shrink_rate: float = 0.04
+    restore_rate: float = 0.04
+    s_min: float = 0.3
+    settle_error: float = 0.1
+    margin: float = 0.1
+    rearm_T: float = 3.0
+    map_expiry: float = 8.0
+    map_cell: float = 0.05
+    arrive_tolerance: float = 0.05
+    stall_time: float = 6.0
+    stall_progress: float = 0.1
+
+
+Beam = Literal["front", "back", "left", "right", "up", "down"]
+BEAM_DIRECTIONS: dict[str, Vec3] = {
+    "front": (1.0, 0.0, 0.0),
+    "back": (-1.0, 0.0, 0.0),
+    "left": (0.0, 1.0, 0.0),
+    "right": (0.0, -1.0, 0.0),
+    "up": (0.0, 0.0, 1.0),
+    "down": (0.0, 0.0, -1.0),
+}
+"""A multi-ranger beam's direction in the body frame; with yaw fixed at 0 it is the world direction."""
+
+
+@dataclass(frozen=True)
+class Sensors:
+    """The leaders' multi-ranger decks: beams along the body axes (yaw fixed at 0), readings beyond
+    ``range`` [m] are "nothing", sampled at ``rate`` [Hz] with Gaussian ``noise`` [m]. Followers have none."""
+
+    beams: tuple[Beam, ...] = ("front", "back", "left", "right", "up")
+    range: float = 4.0
+    rate: float = 10.0
+    noise: float = 0.0
+    seed: int = 0
 
 
 @dataclass(frozen=True)
@@ -202,6 +295,10 @@ class Scenario:
     bodies: Bodies = Bodies()
     start: Start = Start()
     checks: Checks = Checks()
+    goal: Goal | None = None
+    planner: PlannerConfig = PlannerConfig()
+    sensors: Sensors = Sensors()
+    obstacles: tuple[Obstacle, ...] = ()
 
     @property
     def leaders(self) -> tuple[Agent, ...]:
@@ -386,6 +483,8 @@ def validate(s: Scenario) -> None:
         if region is not None and any(x < 0 for x in region.half_size):
             raise ScenarioError(f"start.{region_name}.half_size: must be >= 0")
 
+    _validate_world(s)
+
     seen: dict[tuple[str, str], int] = {}
     for k, e in enumerate(s.edges):
         where = f"edges[{k}] ({e.to_toml()})"
@@ -406,6 +505,74 @@ def validate(s: Scenario) -> None:
             seen[(src, dst)] = k
 
 
+def _validate_world(s: Scenario) -> None:
+    """Obstacles, goal, planner and sensor settings that only make sense together."""
+    pc = s.planner
+    for name in ("k_a", "d_goal", "k_b", "Q", "r_s", "P", "v_max", "a_max", "d_clear"):
+        _positive(f"planner.{name}", getattr(pc, name))
+    for name in (
+        "shrink_rate",
+        "restore_rate",
+        "settle_error",
+        "rearm_T",
+        "map_expiry",
+        "map_cell",
+        "stall_time",
+        "stall_progress",
+    ):
+        _positive(f"planner.{name}", getattr(pc, name))
+    _positive("planner.margin", pc.margin, allow_zero=True)
+    _positive("planner.arrive_tolerance", pc.arrive_tolerance)
+    if not 0 < pc.s_min <= 1:
+        raise ScenarioError(f"planner.s_min: must be in (0, 1], got {pc.s_min}")
+    if pc.Q <= pc.r_s:
+        raise ScenarioError(
+            f"planner.Q: the repulsion range Q* = {pc.Q} m must exceed the safe radius r_s = {pc.r_s} m "
+            "(Sec. III-D)"
+        )
+    _positive("sensors.range", s.sensors.range)
+    _positive("sensors.rate", s.sensors.rate)
+    _positive("sensors.noise", s.sensors.noise, allow_zero=True)
+    if len(set(s.sensors.beams)) != len(s.sensors.beams):
+        raise ScenarioError("sensors.beams: a beam is listed twice")
+    _positive("bodies.radius", s.bodies.radius, allow_zero=True)
+    if s.goal is not None:
+        _positive("goal.radius", s.goal.radius)
+        reach = max(math.dist(a.offset, (0.0, 0.0, 0.0)) for a in s.leaders if a.offset is not None)
+        if pc.r_s < reach + s.bodies.radius:
+            raise ScenarioError(
+                f"planner.r_s: the safe radius {pc.r_s} m must cover the formation (Assumption 2): the "
+                f"farthest leader offset is {reach:.3f} m plus a body radius of {s.bodies.radius} m"
+            )
+    names: dict[str, int] = {}
+    for k, o in enumerate(s.obstacles):
+        where = f"obstacles[{k}] ({o.name})"
+        if o.name in names:
+            raise ScenarioError(f"{where}: duplicate obstacle name (also obstacles[{names[o.name]}])")
+        names[o.name] = k
+        if any(o.max[a] <= o.min[a] for a in range(3)):
+            raise ScenarioError(f"{where}: degenerate box, max must exceed min on every axis")
+        for j, other in enumerate(s.obstacles[:k]):
+            if o.overlaps(other):
+                raise ScenarioError(
+                    f"{where}: overlaps obstacles[{j}] ({other.name}); boxes may touch but not overlap"
+                )
+        if s.goal is not None and o.contains(s.goal.position, margin=s.bodies.radius):
+            raise ScenarioError(f"goal.position: {list(s.goal.position)} lies inside obstacle {o.name}")
+
+
+def check_starts(s: Scenario) -> None:
+    """Every agent must start clear of every obstacle (by its body radius)."""
+    for a in s.agents:
+        if a.position is None:
+            continue
+        for o in s.obstacles:
+            if o.contains(a.position, margin=s.bodies.radius):
+                raise ScenarioError(
+                    f"agents ({a.name}): starts at {list(a.position)}, inside obstacle {o.name}"
+                )
+
+
 def resolve(s: Scenario) -> Scenario:
     """Draw the start positions that the file leaves to ``start.*_region`` (seeded, in file order)."""
     rng = np.random.default_rng(s.start.seed)
@@ -419,7 +586,9 @@ def resolve(s: Scenario) -> Scenario:
             pos = rng.uniform(lo, hi)
             a = dataclasses.replace(a, position=(float(pos[0]), float(pos[1]), float(pos[2])))
         agents.append(a)
-    return s.replace(agents=tuple(agents))
+    resolved = s.replace(agents=tuple(agents))
+    check_starts(resolved)
+    return resolved
 
 
 def to_toml(s: Scenario) -> str:

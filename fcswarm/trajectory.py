@@ -1,14 +1,18 @@
 """The time series of one run, as every runner (reference or distributed) records it.
 
 Arrays are sampled at the control ticks t_k = k·dt. Shapes: ``t`` (K,), ``p``/``v``/``u``/``xi``/``zeta``
-(K, N, 3), ``p_v``/``v_v`` (K, 3) for the virtual leader. ``u`` is the command applied over
-[t_k, t_k+1) (for continuous-time runs, the command at t_k). Saved as one ``.npz``.
+(K, N, 3), ``p_v``/``v_v`` (K, 3) for the virtual leader, ``scale`` (K, 3) the scaling vector s of
+eq. (39). ``u`` is the command applied over [t_k, t_k+1) (for continuous-time runs, the command at t_k).
+``events`` is the planner's mode timeline: dicts with ``t``, ``mode`` and ``note``. Saved as one ``.npz``.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
 from pathlib import Path
+
+import json
+from typing import Any
 
 import numpy as np
 
@@ -27,6 +31,8 @@ class Trajectory:
     zeta: np.ndarray
     p_v: np.ndarray
     v_v: np.ndarray
+    scale: np.ndarray
+    events: list[dict[str, Any]]
     interrupted: bool = False
 
     @property
@@ -45,6 +51,7 @@ class Trajectory:
         arrays = {f.name: getattr(self, f.name) for f in fields(self)}
         arrays["names"] = np.array(self.names)
         arrays["is_leader"] = np.array(self.is_leader)
+        arrays["events"] = np.array(json.dumps(self.events))
         np.savez_compressed(path, **arrays)
 
     @classmethod
@@ -54,4 +61,5 @@ class Trajectory:
         kwargs["names"] = tuple(str(x) for x in kwargs["names"])
         kwargs["is_leader"] = tuple(bool(x) for x in kwargs["is_leader"])
         kwargs["interrupted"] = bool(kwargs["interrupted"])
+        kwargs["events"] = json.loads(str(kwargs["events"]))
         return cls(**kwargs)

@@ -1,17 +1,23 @@
 """The in-process reference runner: the agents' laws, the virtual leader and the bodies in one loop.
 
-It composes the same pieces the processes run (:mod:`agent.protocol`, :mod:`agent.gains`,
-:mod:`planner.virtual_leader`, :mod:`simworld.bodies`), in one of two modes chosen by the scenario's
-``controller.acceleration_feedback``:
+It composes the same pieces the processes run (:mod:`agent.protocol`, :mod:`agent.gains`, the planner or
+a constant-velocity virtual leader, :mod:`simworld.bodies`, the world and the leaders' range sensors),
+in one of two modes chosen by the scenario's ``controller.acceleration_feedback``:
 
 ``solve``    the paper's continuous-time closed loop. The neighbours' accelerations v̇_j of eqs. (15)/(23)
              are the commands of the same instant, found by solving the algebraic loop exactly
              (``research/theory.md`` §3.4). The state is integrated with classical Runge–Kutta steps no
              longer than :meth:`GainSchedule.step_bound`, which shrink with 1/k and with the time left
-             to T, and a step always ends on T, so the integration stays accurate as the gains grow.
+             in the window, and a step always ends on the window's end, so the integration stays
+             accurate as the gains grow.
 ``delayed``  the sampled loop the agent processes run: at each tick t_k every agent computes u_i from the
              states measured at t_k and its neighbours' accelerations of that same sample (one tick old,
              Remark 2), and the body holds u_i until t_k+1 (exact zero-order-hold step).
+
+Each tick: the leaders' beams are sampled (at the sensor rate) and reported to the planner with their
+formation errors; the planner advances the virtual leader and may change the scale s of eq. (39); a
+change of s re-arms the fixed-time window (theory.md §2.7); then every agent's command is computed and
+the bodies move.
 """
 
 from __future__ import annotations
@@ -25,8 +31,11 @@ from agent.protocol import SwarmOperator, limit_command, scaled_offsets
 from fcswarm.scenario import Scenario
 from fcswarm.topology import Topology
 from fcswarm.trajectory import Trajectory
-from planner.virtual_leader import ConstantVelocity
+from planner.planner import Planner
+from planner.virtual_leader import ConstantVelocity, LeaderReport
 from simworld.bodies import hold_step
+from simworld.sensors import MultiRanger
+from simworld.world import World
 
 Progress = Callable[[float, str], None]
 """Called with (simulated time [s], a short status line) now and then during a run."""
@@ -39,27 +48,41 @@ class ReferenceRunner:
         self.scenario = s
         self.topology = Topology.from_scenario(s)
         self.operator = SwarmOperator(self.topology)
-        self.schedule = GainSchedule.from_controller(s.controller, s.bodies.dt)
-        self.leader = ConstantVelocity.from_scenario(s.virtual_leader)
+        self.schedule = GainSchedule.from_controller(s.controller, s.bodies.dt, s.planner.rearm_T)
+        self.virtual: Planner | ConstantVelocity = (
+            Planner(s) if s.goal is not None else ConstantVelocity.from_scenario(s.virtual_leader)
+        )
+        self.world = World.from_obstacles(s.obstacles)
+        self.ranger = MultiRanger(s.sensors, self.world, s.bodies.dt) if s.goal is not None else None
         n = self.topology.n
         self.offsets = np.zeros((n + 1, 3))
         for k, a in enumerate(s.agents):
             if a.offset is not None:
                 self.offsets[k] = a.offset
-        self.set_scale(np.ones(3))
+        self.leader_names = [a.name for a in s.leaders]
+        self.t0 = 0.0
+        self.rearmed = False
+        self._scale = np.ones(3)
+        self.h_hat = scaled_offsets(self.offsets, self._scale)
+        self.h_hat_dot: np.ndarray | None = None
         self.rng = np.random.default_rng(s.bodies.seed)
-
-    def set_scale(self, scale: np.ndarray) -> None:
-        """Set the scaling vector s of eq. (39); leaders then track ĥ = s ∘ h."""
-        self.scale = np.asarray(scale, float)
-        self.h_hat = scaled_offsets(self.offsets, self.scale)
 
     # -- the laws ----------------------------------------------------------------------------------
 
+    def _follow_scale(self, t: float) -> None:
+        """Take s and ṡ from the virtual leader; re-arm the fixed-time window when s changed."""
+        scale = self.virtual.scale
+        if not np.array_equal(scale, self._scale):
+            self._scale = scale.copy()
+            self.h_hat = scaled_offsets(self.offsets, scale)
+            self.t0, self.rearmed = t, True
+        rate = self.virtual.scale_rate
+        self.h_hat_dot = scaled_offsets(self.offsets, rate) if np.any(rate) else None
+
     def _errors(self, t: float, p: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """ξ, ζ (N, 3) of eqs. (3)–(6) for agent states p, v at time t."""
-        p_v, v_v, _ = self.leader.state(t)
-        return self.operator.errors(np.vstack([p, p_v]), np.vstack([v, v_v]), self.h_hat)
+        p_v, v_v, _ = self.virtual.reference.at(t)
+        return self.operator.errors(np.vstack([p, p_v]), np.vstack([v, v_v]), self.h_hat, self.h_hat_dot)
 
     def _command(
         self,
@@ -72,8 +95,8 @@ class ReferenceRunner:
         previous tick (``delayed``), or ``None`` to solve the algebraic loop (``solve``)."""
         c = self.scenario.controller
         xi, zeta = errors
-        k1, k2 = self.schedule.gains(t)
-        _, _, a_v = self.leader.state(t)
+        k1, k2 = self.schedule.gains(t, self.t0, self.rearmed)
+        _, _, a_v = self.virtual.reference.at(t)
         if accel is None:
             u = self.operator.commands_solved(xi, zeta, a_v, k1, k2)
         else:
@@ -82,6 +105,16 @@ class ReferenceRunner:
 
     def _solved_command(self, t: float, p_meas: np.ndarray, v_meas: np.ndarray) -> np.ndarray:
         return self._command(t, self._errors(t, p_meas, v_meas), v_meas, None)
+
+    def _reports(self, p: np.ndarray, xi: np.ndarray) -> list[LeaderReport]:
+        """What each leader tells the planner: position, beam readings, ‖ξ_i‖."""
+        assert self.ranger is not None
+        idx = self.topology.leader_index
+        readings = self.ranger.read(p[idx])
+        return [
+            LeaderReport(name, p[i].copy(), ranges, float(np.linalg.norm(xi[i])))
+            for name, i, ranges in zip(self.leader_names, idx, readings, strict=True)
+        ]
 
     # -- integration ----------------------------------------------------------------------------------
 
@@ -113,11 +146,11 @@ class ReferenceRunner:
 
         x = np.concatenate(state if lag > 0 else state[:2])
         t_end = t + dt
-        window_end = self.schedule.T if self.schedule.fixed_time else np.inf
+        window_end = self.t0 + self.schedule.window(self.rearmed) if self.schedule.fixed_time else np.inf
         tau = t
         first: np.ndarray | None = u_start
         while tau < t_end - 1e-12:
-            h = min(t_end - tau, self.schedule.step_bound(tau))
+            h = min(t_end - tau, self.schedule.step_bound(tau, self.t0, self.rearmed))
             if tau < window_end - 1e-12 < tau + h:
                 h = window_end - tau
             k1 = rhs(tau, x, first)
@@ -150,25 +183,30 @@ class ReferenceRunner:
         samples = ticks + 1 if record else 1
         rec = {name: np.zeros((samples, n, 3)) for name in ("p", "v", "u", "xi", "zeta")}
         rec_t = np.zeros(samples)
-        rec_pv = np.zeros((samples, 3))
-        rec_vv = np.zeros((samples, 3))
+        rec_k = {name: np.zeros((samples, 3)) for name in ("p_v", "v_v", "scale")}
         done = 0
         interrupted = False
         every = max(1, ticks // 100)
+        xi = self._errors(0.0, p, v)[0]
         try:
             for k in range(ticks + 1):
                 t = k * dt
+                if self.ranger is not None and self.ranger.due(k):
+                    self.virtual.step(t, dt, self._reports(p, xi))
+                else:
+                    self.virtual.step(t, dt, None)
+                self._follow_scale(t)
                 n_p = self.rng.normal(0.0, b.position_noise, (n, 3)) if noisy else zero
                 n_v = self.rng.normal(0.0, b.velocity_noise, (n, 3)) if noisy else zero
                 measured = self._errors(t, p + n_p, v + n_v)
                 u = self._command(t, measured, v + n_v, None if solve else accel)
                 xi, zeta = self._errors(t, p, v) if noisy else measured
                 row = k if record else 0
-                p_v, v_v, _ = self.leader.state(t)
+                p_v, v_v, _ = self.virtual.reference.at(t)
                 rec_t[row] = t
                 rec["p"][row], rec["v"][row], rec["u"][row] = p, v, u
                 rec["xi"][row], rec["zeta"][row] = xi, zeta
-                rec_pv[row], rec_vv[row] = p_v, v_v
+                rec_k["p_v"][row], rec_k["v_v"][row], rec_k["scale"][row] = p_v, v_v, self._scale
                 done = k + 1
                 if k == ticks:
                     break
@@ -178,10 +216,11 @@ class ReferenceRunner:
                     p, v, accel = hold_step(p, v, accel, u, dt, b.acceleration_lag)
                 if progress is not None and k % every == 0:
                     worst = float(np.linalg.norm(xi, axis=1).max())
-                    progress(t, f"max |xi| {worst:.3g} m")
+                    progress(t, f"max |xi| {worst:.3g} m, {self.virtual.mode}")
         except KeyboardInterrupt:
             interrupted = True
         keep = done if record else 1
+        events = list(getattr(self.virtual, "events", []))
         return Trajectory(
             names=self.topology.names,
             is_leader=self.topology.is_leader,
@@ -191,8 +230,10 @@ class ReferenceRunner:
             u=rec["u"][:keep],
             xi=rec["xi"][:keep],
             zeta=rec["zeta"][:keep],
-            p_v=rec_pv[:keep],
-            v_v=rec_vv[:keep],
+            p_v=rec_k["p_v"][:keep],
+            v_v=rec_k["v_v"][:keep],
+            scale=rec_k["scale"][:keep],
+            events=events,
             interrupted=interrupted,
         )
 
