@@ -247,6 +247,18 @@ def _summary(m: dict[str, Any], folder: object) -> None:
         f"min separation {fmt(m['min_agent_separation'])} m"
         + (" (INTERRUPTED: partial run)" if m["interrupted"] else "")
     )
+    if m["goal_reached"] is not None:
+        clearance = m["min_obstacle_clearance"]
+        inside = m["fraction_followers_inside_hull_after_T"]
+        print(
+            f"mission: goal {'reached' if m['goal_reached'] else 'NOT reached'}"
+            + (f" at {m['time_to_goal']:.1f} s" if m["time_to_goal"] is not None else "")
+            + f"; collisions {m['collisions']}; min obstacle clearance "
+            + ("n/a" if clearance is None else f"{clearance:.3f} m")
+            + f"; followers inside the hull after T {100 * (inside or 0):.1f} %"
+            + f"; min scale {[round(x, 3) for x in m['min_scale']]}"
+        )
+        print("modes: " + ", ".join(f"{e['t']:.1f} s {e['mode']}" for e in m["modes"]))
     print(f"run folder: {folder}")
 
 

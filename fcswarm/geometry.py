@@ -46,3 +46,21 @@ def min_pairwise_distance(points: np.ndarray) -> float:
         return float("inf")
     i, j = np.triu_indices(n, 1)
     return float(np.linalg.norm(P[..., i, :] - P[..., j, :], axis=-1).min())
+
+
+def box_distances(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Euclidean distance from each point (…, 3) to each axis-aligned box [lo_b, hi_b] (B, 3): (…, B);
+    0 inside a box."""
+    p = np.asarray(points, float)[..., None, :]
+    gap = np.maximum(np.asarray(lo) - p, 0.0) + np.maximum(p - np.asarray(hi), 0.0)
+    return np.asarray(np.linalg.norm(gap, axis=-1))
+
+
+def contact_events(touching: np.ndarray) -> int:
+    """How many times any column of ``touching`` (K, M) turns from False to True (a contact starting),
+    counting a contact already present at the first sample."""
+    t = np.asarray(touching, bool).reshape(len(touching), -1)
+    if t.size == 0:
+        return 0
+    starts = t[0].sum() + (t[1:] & ~t[:-1]).sum()
+    return int(starts)

@@ -8,6 +8,17 @@ followers ``hull_distance_T``). Extra fields (never changing the meaning of thes
 ``relative_error_T`` (max ‖ξ(T)‖ over all agents / max ‖ξ(0)‖), ``settling_time_2pct`` (the time after
 which max ‖ξ‖ stays within 2 % of its initial value, ``null`` if it never does), ``peak_command``
 (max ‖u_i‖ [m/s²]), ``reached_T`` and ``interrupted``.
+
+Mission fields (the planner's scenarios; ``null`` where a scenario has no goal or no obstacles):
+``goal_reached`` (every agent within ``goal.radius`` of the goal at the end), ``time_to_goal`` (the time
+after which they all stay there), ``collisions`` (contacts starting: agent–obstacle closer than the body
+radius, agent–agent closer than two), ``agent_obstacle_contacts``, ``agent_agent_contacts``,
+``min_obstacle_clearance`` (smallest distance from an agent's centre to a box [m]),
+``fraction_followers_inside_hull_after_T`` (sampled at 5 Hz; inside means within one body radius of
+the leaders' hull), ``min_scale`` (per axis, eq. 39) and ``modes`` (the planner's timeline).
+
+Followers count as inside the hull within one body radius (``bodies.radius``): a planar formation's hull
+is flat, and a follower a few millimetres off its plane is still guarded.
 """
 
 from __future__ import annotations
@@ -16,12 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from fcswarm.geometry import hull_distance, min_pairwise_distance
+from fcswarm.geometry import box_distances, contact_events, hull_distance, min_pairwise_distance
 from fcswarm.scenario import Scenario
 from fcswarm.trajectory import Trajectory
-
-INSIDE_TOLERANCE = 1e-6
-"""A follower this close to the leaders' hull [m] counts as inside (numerical round-off)."""
 
 
 def settling_time(t: np.ndarray, error: np.ndarray, band: float) -> float | None:
@@ -75,12 +83,61 @@ def compute(s: Scenario, tr: Trajectory) -> dict[str, Any]:
         "max_formation_error_T": worst(kT, leaders),
         "max_containment_error_0": worst(k0, followers),
         "max_containment_error_T": worst(kT, followers),
-        "followers_inside_hull_T": all(d <= INSIDE_TOLERANCE for d in distances),
+        "followers_inside_hull_T": all(d <= s.bodies.radius + 1e-9 for d in distances),
         "min_agent_separation": min_pairwise_distance(tr.p),
         "relative_error_T": float(worst_all[kT] / e0) if e0 > 0 else 0.0,
         "settling_time_2pct": settling_time(tr.t, worst_all, 0.02 * e0),
         "peak_command": float(np.linalg.norm(tr.u, axis=2).max()),
         "reached_T": bool(tr.t[-1] >= c.T - 1e-9),
         "interrupted": tr.interrupted,
+        **mission(s, tr),
         "agents": agents,
     }
+
+
+def mission(s: Scenario, tr: Trajectory) -> dict[str, Any]:
+    """The mission fields of metrics.json (see the module docstring)."""
+    r = s.bodies.radius
+    out: dict[str, Any] = {"goal_reached": None, "time_to_goal": None}
+    if s.goal is not None:
+        to_goal = np.linalg.norm(tr.p - np.array(s.goal.position), axis=2).max(axis=1)
+        out["goal_reached"] = bool(to_goal[-1] <= s.goal.radius)
+        out["time_to_goal"] = settling_time(tr.t, to_goal, s.goal.radius) if out["goal_reached"] else None
+    if s.obstacles:
+        lo = np.array([o.min for o in s.obstacles])
+        hi = np.array([o.max for o in s.obstacles])
+        clearance = box_distances(tr.p, lo, hi)  # (K, N, B)
+        obstacle_contacts = contact_events(clearance < r)
+        out["min_obstacle_clearance"] = float(clearance.min())
+    else:
+        obstacle_contacts = 0
+        out["min_obstacle_clearance"] = None
+    n = tr.p.shape[1]
+    i, j = np.triu_indices(n, 1)
+    agent_contacts = contact_events(np.linalg.norm(tr.p[:, i] - tr.p[:, j], axis=-1) < 2 * r)
+    out["agent_obstacle_contacts"] = obstacle_contacts
+    out["agent_agent_contacts"] = agent_contacts
+    out["collisions"] = obstacle_contacts + agent_contacts
+    out["fraction_followers_inside_hull_after_T"] = _hull_fraction(s, tr)
+    out["min_scale"] = tr.scale.min(axis=0).tolist()
+    out["modes"] = tr.events
+    return out
+
+
+def _hull_fraction(s: Scenario, tr: Trajectory) -> float | None:
+    """Fraction of the samples after T (at 5 Hz) at which every follower is within a body radius of the
+    leaders' hull."""
+    if not tr.followers.any():
+        return None
+    step = max(1, round(0.2 / s.bodies.dt))
+    after = np.flatnonzero(tr.t >= s.controller.T - 1e-9)[::step]
+    if len(after) == 0:
+        return None
+    inside = [
+        all(
+            hull_distance(tr.p[k, tr.leaders], tr.p[k, f]) <= s.bodies.radius
+            for f in np.flatnonzero(tr.followers)
+        )
+        for k in after
+    ]
+    return float(np.mean(inside))

@@ -8,6 +8,11 @@ Layout::
         trajectory.npz     see fcswarm.trajectory
         fig4_errors.png    ‖ξ_i‖ against time (Fig. 4 analogue)
         fig5_positions.png positions at t = 0 and t = T with the leaders' hull (Fig. 5 analogue)
+    and, for scenarios with a goal:
+        events.json        the planner's mode timeline
+        fig9_trajectories.png  x-y trajectories with obstacles and the formation at mode changes
+        fig11_errors.png   formation and containment errors and v_x against time, modes marked
+        view3d.png         a 3-D view with the obstacle boxes
 
 A run never writes into a folder that already holds files, so nothing recorded earlier is lost.
 """
@@ -18,6 +23,8 @@ import json
 import time
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from fcswarm import plots
 from fcswarm.errors import FcswarmError
@@ -59,7 +66,15 @@ def write_run(
     (folder / "scenario.toml").write_text(to_toml(s), encoding="utf-8")
     tr.save(folder / "trajectory.npz")
     write_json(folder / "metrics.json", metrics)
+    if s.goal is not None:
+        write_json(folder / "events.json", tr.events)
     if with_plots:
         title = f"{s.name}: law {s.controller.law}, T = {s.controller.T:g} s"
         plots.fig4(tr, s.controller.T, title, folder / "fig4_errors.png")
         plots.fig5(tr, s.controller.T, title, folder / "fig5_positions.png")
+        if s.goal is not None:
+            boxes = [(np.array(o.min), np.array(o.max)) for o in s.obstacles]
+            goal = np.array(s.goal.position)
+            plots.fig9(tr, boxes, goal, title, folder / "fig9_trajectories.png")
+            plots.fig11(tr, title, folder / "fig11_errors.png")
+            plots.view3d(tr, boxes, goal, title, folder / "view3d.png")

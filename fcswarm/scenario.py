@@ -525,7 +525,7 @@ def _validate_world(s: Scenario) -> None:
     _positive("planner.arrive_tolerance", pc.arrive_tolerance)
     if not 0 < pc.s_min <= 1:
         raise ScenarioError(f"planner.s_min: must be in (0, 1], got {pc.s_min}")
-    if pc.Q <= pc.r_s:
+    if pc.r_s >= pc.Q:
         raise ScenarioError(
             f"planner.Q: the repulsion range Q* = {pc.Q} m must exceed the safe radius r_s = {pc.r_s} m "
             "(Sec. III-D)"

@@ -8,10 +8,9 @@ eq. (39). ``u`` is the command applied over [t_k, t_k+1) (for continuous-time ru
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, fields
 from pathlib import Path
-
-import json
 from typing import Any
 
 import numpy as np

@@ -10,9 +10,9 @@ fcswarm's readings of the paper's gaps (``research/theory.md`` §4, DESIGN §8):
   chosen at entry, and released only when the obstacle point ahead that pushed hardest at entry is
   behind the virtual leader, or nothing is within Q*, so the modes do not chatter. Obstacles behind
   push the team on and never count as a trap. While the rotated field acts and an obstacle is closer
-  than r_s, the plain repulsion is added back so the safe region stays clear. Trapped means ‖v_ref‖ ≤ P* (the paper's test) or, for traps
-  where the field circles instead of stopping, less than ``stall_progress`` toward the goal in the last
-  ``stall_time`` seconds.
+  than r_s, the plain repulsion is added back so the safe region stays clear. Trapped means
+  ‖v_ref‖ ≤ P* (the paper's test) or, for traps where the field circles instead of stopping, less than
+  ``stall_progress`` toward the goal in the last ``stall_time`` seconds.
 - Algorithm 2 runs first. A choke point is detected when, along a lateral axis, leaders on both sides of
   the virtual leader see an obstacle ahead within Q* while the front leader's forward beam reads beyond
   ``d_clear``. The team then stops (v_ref = 0), s of eq. (39) shrinks along the choked axes only while
@@ -137,7 +137,10 @@ class Planner:
         self._axes = tuple(axes)
         self._blocked = blocked
         self._choke_points = np.array(
-            [self._reports[n].position + self._reading(n, fwd) * np.array(BEAMS[fwd]) for n in blocked]  # type: ignore[operator]
+            [
+                self._reports[n].position + (self._reading(n, fwd) or 0.0) * np.array(BEAMS[fwd])
+                for n in blocked
+            ]
         )
         self._shrink_target = np.full(3, self.cfg.s_min)
         self._cleared = False
@@ -174,6 +177,16 @@ class Planner:
         reach = max(abs(float(np.dot(h * self.scale, d))) for h in self.offsets.values())
         behind = (self._choke_points - p) @ d < -(reach + self.radius + self.cfg.margin)
         return bool(np.all(behind))
+
+    def _restore(self, dt: float) -> bool:
+        """Grow s back toward 1 while no choke is being passed, the lateral beams are clear and the
+        formation errors are settled. Returns whether s grew."""
+        if self._passing or not np.any(self.scale < 1.0) or not self._lateral_clear() or not self._settled():
+            return False
+        new = np.minimum(1.0, self.scale + self.cfg.restore_rate * dt)
+        self.scale_rate = (new - self.scale) / dt
+        self.scale = new
+        return True
 
     def _lateral_clear(self) -> bool:
         axes = self._axes or (1, 2)
@@ -222,8 +235,8 @@ class Planner:
         back. Eq. (38) alone rotates away the push that keeps the safe region clear, and sliding along
         a wall the attraction then draws the formation into it."""
         assert self._rotation is not None
-        v = -attraction - self._rotation @ repulsion
-        if D < self.cfg.r_s:
+        v: np.ndarray = -attraction - self._rotation @ repulsion
+        if self.cfg.r_s > D:
             v = v - repulsion
         return v
 
@@ -302,7 +315,7 @@ class Planner:
         self.scale_rate = np.zeros(3)
         target = np.zeros(3)
         if self.mode == "arrived":
-            pass
+            self._restore(dt)  # the formation regains its full size at the goal
         elif float(np.linalg.norm(p - self.goal)) <= cfg.arrive_tolerance:
             self._set_mode(t, "arrived", f"at {np.round(p, 3).tolist()}")
         elif self.mode in ("choke-stop", "shrink"):
@@ -317,12 +330,7 @@ class Planner:
             if self._passing and self._choke_behind(p):
                 self._passing = False
                 self._set_mode(t, "seek", "choke point behind the formation")
-            restoring = False
-            if not self._passing and np.any(self.scale < 1.0) and self._lateral_clear() and self._settled():
-                new = np.minimum(1.0, self.scale + cfg.restore_rate * dt)
-                self.scale_rate = (new - self.scale) / dt
-                self.scale = new
-                restoring = True
+            restoring = self._restore(dt)
             target, label = self._algorithm1(p, points)
             speed = float(np.linalg.norm(target))
             if speed > cfg.v_max:

@@ -26,11 +26,10 @@ def attractive_potential(p: np.ndarray, goal: np.ndarray, k_a: float, d_goal: fl
 
 def attractive_gradient(p: np.ndarray, goal: np.ndarray, k_a: float, d_goal: float) -> np.ndarray:
     """∇U_a of eq. (31); −∇U_a has speed k_a·d far away and k_a·d_goal (the cruise) beyond d_goal."""
-    diff = np.asarray(p, float) - goal
+    diff: np.ndarray = np.asarray(p, float) - goal
     d = float(np.linalg.norm(diff))
-    if d <= d_goal:
-        return k_a * diff
-    return d_goal * k_a * diff / d
+    scale = k_a if d <= d_goal else d_goal * k_a / d
+    return scale * diff
 
 
 def repulsive_potential(p: np.ndarray, points: np.ndarray, k_b: float, Q: float) -> float:

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fcswarm.geometry import box_distances
 from fcswarm.scenario import Obstacle
 
 
@@ -33,9 +34,7 @@ class World:
 
     def distances(self, points: np.ndarray) -> np.ndarray:
         """Euclidean distance from each point (…, 3) to each box, (…, B); 0 inside a box."""
-        p = np.asarray(points, float)[..., None, :]
-        gap = np.maximum(self.lo - p, 0.0) + np.maximum(p - self.hi, 0.0)
-        return np.asarray(np.linalg.norm(gap, axis=-1))
+        return box_distances(points, self.lo, self.hi)
 
     def clearance(self, points: np.ndarray) -> np.ndarray:
         """Distance from each point (…, 3) to the nearest box (…); +inf in an empty world."""
