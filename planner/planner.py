@@ -327,9 +327,10 @@ class Planner:
             blocked = ", ".join(sorted(self._blocked))
             self._set_mode(t, "choke-stop", f"choke point: {blocked} blocked, front clear")
         else:
+            note = ""
             if self._passing and self._choke_behind(p):
                 self._passing = False
-                self._set_mode(t, "seek", "choke point behind the formation")
+                note = "choke point behind the formation"
             restoring = self._restore(dt)
             target, label = self._algorithm1(p, points)
             speed = float(np.linalg.norm(target))
@@ -339,7 +340,7 @@ class Planner:
                 label = "pass"
             elif label != "escape" and (restoring or (self.mode == "restore" and np.any(self.scale < 1.0))):
                 label = "restore"
-            self._set_mode(t, label)
+            self._set_mode(t, label, note)
         change = target - v
         limit = cfg.a_max * dt
         norm = float(np.linalg.norm(change))
