@@ -197,7 +197,9 @@ def test_unreadable_and_missing_files(tmp_path, fcswarm):
     assert missing.code == 2 and "nope.toml: cannot read scenario" in missing.err
     unknown = fcswarm("check", "no-such-scenario")
     assert (
-        unknown.code == 2 and "no such scenario file or shipped scenario (shipped: experiment1, experiment2, paper-sim, pillars)" in unknown.err
+        unknown.code == 2
+        and "no such scenario file or shipped scenario (shipped: experiment1, experiment2, paper-sim, pillars)"
+        in unknown.err
     )
     folder = tmp_path / "dir.toml"
     folder.mkdir()
