@@ -5,6 +5,8 @@
     fcswarm simulate SCENARIO           fly it in the in-process reference runner; writes a run folder
     fcswarm compare SCENARIO            the Fig. 4 study: several laws side by side
     fcswarm bench                       reference-runner throughput (agent-steps per second)
+    fcswarm launch SCENARIO             the distributed run: one process per agent, a planner, a world
+    fcswarm agent|planner|world ...     one process of a distributed run (what launch starts)
 
 SCENARIO is a path to a TOML file or the name of a shipped scenario. ``--set KEY=VALUE`` overrides any
 field (``--set controller.T=7 --set controller.law=prescribed``). Errors print one line naming the
@@ -14,6 +16,7 @@ problem and exit non-zero.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from collections.abc import Sequence
 from typing import Any
@@ -86,6 +89,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", help="run folder to write (must be new or empty; default runs/NAME-LAW-TIME)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument(
+        "--wire",
+        action="store_true",
+        help="round every exchanged value as the wire does (float32, ranges in cm), to compare with a "
+        "distributed run tick for tick (use with --feedback delayed)",
+    )
 
     p = sub.add_parser(
         "compare",
@@ -115,6 +124,41 @@ def build_parser() -> argparse.ArgumentParser:
         default="3,6,12",
         help="neighbour counts for the edge sweep at the largest size (default 3,6,12; '' to skip)",
     )
+    p = sub.add_parser(
+        "launch",
+        help="run a scenario as separate processes over Zenoh (one per agent, a planner, a world)",
+        description="The distributed run: spawns the world, the planner and one process per agent, each "
+        "with its own Zenoh session on loopback, linked only along the graph (mesh profile: no router, "
+        "multicast and gossip scouting off). Waits for every process through liveliness, shows progress, "
+        "stops everything at the end or on Ctrl-C and writes the run folder of 'simulate' plus logs/, "
+        "records/ and links.json. Exit 1 if a process failed or the mission failed.",
+    )
+    _scenario_args(p)
+    p.add_argument("--law", choices=LAWS, help="shorthand for --set controller.law=LAW")
+    p.add_argument(
+        "--profile", choices=("mesh", "router"), default="mesh", help="Zenoh topology (default mesh)"
+    )
+    p.add_argument(
+        "--clock", choices=("lockstep", "wall"), default="lockstep", help="clock (default lockstep)"
+    )
+    p.add_argument("--out", help="run folder to write (must be new or empty; default runs/NAME-launch-TIME)")
+
+    for role, text in (
+        ("agent", "one agent process: hears its in-neighbours, commands its body"),
+        ("planner", "the planner process: the virtual leader, hears only the leaders"),
+        ("world", "the world process: bodies and the leaders' range beams"),
+    ):
+        p = sub.add_parser(role, help=text, description=text + ". Normally started by 'fcswarm launch'.")
+        p.add_argument("scenario", help="the resolved scenario file of the run")
+        if role == "agent":
+            p.add_argument("--name", required=True, help="the agent's name in the scenario")
+        p.add_argument("--swarm", required=True, help="the run's swarm name (the key prefix)")
+        p.add_argument("-l", "--listen", action="append", default=[], help="Zenoh endpoint to listen on")
+        p.add_argument("-e", "--connect", action="append", default=[], help="Zenoh endpoint to connect to")
+        p.add_argument("--links", type=int, default=0, help="links to wait for before starting")
+        p.add_argument("--peers", default="", help="comma-separated processes whose liveliness to wait for")
+        p.add_argument("--run-dir", required=True, help="the run folder (records and logs)")
+        p.add_argument("--clock", choices=("lockstep", "wall"), default="lockstep")
     return parser
 
 
@@ -131,6 +175,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             "simulate": _simulate,
             "compare": _compare,
             "bench": _bench,
+            "launch": _launch,
+            "agent": _process,
+            "planner": _process,
+            "world": _process,
         }[args.command]
         return int(handler(args))
     except FcswarmError as exc:
@@ -225,7 +273,7 @@ def _simulate(args: argparse.Namespace) -> int:
     folder = new_folder(args.out, f"{s.name}-{s.controller.law}")
     bar = Progress(f"{s.name}/{s.controller.law}", s.run.duration)
     try:
-        tr = ReferenceRunner(s).run(bar)
+        tr = ReferenceRunner(s, wire=args.wire).run(bar)
     finally:
         bar.close()
     m = metrics.compute(s, tr)
@@ -293,6 +341,67 @@ def _compare(args: argparse.Namespace) -> int:
     print(f"run folder: {folder}")
     interrupted = len(rows) < len(laws)
     return EXIT_INTERRUPTED if interrupted else 0
+
+
+def _launch(args: argparse.Namespace) -> int:
+    from fcswarm.launch import launch
+
+    s = _load(args, [f"controller.law={args.law}"] if args.law else [])
+    code, folder = launch(s, args.out, clock=args.clock, profile=args.profile)
+    m = json.loads((folder / "metrics.json").read_text(encoding="utf-8"))
+    _summary(m, folder)
+    return code
+
+
+def _process(args: argparse.Namespace) -> int:
+    import logging
+    from pathlib import Path
+
+    from fcswarm.keys import AGENT, PLANNER, WORLD, valid_swarm_name
+    from fcswarm.mesh import PLANNER_SYSID, WORLD_SYSID
+    from fcswarm.node import Node, NodeOptions, parse_list
+
+    if not valid_swarm_name(args.swarm):
+        raise FcswarmError(f"--swarm {args.swarm!r}: use 1-64 letters, digits, '-' or '_'")
+    if args.clock != "lockstep":
+        raise FcswarmError("--clock wall: not available in this version; use lockstep")
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    options = NodeOptions(
+        scenario=args.scenario,
+        swarm=args.swarm,
+        listen=parse_list(args.listen),
+        connect=parse_list(args.connect),
+        links=args.links,
+        run_dir=Path(args.run_dir),
+        clock=args.clock,
+        peers=parse_list([args.peers]),
+    )
+    if args.command == "agent":
+        scenario = load(args.scenario)
+        try:
+            agent = scenario.agent(args.name)
+        except KeyError:
+            raise FcswarmError(f"--name {args.name}: no such agent in {args.scenario}") from None
+        name, sysid = AGENT.format(agent.name), agent.id
+    else:
+        name, sysid = (PLANNER, PLANNER_SYSID) if args.command == "planner" else (WORLD, WORLD_SYSID)
+    node = Node(name, sysid, options)
+    node.install_signal_handlers()
+    node.open()
+    try:
+        if args.command == "agent":
+            from agent.process import run as run_agent
+
+            return run_agent(node, args.name)
+        if args.command == "planner":
+            from planner.process import run as run_planner
+
+            return run_planner(node)
+        from simworld.process import run as run_world
+
+        return run_world(node)
+    finally:
+        node.close()
 
 
 def _bench(args: argparse.Namespace) -> int:

@@ -23,6 +23,7 @@ the bodies move.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -31,8 +32,9 @@ from agent.protocol import SwarmOperator, limit_command, scaled_offsets
 from fcswarm.scenario import Scenario
 from fcswarm.topology import Topology
 from fcswarm.trajectory import Trajectory
+from fcswarm.wire import quantise, quantise_range
 from planner.planner import Planner
-from planner.virtual_leader import ConstantVelocity, LeaderReport
+from planner.virtual_leader import UNKNOWN_ERROR, ConstantVelocity, LeaderReport
 from simworld.bodies import hold_step
 from simworld.sensors import MultiRanger
 from simworld.world import World
@@ -44,8 +46,12 @@ Progress = Callable[[float, str], None]
 class ReferenceRunner:
     """One scenario, ready to run. ``run()`` may be called once."""
 
-    def __init__(self, s: Scenario) -> None:
+    def __init__(self, s: Scenario, wire: bool = False) -> None:
+        """``wire``: pass every exchanged value through the wire's float32 and centimetre rounding, as a
+        distributed run does (:func:`fcswarm.wire.quantise`), so the two can be compared tick for tick."""
         self.scenario = s
+        self.q: Callable[[Any], Any] = quantise if wire else _same
+        self.q_range: Callable[[float | None], float | None] = quantise_range if wire else _same
         self.topology = Topology.from_scenario(s)
         self.operator = SwarmOperator(self.topology)
         self.schedule = GainSchedule.from_controller(s.controller, s.bodies.dt, s.planner.rearm_T)
@@ -60,6 +66,7 @@ class ReferenceRunner:
             if a.offset is not None:
                 self.offsets[k] = a.offset
         self.leader_names = [a.name for a in s.leaders]
+        self.is_leader = np.array(self.topology.is_leader, bool)[:, None]
         self.t0 = 0.0
         self.rearmed = False
         self._scale = np.ones(3)
@@ -70,19 +77,31 @@ class ReferenceRunner:
     # -- the laws ----------------------------------------------------------------------------------
 
     def _follow_scale(self, t: float) -> None:
-        """Take s and ṡ from the virtual leader; re-arm the fixed-time window when s changed."""
-        scale = self.virtual.scale
+        """Take s and ṡ from the virtual leader; re-arm the leaders' fixed-time window when s changed (their
+        offsets jump; followers have none and keep their window)."""
+        scale = self.q(self.virtual.scale)
         if not np.array_equal(scale, self._scale):
-            self._scale = scale.copy()
+            self._scale = np.array(scale, float)
             self.h_hat = scaled_offsets(self.offsets, scale)
             self.t0, self.rearmed = t, True
-        rate = self.virtual.scale_rate
+        rate = self.q(self.virtual.scale_rate)
         self.h_hat_dot = scaled_offsets(self.offsets, rate) if np.any(rate) else None
 
     def _errors(self, t: float, p: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """ξ, ζ (N, 3) of eqs. (3)–(6) for agent states p, v at time t."""
-        p_v, v_v, _ = self.virtual.reference.at(t)
+        p_v, v_v, _ = (self.q(x) for x in self.virtual.reference.at(t))
         return self.operator.errors(np.vstack([p, p_v]), np.vstack([v, v_v]), self.h_hat, self.h_hat_dot)
+
+    def _gains(self, t: float) -> tuple[Any, Any]:
+        """(k1, k2), per agent when the leaders' window was re-armed and the followers' was not."""
+        leaders = self.schedule.gains(t, self.t0, self.rearmed)
+        followers = self.schedule.gains(t)
+        if leaders == followers:
+            return leaders
+        return (
+            np.where(self.is_leader, leaders[0], followers[0]),
+            np.where(self.is_leader, leaders[1], followers[1]),
+        )
 
     def _command(
         self,
@@ -95,8 +114,8 @@ class ReferenceRunner:
         previous tick (``delayed``), or ``None`` to solve the algebraic loop (``solve``)."""
         c = self.scenario.controller
         xi, zeta = errors
-        k1, k2 = self.schedule.gains(t, self.t0, self.rearmed)
-        _, _, a_v = self.virtual.reference.at(t)
+        k1, k2 = self._gains(t)
+        a_v = self.q(self.virtual.reference.at(t)[2])
         if accel is None:
             u = self.operator.commands_solved(xi, zeta, a_v, k1, k2)
         else:
@@ -106,13 +125,18 @@ class ReferenceRunner:
     def _solved_command(self, t: float, p_meas: np.ndarray, v_meas: np.ndarray) -> np.ndarray:
         return self._command(t, self._errors(t, p_meas, v_meas), v_meas, None)
 
-    def _reports(self, p: np.ndarray, xi: np.ndarray) -> list[LeaderReport]:
-        """What each leader tells the planner: position, beam readings, ‖ξ_i‖."""
+    def _reports(self, p: np.ndarray, errors: np.ndarray) -> list[LeaderReport]:
+        """What each leader tells the planner: position, beam readings, ‖ξ_i‖ of the previous tick."""
         assert self.ranger is not None
         idx = self.topology.leader_index
         readings = self.ranger.read(p[idx])
         return [
-            LeaderReport(name, p[i].copy(), ranges, float(np.linalg.norm(xi[i])))
+            LeaderReport(
+                name,
+                self.q(p[i]),
+                {b: None if r is None else float(self.q(self.q_range(r))) for b, r in ranges.items()},
+                float(self.q(errors[i])),
+            )
             for name, i, ranges in zip(self.leader_names, idx, readings, strict=True)
         ]
 
@@ -146,13 +170,19 @@ class ReferenceRunner:
 
         x = np.concatenate(state if lag > 0 else state[:2])
         t_end = t + dt
-        window_end = self.t0 + self.schedule.window(self.rearmed) if self.schedule.fixed_time else np.inf
+        ends = [self.t0 + self.schedule.window(self.rearmed), self.schedule.window()]
+        window_ends = ends if self.schedule.fixed_time else []
         tau = t
         first: np.ndarray | None = u_start
         while tau < t_end - 1e-12:
-            h = min(t_end - tau, self.schedule.step_bound(tau, self.t0, self.rearmed))
-            if tau < window_end - 1e-12 < tau + h:
-                h = window_end - tau
+            h = min(
+                t_end - tau,
+                self.schedule.step_bound(tau, self.t0, self.rearmed),
+                self.schedule.step_bound(tau),
+            )
+            for end in window_ends:
+                if tau < end - 1e-12 < tau + h:
+                    h = end - tau
             k1 = rhs(tau, x, first)
             k2 = rhs(tau + h / 2, x + (h / 2) * k1)
             k3 = rhs(tau + h / 2, x + (h / 2) * k2)
@@ -187,20 +217,22 @@ class ReferenceRunner:
         done = 0
         interrupted = False
         every = max(1, ticks // 100)
-        xi = self._errors(0.0, p, v)[0]
+        errors = np.full(n, UNKNOWN_ERROR)  # what leaders report before their first command
         try:
             for k in range(ticks + 1):
                 t = k * dt
                 if self.ranger is not None and self.ranger.due(k):
-                    self.virtual.step(t, dt, self._reports(p, xi))
+                    self.virtual.step(t, dt, self._reports(p, errors))
                 else:
                     self.virtual.step(t, dt, None)
                 self._follow_scale(t)
                 n_p = self.rng.normal(0.0, b.position_noise, (n, 3)) if noisy else zero
                 n_v = self.rng.normal(0.0, b.velocity_noise, (n, 3)) if noisy else zero
-                measured = self._errors(t, p + n_p, v + n_v)
-                u = self._command(t, measured, v + n_v, None if solve else accel)
+                p_meas, v_meas = self.q(p + n_p), self.q(v + n_v)
+                measured = self._errors(t, p_meas, v_meas)
+                u = self.q(self._command(t, measured, v_meas, None if solve else self.q(accel)))
                 xi, zeta = self._errors(t, p, v) if noisy else measured
+                errors = np.linalg.norm(measured[0], axis=1)
                 row = k if record else 0
                 p_v, v_v, _ = self.virtual.reference.at(t)
                 rec_t[row] = t
@@ -241,3 +273,7 @@ class ReferenceRunner:
 def simulate(s: Scenario, progress: Progress | None = None) -> Trajectory:
     """Run a scenario in the reference runner and return its trajectory."""
     return ReferenceRunner(s).run(progress)
+
+
+def _same(x: Any) -> Any:
+    return x

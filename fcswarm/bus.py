@@ -1,0 +1,110 @@
+"""Zenoh sessions for fcswarm processes, and the mailbox their callbacks fill.
+
+Profiles (DESIGN §4):
+
+``mesh``    every process is a peer listening on its own loopback endpoint, with multicast and gossip
+            scouting off; it dials only the processes it shares a link with (a graph edge, a leader and
+            the planner, an agent and its body). Zenoh ≥ 1.9 peers never relay, so data cannot reach a
+            process that has no link to its source.
+``router``  every process is a client of one router (``fcswarm router``); to come.
+
+Callbacks only decode a frame and store the sample (they never block Zenoh's threads); the main loop
+waits on the mailbox's condition for what a tick needs.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+from collections import defaultdict
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+from fcswarm.wire import Decoder
+
+LEASE_MS = 1000
+"""Link lease: a frozen peer is detected in about 0.75 s (research/zenoh.md §4.3)."""
+
+
+def config(listen: list[str], connect: list[str], mode: str = "peer") -> zenoh.Config:
+    """A loopback-only session config: explicit endpoints, no multicast, no gossip, fast reconnects."""
+    for endpoint in [*listen, *connect]:
+        if not endpoint.startswith(("tcp/127.", "tcp/localhost:")):
+            raise ValueError(f"endpoint {endpoint!r} is not on loopback")
+    c = zenoh.Config()
+    c.insert_json5("mode", json.dumps(mode))
+    c.insert_json5("listen/endpoints", json.dumps(listen))
+    c.insert_json5("connect/endpoints", json.dumps(connect))
+    c.insert_json5("connect/timeout_ms", json.dumps(-1))
+    c.insert_json5(
+        "connect/retry",
+        json.dumps({"period_init_ms": 50, "period_max_ms": 250, "period_increase_factor": 1.5}),
+    )
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("scouting/gossip/enabled", "false")
+    c.insert_json5("scouting/delay", json.dumps(0))
+    c.insert_json5("transport/link/tx/lease", json.dumps(LEASE_MS))
+    return c
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free right now (the OS picks it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def endpoint(port: int) -> str:
+    return f"tcp/127.0.0.1:{port}"
+
+
+class Mailbox:
+    """Samples received on subscribed keys, by key and by tick, plus the set of keys heard (the receive
+    audit). Filled from Zenoh callback threads; read under :attr:`cond`."""
+
+    def __init__(self, decoder: Decoder, dt: float) -> None:
+        self.decoder = decoder
+        self.dt = dt
+        self.cond = threading.Condition()
+        self.by_tick: dict[str, dict[int, Any]] = defaultdict(dict)
+        self.latest: dict[str, Any] = {}
+        self.heard: set[str] = set()
+
+    def tick_of(self, t: float) -> int:
+        return round(t / self.dt)
+
+    def handler(self, key: str, kind: str, multi: bool = False) -> Callable[[zenoh.Sample], None]:
+        """A callback for ``key``: decode, then store by tick (``multi``: several frames per tick, e.g.
+        one per beam, kept as a list)."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            frame = sample.payload.to_bytes()
+            with self.cond:
+                self.heard.add(str(sample.key_expr))
+                decoded = self.decoder.decode(key, kind, frame)
+                if decoded is None:
+                    return
+                tick = self.tick_of(decoded.t) if hasattr(decoded, "t") else -1
+                if multi:
+                    self.by_tick[key].setdefault(tick, []).append(decoded)
+                else:
+                    self.by_tick[key][tick] = decoded
+                self.latest[key] = decoded
+                self.cond.notify_all()
+
+        return on_sample
+
+    def wait(self, ready: Callable[[], bool], timeout: float, stop: threading.Event) -> bool:
+        """Wait until ``ready()`` (called under the lock) holds; False on timeout or stop."""
+        with self.cond:
+            return self.cond.wait_for(lambda: ready() or stop.is_set(), timeout) and not stop.is_set()
+
+    def forget_before(self, tick: int) -> None:
+        """Drop samples older than ``tick`` (bounded memory in long runs)."""
+        with self.cond:
+            for store in self.by_tick.values():
+                for old in [k for k in store if k < tick]:
+                    del store[old]

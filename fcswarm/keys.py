@@ -1,0 +1,103 @@
+"""Every Zenoh key of a swarm, defined once. All keys live under ``fcswarm/<swarm>/`` so that runs with
+different swarm names never cross-talk. One payload type per key:
+
+=====================================  ==========================================  =================
+key                                    payload                                     published by
+=====================================  ==========================================  =================
+``agent/<name>/state``                 LOCAL_POSITION_NED_COV (p, v, a)            agent <name>
+``agent/<name>/cmd``                   SET_POSITION_TARGET_LOCAL_NED (accel)       agent <name>
+``agent/<name>/report``                FCSWARM_LEADER_REPORT                       leader <name>
+``body/<name>/state``                  LOCAL_POSITION_NED_COV (p, v, a)            world / bridge
+``body/<name>/range``                  DISTANCE_SENSOR, one frame per beam         world / bridge
+``planner/reference``                  POSITION_TARGET_LOCAL_NED (virtual leader)  planner
+``planner/scale``                      FCSWARM_SCALE (s, ds/dt, mode)              planner
+``world/tick``                         FCSWARM_TICK (lockstep clock)               world
+``<process>/heartbeat``                HEARTBEAT at 1 Hz                           every process
+``alive/<process>``                    liveliness token                            every process
+``scenario``                           msgpack: the resolved scenario (queryable)  launcher / planner
+=====================================  ==========================================  =================
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+_SWARM = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+
+def valid_swarm_name(name: str) -> bool:
+    """Swarm names are 1–64 letters, digits, '-' or '_' (they become one key segment)."""
+    return bool(_SWARM.match(name))
+
+
+@dataclass(frozen=True)
+class Keys:
+    """The key expressions of one swarm."""
+
+    swarm: str
+
+    @property
+    def prefix(self) -> str:
+        return f"fcswarm/{self.swarm}"
+
+    def agent_state(self, name: str) -> str:
+        return f"{self.prefix}/agent/{name}/state"
+
+    def agent_command(self, name: str) -> str:
+        return f"{self.prefix}/agent/{name}/cmd"
+
+    def leader_report(self, name: str) -> str:
+        return f"{self.prefix}/agent/{name}/report"
+
+    def body_state(self, name: str) -> str:
+        return f"{self.prefix}/body/{name}/state"
+
+    def body_range(self, name: str) -> str:
+        return f"{self.prefix}/body/{name}/range"
+
+    @property
+    def reference(self) -> str:
+        return f"{self.prefix}/planner/reference"
+
+    @property
+    def scale(self) -> str:
+        return f"{self.prefix}/planner/scale"
+
+    @property
+    def tick(self) -> str:
+        return f"{self.prefix}/world/tick"
+
+    def heartbeat(self, process: str) -> str:
+        return f"{self.prefix}/{process}/heartbeat"
+
+    def alive(self, process: str) -> str:
+        return f"{self.prefix}/alive/{process}"
+
+    @property
+    def alive_all(self) -> str:
+        return f"{self.prefix}/alive/*"
+
+    @property
+    def scenario(self) -> str:
+        return f"{self.prefix}/scenario"
+
+    def kind(self, key: str) -> str:
+        """The payload kind of a key of this swarm (``agent_state``, ``body_range`` …), for the decoder."""
+        rest = key.removeprefix(self.prefix + "/").split("/")
+        if rest[0] in ("agent", "body") and len(rest) == 3:
+            return {
+                "state": f"{rest[0]}_state",
+                "cmd": "agent_command",
+                "report": "leader_report",
+                "range": "body_range",
+            }.get(rest[2], "unknown")
+        return {"planner/reference": "reference", "planner/scale": "scale", "world/tick": "tick"}.get(
+            "/".join(rest), "heartbeat" if rest[-1] == "heartbeat" else "unknown"
+        )
+
+
+AGENT = "agent-{}"
+"""Process name of an agent: ``agent-L1``."""
+PLANNER = "planner"
+WORLD = "world"

@@ -1,0 +1,192 @@
+"""``fcswarm launch``: the main job. Spawns the world, the planner and one process per agent, waits for them
+through liveliness, shows progress, stops everything at the end or on Ctrl-C, and writes the same run
+folder as ``fcswarm simulate`` plus per-process logs and link statistics.
+
+The launcher takes no part in control: it holds a monitoring link to each process and subscribes only
+to their liveliness tokens and the world's tick; it publishes nothing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import secrets
+import signal
+import subprocess
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from fcswarm import bus, metrics
+from fcswarm.errors import FcswarmError
+from fcswarm.keys import AGENT, PLANNER, WORLD, Keys
+from fcswarm.mesh import LAUNCHER, command, make_plan
+from fcswarm.node import read_records
+from fcswarm.progress import Progress
+from fcswarm.runfolder import new_folder, write_json, write_run
+from fcswarm.scenario import Scenario, to_toml
+from fcswarm.topology import analyse
+from fcswarm.trajectory import Trajectory
+from fcswarm.wire import Decoder
+
+START_TIMEOUT = 60.0
+STOP_GRACE = 10.0
+
+
+def launch(s: Scenario, out: str | None, clock: str = "lockstep", profile: str = "mesh") -> tuple[int, Path]:
+    """Run the scenario as separate processes; returns (exit code, run folder)."""
+    if profile != "mesh":
+        raise FcswarmError(f"--profile {profile}: only the mesh profile is available in this version")
+    if clock != "lockstep":
+        raise FcswarmError(f"--clock {clock}: only the lockstep clock is available in this version")
+    analyse(s)
+    s = s.with_controller(acceleration_feedback="delayed")  # what separate processes can do (Remark 2)
+    folder = new_folder(out, f"{s.name}-launch")
+    scenario_path = folder / "scenario.toml"
+    scenario_path.write_text(to_toml(s), encoding="utf-8")
+    swarm = f"{s.name}-{os.getpid()}-{secrets.token_hex(3)}"
+    keys = Keys(swarm)
+    plan = make_plan(s)
+    (folder / "logs").mkdir()
+    children: dict[str, subprocess.Popen[bytes]] = {}
+    alive: set[str] = set()
+    last_tick = [-1]
+    cond = threading.Condition()
+    decoder = Decoder()
+
+    def on_token(sample: zenoh.Sample) -> None:
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        with cond:
+            (alive.add if sample.kind == zenoh.SampleKind.PUT else alive.discard)(name)
+            cond.notify_all()
+
+    def on_tick(sample: zenoh.Sample) -> None:
+        tick = decoder.decode(keys.tick, "tick", sample.payload.to_bytes())
+        if tick is not None:
+            last_tick[0] = tick.tick
+
+    conf = bus.config([plan.endpoint(LAUNCHER)], [plan.endpoint(p) for p in plan.dials(LAUNCHER)])
+    bar = Progress(f"{s.name} ({len(plan.processes) - 1} processes)", s.run.duration)
+    interrupted = False
+    with zenoh.open(conf) as session:
+        session.liveliness().declare_subscriber(keys.alive_all, on_token, history=True)
+        session.declare_subscriber(keys.tick, on_tick)
+        try:
+            for name in plan.processes:
+                if name == LAUNCHER:
+                    continue
+                log = (folder / "logs" / f"{name}.log").open("wb")
+                children[name] = subprocess.Popen(
+                    command(plan, name, scenario_path, swarm, folder, clock),
+                    stdout=log,
+                    stderr=subprocess.STDOUT,
+                    stdin=subprocess.DEVNULL,
+                    start_new_session=True,
+                )
+            expected = {p for p in plan.processes if p != LAUNCHER}
+            deadline = time.monotonic() + START_TIMEOUT
+            with cond:
+                while not expected <= alive:
+                    failed = [n for n, c in children.items() if c.poll() is not None]
+                    if failed:
+                        log_path = folder / "logs" / f"{failed[0]}.log"
+                        raise FcswarmError(f"{failed[0]} exited during start-up; see {log_path}")
+                    if time.monotonic() > deadline:
+                        missing = ", ".join(sorted(expected - alive))
+                        raise FcswarmError(f"no sign of {missing} within {START_TIMEOUT:g} s")
+                    cond.wait(0.1)
+            while children[WORLD].poll() is None:
+                bar(
+                    max(last_tick[0], 0) * s.bodies.dt,
+                    f"{len(alive & expected)}/{len(expected)} processes alive",
+                )
+                if any(c.poll() not in (None, 0) for c in children.values()):
+                    break
+                time.sleep(0.05)
+            _wait_all(children, STOP_GRACE)
+        except KeyboardInterrupt:
+            interrupted = True
+        finally:
+            bar.close()
+            _stop_all(children)
+    codes = {n: c.returncode for n, c in children.items()}
+    tr, links = assemble(s, folder, plan.processes, interrupted)
+    write_json(folder / "links.json", {**links, "exit_codes": codes, "swarm": swarm})
+    m = metrics.compute(s, tr)
+    m["distributed"] = {"profile": profile, "clock": clock, "processes": len(children), "exit_codes": codes}
+    write_run(folder, s, tr, m)
+    if interrupted:
+        return 130, folder
+    child_failed = any(code != 0 for code in codes.values())
+    if s.goal is not None:
+        mission_failed = not m["goal_reached"] or m["collisions"] > 0
+    else:
+        mission_failed = m["reached_T"] and not m["followers_inside_hull_T"]
+    return (1 if child_failed or mission_failed else 0), folder
+
+
+def _wait_all(children: dict[str, subprocess.Popen[bytes]], grace: float) -> None:
+    deadline = time.monotonic() + grace
+    for c in children.values():
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            c.wait(max(0.1, deadline - time.monotonic()))
+
+
+def _stop_all(children: dict[str, subprocess.Popen[bytes]]) -> None:
+    """SIGTERM whatever still runs, then SIGKILL what does not stop within the grace period."""
+    for c in children.values():
+        if c.poll() is None:
+            c.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + STOP_GRACE
+    for c in children.values():
+        try:
+            c.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            c.kill()
+            c.wait()
+
+
+def assemble(
+    s: Scenario, folder: Path, processes: tuple[str, ...], interrupted: bool
+) -> tuple[Trajectory, dict[str, Any]]:
+    """Build the run's trajectory from the processes' records, and their receive audits."""
+    records = {p: read_records(folder / "records" / f"{p}.msgpack") for p in processes if p != LAUNCHER}
+    world = [r for r in records[WORLD] if "k" in r]
+    planner = [r for r in records[PLANNER] if "k" in r]
+    agents = {a.name: {r["k"]: r for r in records[AGENT.format(a.name)] if "k" in r} for a in s.agents}
+    ticks = min([len(world), len(planner), *(len(v) for v in agents.values())])
+    n = len(s.agents)
+    xi = np.zeros((ticks, n, 3))
+    zeta = np.zeros((ticks, n, 3))
+    for i, a in enumerate(s.agents):
+        for k in range(ticks):
+            xi[k, i] = agents[a.name][k]["xi"]
+            zeta[k, i] = agents[a.name][k]["zeta"]
+    summaries: dict[str, dict[str, Any]] = {
+        p: next((r for r in reversed(rs) if r.get("summary")), {}) for p, rs in records.items()
+    }
+    events = summaries[PLANNER].get("events", [])
+    tr = Trajectory(
+        names=tuple(a.name for a in s.agents),
+        is_leader=tuple(a.role == "leader" for a in s.agents),
+        t=np.arange(ticks) * s.bodies.dt,
+        p=np.array([r["p"] for r in world[:ticks]]).reshape(ticks, n, 3),
+        v=np.array([r["v"] for r in world[:ticks]]).reshape(ticks, n, 3),
+        u=np.array([r["u"] for r in world[:ticks]]).reshape(ticks, n, 3),
+        xi=xi,
+        zeta=zeta,
+        p_v=np.array([r["p_v"] for r in planner[:ticks]]).reshape(ticks, 3),
+        v_v=np.array([r["v_v"] for r in planner[:ticks]]).reshape(ticks, 3),
+        scale=np.array([r["scale"] for r in planner[:ticks]]).reshape(ticks, 3),
+        events=events,
+        interrupted=interrupted or ticks < round(s.run.duration / s.bodies.dt) + 1,
+    )
+    links = {
+        p: {k: v for k, v in summary.items() if k not in ("summary", "events")}
+        for p, summary in summaries.items()
+    }
+    return tr, {"processes": links}

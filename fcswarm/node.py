@@ -1,0 +1,208 @@
+"""What every fcswarm process shares: its Zenoh session, liveliness, heartbeat, signals and records.
+
+A process opens one session in a ``with`` block, declares its subscriptions, then its ``alive`` token,
+then waits until it sees the ``alive`` token of every process it shares a link with. Tokens travel the
+same link as subscription declarations, in order, so once a peer's token is seen, that peer's
+subscriptions are known here and nothing published is lost. Only then does it declare ``ready`` and
+start publishing. SIGINT and SIGTERM set a stop flag; the session is closed and the records flushed on
+every path.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import zenoh
+
+from fcswarm import bus
+from fcswarm.errors import FcswarmError
+from fcswarm.keys import Keys
+from fcswarm.scenario import Scenario, load
+from fcswarm.wire import Decoder, Encoder
+
+
+@dataclass(frozen=True)
+class NodeOptions:
+    """Command-line options every process takes (zenoh-python's example flags where they apply)."""
+
+    scenario: str
+    swarm: str
+    listen: tuple[str, ...]
+    connect: tuple[str, ...]
+    links: int
+    run_dir: Path
+    clock: str = "lockstep"
+    peers: tuple[str, ...] = field(default=())
+    """Process names this one shares a link with (it waits for their ``alive`` tokens)."""
+
+
+class Records:
+    """An append-only msgpack stream in the run folder, flushed every ``every`` entries and on close, so
+    a killed process leaves everything up to its last flush."""
+
+    def __init__(self, path: Path, every: int = 50) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = path.open("ab")
+        self._every = every
+        self._pending = 0
+
+    def write(self, entry: dict[str, Any]) -> None:
+        self._file.write(msgpack.packb(entry, use_bin_type=True))
+        self._pending += 1
+        if self._pending >= self._every:
+            self.flush()
+
+    def flush(self) -> None:
+        self._file.flush()
+        self._pending = 0
+
+    def close(self) -> None:
+        self.flush()
+        self._file.close()
+
+
+def read_records(path: Path) -> list[dict[str, Any]]:
+    """Every entry of a records file (a truncated last entry, from a kill mid-write, is ignored)."""
+    if not path.exists():
+        return []
+    out = []
+    unpacker = msgpack.Unpacker(raw=False)
+    unpacker.feed(path.read_bytes())
+    try:
+        for entry in unpacker:
+            out.append(entry)
+    except (msgpack.ExtraData, ValueError):  # pragma: no cover - truncated tail
+        pass
+    return out
+
+
+class Node:
+    """One process's connection to the swarm."""
+
+    def __init__(self, name: str, sysid: int, options: NodeOptions) -> None:
+        self.name = name
+        self.options = options
+        self.scenario: Scenario = load(options.scenario)
+        self.keys = Keys(options.swarm)
+        self.encoder = Encoder(sysid)
+        self.decoder = Decoder()
+        self.mail = bus.Mailbox(self.decoder, self.scenario.bodies.dt)
+        self.stop = threading.Event()
+        self.session: zenoh.Session | None = None
+        self._alive: set[str] = set()
+        self._alive_cond = threading.Condition()
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._subscribers: list[Any] = []
+        self._last_heartbeat = 0.0
+        self.log = logging.getLogger(f"fcswarm.{name}")
+        self.records = Records(options.run_dir / "records" / f"{name}.msgpack")
+
+    # -- lifecycle ---------------------------------------------------------------------------------
+
+    def install_signal_handlers(self) -> None:
+        def on_signal(signum: int, frame: Any) -> None:
+            self.stop.set()
+            with self.mail.cond:
+                self.mail.cond.notify_all()
+
+        signal.signal(signal.SIGINT, on_signal)
+        signal.signal(signal.SIGTERM, on_signal)
+
+    def open(self) -> zenoh.Session:
+        conf = bus.config(list(self.options.listen), list(self.options.connect))
+        self.session = zenoh.open(conf)
+        self._subscribers.append(
+            self.session.liveliness().declare_subscriber(self.keys.alive_all, self._on_token, history=True)
+        )
+        return self.session
+
+    def close(self) -> None:
+        self.records.close()
+        if self.session is not None:
+            self.session.close()  # type: ignore[no-untyped-call]
+            self.session = None
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._alive_cond:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(name)
+            else:
+                self._alive.discard(name)
+            self._alive_cond.notify_all()
+        with self.mail.cond:
+            self.mail.cond.notify_all()
+
+    def is_alive(self, name: str) -> bool:
+        with self._alive_cond:
+            return name in self._alive
+
+    def announce(self, timeout: float = 60.0) -> None:
+        """Declare ``alive``, wait for every linked process's ``alive`` token and for the links."""
+        assert self.session is not None
+        self._subscribers.append(self.session.liveliness().declare_token(self.keys.alive(self.name)))
+        deadline = time.monotonic() + timeout
+        with self._alive_cond:
+            ok = self._alive_cond.wait_for(
+                lambda: self.stop.is_set() or set(self.options.peers) <= self._alive,
+                max(0.0, deadline - time.monotonic()),
+            )
+        if not ok:
+            missing = sorted(set(self.options.peers) - self._alive)
+            raise FcswarmError(f"{self.name}: no sign of {', '.join(missing)} within {timeout:g} s")
+        while len(list(self.session.info.peers_zid())) < self.options.links and not self.stop.is_set():
+            if time.monotonic() > deadline:
+                raise FcswarmError(f"{self.name}: only {self.link_count()} of {self.options.links} links up")
+            time.sleep(0.01)
+
+    def link_count(self) -> int:
+        assert self.session is not None
+        return len(list(self.session.info.peers_zid()))
+
+    # -- pub/sub -----------------------------------------------------------------------------------
+
+    def subscribe(self, key: str, kind: str, multi: bool = False) -> None:
+        assert self.session is not None
+        self._subscribers.append(self.session.declare_subscriber(key, self.mail.handler(key, kind, multi)))
+
+    def publish(self, key: str, frame: bytes) -> None:
+        assert self.session is not None
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self._publishers[key] = self.session.declare_publisher(key)
+        pub.put(frame)
+        self.heartbeat()
+
+    def heartbeat(self) -> None:
+        now = time.monotonic()
+        if now - self._last_heartbeat >= 1.0:
+            self._last_heartbeat = now
+            key = self.keys.heartbeat(self.name)
+            assert self.session is not None
+            self.session.put(key, self.encoder.heartbeat(key))
+
+    def wait(self, ready: Any, timeout: float) -> bool:
+        return self.mail.wait(ready, timeout, self.stop)
+
+    def summary(self) -> dict[str, Any]:
+        """What this process heard and dropped (the receive audit), for its last record."""
+        return {
+            "summary": True,
+            "heard": sorted(self.mail.heard),
+            "received": dict(self.decoder.received),
+            "dropped": dict(self.decoder.dropped),
+            "lost": dict(self.decoder.lost),
+            "links": self.link_count() if self.session is not None else 0,
+        }
+
+
+def parse_list(values: Iterable[str] | None) -> tuple[str, ...]:
+    return tuple(v for item in (values or []) for v in item.split(",") if v)

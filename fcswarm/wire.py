@@ -1,0 +1,338 @@
+"""The wire: MAVLink 2 frames built and parsed with pymavlink used as a codec (no port, no mavutil).
+
+Every telemetry sample on a key of :mod:`fcswarm.keys` is exactly one frame. The controller works in one
+world frame (ENU, z up); this module is the only place that converts to and from MAVLink's local NED
+frame: (x, y, z)_NED = (y, x, −z)_ENU for positions, velocities and accelerations. MAVLink carries float32,
+so every value crosses the wire rounded to float32 (:func:`quantise`); ranges travel in whole centimetres
+(DISTANCE_SENSOR).
+
+:class:`Encoder` stamps frames with the process's system id and keeps one sequence counter per published
+key (pymavlink's ``pack()`` does not advance it; research/mavlink.md §1.2). :class:`Decoder` never raises:
+a frame that does not decode, has the wrong message type for its key or carries non-finite values is
+dropped and counted, and gaps in a key's sequence numbers are counted as lost frames.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from fcswarm.dialect import fcswarm_v20 as mav
+
+BEAMS = ("front", "back", "left", "right", "up", "down")
+"""Beam order of FCSWARM_LEADER_REPORT.ranges."""
+ORIENTATION = {"front": 0, "right": 2, "back": 4, "left": 6, "up": 24, "down": 25}
+"""DISTANCE_SENSOR orientation per beam (MAV_SENSOR_ORIENTATION as ArduPilot and PX4 use it; the text
+of common.xml swaps left and right, research/mavlink.md §3.1)."""
+_BEAM_OF = {v: k for k, v in ORIENTATION.items()}
+COMPONENT = mav.MAV_COMP_ID_ONBOARD_COMPUTER
+ACCEL_ONLY = 3135
+"""SET_POSITION_TARGET_LOCAL_NED type_mask: use the acceleration, ignore position, velocity, yaw."""
+
+MODES = ("constant", "seek", "avoid", "escape", "choke-stop", "shrink", "pass", "restore", "arrived")
+"""FCSWARM_PLANNER_MODE values, in enum order."""
+
+
+def enu_to_ned(v: Any) -> tuple[float, float, float]:
+    x, y, z = (float(c) for c in v)
+    return y, x, -z
+
+
+def ned_to_enu(v: Any) -> np.ndarray:
+    n, e, d = (float(c) for c in v)
+    return np.array([e, n, -d])
+
+
+def quantise(x: Any) -> np.ndarray:
+    """What a float value becomes after a trip through a MAVLink float field."""
+    return np.asarray(x, dtype=np.float32).astype(float)
+
+
+def quantise_range(r: float | None) -> float | None:
+    """A range after a trip through DISTANCE_SENSOR (whole centimetres)."""
+    return None if r is None else round(r * 100.0) / 100.0
+
+
+def usec(t: float) -> int:
+    return max(0, round(t * 1e6))
+
+
+def msec(t: float) -> int:
+    return max(0, round(t * 1e3)) & 0xFFFFFFFF
+
+
+# -- decoded samples, in the world frame --------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class State:
+    """p, v, a of an agent or a body at time t (ENU, SI); ``sysid`` of the sender."""
+
+    t: float
+    p: np.ndarray
+    v: np.ndarray
+    a: np.ndarray
+    sysid: int
+
+
+@dataclass(frozen=True)
+class Command:
+    t: float
+    u: np.ndarray
+    sysid: int
+
+
+@dataclass(frozen=True)
+class Reference:
+    t: float
+    p: np.ndarray
+    v: np.ndarray
+    a: np.ndarray
+    sysid: int
+
+
+@dataclass(frozen=True)
+class Range:
+    t: float
+    beam: str
+    distance: float | None
+    sysid: int
+
+
+@dataclass(frozen=True)
+class Scale:
+    t: float
+    tick: int
+    scale: np.ndarray
+    rate: np.ndarray
+    mode: str
+    sysid: int
+
+
+@dataclass(frozen=True)
+class Report:
+    t: float
+    tick: int
+    position: np.ndarray
+    ranges: dict[str, float | None] | None
+    """Beam readings, or ``None`` when this report carries no new sensor sample."""
+    formation_error: float
+    sysid: int
+
+
+@dataclass(frozen=True)
+class Tick:
+    t: float
+    tick: int
+    sysid: int
+
+
+# -- encoding --------------------------------------------------------------------------------------
+
+
+class Encoder:
+    """Builds frames for one process (one system id), with one sequence counter per key."""
+
+    def __init__(self, sysid: int, link_id: int = 0) -> None:
+        if not 1 <= sysid <= 255:
+            raise ValueError(f"MAVLink system id must be 1..255, got {sysid}")
+        self.sysid = sysid
+        self.link_id = link_id
+        self._links: dict[str, mav.MAVLink] = {}
+
+    def _pack(self, key: str, msg: Any) -> bytes:
+        link = self._links.get(key)
+        if link is None:
+            link = self._links[key] = mav.MAVLink(None, srcSystem=self.sysid, srcComponent=COMPONENT)
+        frame = bytes(msg.pack(link))
+        link.seq = (link.seq + 1) % 256
+        return frame
+
+    def state(self, key: str, t: float, p: Any, v: Any, a: Any) -> bytes:
+        """LOCAL_POSITION_NED_COV: an agent's shared state or a body's estimate."""
+        cov = [math.nan] + [0.0] * 44
+        msg = mav.MAVLink_local_position_ned_cov_message(
+            usec(t), 0, *enu_to_ned(p), *enu_to_ned(v), *enu_to_ned(a), cov
+        )
+        return self._pack(key, msg)
+
+    def command(self, key: str, t: float, u: Any, target: int) -> bytes:
+        """SET_POSITION_TARGET_LOCAL_NED carrying only an acceleration command u_i."""
+        msg = mav.MAVLink_set_position_target_local_ned_message(
+            msec(t), target, 1, mav.MAV_FRAME_LOCAL_NED, ACCEL_ONLY, 0, 0, 0, 0, 0, 0, *enu_to_ned(u), 0, 0
+        )
+        return self._pack(key, msg)
+
+    def reference(self, key: str, t: float, p: Any, v: Any, a: Any) -> bytes:
+        """POSITION_TARGET_LOCAL_NED: the virtual leader's p, v_ref, a_ref."""
+        msg = mav.MAVLink_position_target_local_ned_message(
+            msec(t), mav.MAV_FRAME_LOCAL_NED, 0, *enu_to_ned(p), *enu_to_ned(v), *enu_to_ned(a), 0, 0
+        )
+        return self._pack(key, msg)
+
+    def range(self, key: str, t: float, beam: str, distance: float | None, max_range: float) -> bytes:
+        """DISTANCE_SENSOR for one beam; 'nothing in range' is max_distance + 1 cm."""
+        top = round(max_range * 100)
+        cm = top + 1 if distance is None else min(round(distance * 100), top)
+        msg = mav.MAVLink_distance_sensor_message(
+            msec(t), 1, top, cm, mav.MAV_DISTANCE_SENSOR_LASER, 0, ORIENTATION[beam], 255
+        )
+        return self._pack(key, msg)
+
+    def scale(self, key: str, t: float, tick: int, s: Any, rate: Any, mode: str) -> bytes:
+        msg = mav.MAVLink_fcswarm_scale_message(
+            usec(t), tick, list(_swap(s)), list(_swap(rate)), MODES.index(mode) if mode in MODES else 0
+        )
+        return self._pack(key, msg)
+
+    def report(
+        self, key: str, t: float, tick: int, p: Any, ranges: dict[str, float | None] | None, error: float
+    ) -> bytes:
+        """FCSWARM_LEADER_REPORT; ``ranges`` ``None`` when there is no new sensor sample this tick."""
+        given = ranges or {}
+        values = [math.nan if given.get(b) is None else float(given[b]) for b in BEAMS]  # type: ignore[arg-type]
+        msg = mav.MAVLink_fcswarm_leader_report_message(
+            usec(t), tick, list(enu_to_ned(p)), values, error, int(ranges is not None)
+        )
+        return self._pack(key, msg)
+
+    def tick(self, key: str, t: float, tick: int) -> bytes:
+        return self._pack(key, mav.MAVLink_fcswarm_tick_message(usec(t), tick))
+
+    def heartbeat(self, key: str, active: bool = True) -> bytes:
+        msg = mav.MAVLink_heartbeat_message(
+            mav.MAV_TYPE_QUADROTOR,
+            mav.MAV_AUTOPILOT_INVALID,
+            0,
+            0,
+            mav.MAV_STATE_ACTIVE if active else mav.MAV_STATE_STANDBY,
+            3,
+        )
+        return self._pack(key, msg)
+
+
+def _swap(s: Any) -> tuple[float, float, float]:
+    """Per-axis factors follow the axis swap of ENU ↔ NED without the sign."""
+    x, y, z = (float(c) for c in s)
+    return y, x, z
+
+
+# -- decoding --------------------------------------------------------------------------------------
+
+_EXPECTED = {
+    "agent_state": "LOCAL_POSITION_NED_COV",
+    "body_state": "LOCAL_POSITION_NED_COV",
+    "agent_command": "SET_POSITION_TARGET_LOCAL_NED",
+    "reference": "POSITION_TARGET_LOCAL_NED",
+    "body_range": "DISTANCE_SENSOR",
+    "scale": "FCSWARM_SCALE",
+    "leader_report": "FCSWARM_LEADER_REPORT",
+    "tick": "FCSWARM_TICK",
+    "heartbeat": "HEARTBEAT",
+}
+
+
+@dataclass
+class Decoder:
+    """Decodes frames for one receiving process. Never raises; counts what it drops and what it lost."""
+
+    dropped: Counter[str] = field(default_factory=Counter)
+    received: Counter[str] = field(default_factory=Counter)
+    lost: Counter[str] = field(default_factory=Counter)
+    _last_seq: dict[str, int] = field(default_factory=dict)
+    _mav: Any = None
+
+    def __post_init__(self) -> None:
+        self._mav = mav.MAVLink(None)
+        self._mav.robust_parsing = False
+
+    def decode(self, key: str, kind: str, frame: bytes) -> Any:
+        """The sample a frame on ``key`` (of payload ``kind``) carries, or ``None`` if it is dropped."""
+        try:
+            msg = self._mav.decode(bytearray(frame))
+        except Exception:  # pymavlink raises MAVError, IndexError, struct.error … on garbage
+            self.dropped["undecodable"] += 1
+            return None
+        if msg is None or msg.get_msgId() < 0:
+            self.dropped["unknown message"] += 1
+            return None
+        if msg.get_type() != _EXPECTED.get(kind):
+            self.dropped["wrong type for key"] += 1
+            return None
+        try:
+            sample = _convert(kind, msg)
+        except (ValueError, KeyError, TypeError):
+            self.dropped["bad values"] += 1
+            return None
+        if sample is None:
+            self.dropped["non-finite values"] += 1
+            return None
+        seq = msg.get_seq()
+        last = self._last_seq.get(key)
+        if last is not None:
+            self.lost[key] += (seq - last - 1) % 256
+        self._last_seq[key] = seq
+        self.received[key] += 1
+        return sample
+
+    @property
+    def total_dropped(self) -> int:
+        return sum(self.dropped.values())
+
+
+def _finite(*values: Any) -> bool:
+    return all(math.isfinite(float(x)) for v in values for x in np.ravel(v))
+
+
+def _convert(kind: str, m: Any) -> Any:
+    sysid = m.get_srcSystem()
+    if kind in ("agent_state", "body_state"):
+        p, v, a = (m.x, m.y, m.z), (m.vx, m.vy, m.vz), (m.ax, m.ay, m.az)
+        if not _finite(p, v, a):
+            return None
+        return State(m.time_usec / 1e6, ned_to_enu(p), ned_to_enu(v), ned_to_enu(a), sysid)
+    if kind == "agent_command":
+        u = (m.afx, m.afy, m.afz)
+        if not _finite(u) or m.type_mask != ACCEL_ONLY:
+            return None
+        return Command(m.time_boot_ms / 1e3, ned_to_enu(u), sysid)
+    if kind == "reference":
+        p, v, a = (m.x, m.y, m.z), (m.vx, m.vy, m.vz), (m.afx, m.afy, m.afz)
+        if not _finite(p, v, a):
+            return None
+        return Reference(m.time_boot_ms / 1e3, ned_to_enu(p), ned_to_enu(v), ned_to_enu(a), sysid)
+    if kind == "body_range":
+        beam = _BEAM_OF[m.orientation]
+        distance = None if m.current_distance > m.max_distance else m.current_distance / 100.0
+        return Range(m.time_boot_ms / 1e3, beam, distance, sysid)
+    if kind == "scale":
+        if not _finite(m.scale, m.scale_rate) or min(m.scale) <= 0:
+            return None
+        return Scale(
+            m.time_usec / 1e6,
+            m.tick,
+            np.array(_swap(m.scale)),
+            np.array(_swap(m.scale_rate)),
+            MODES[m.mode],
+            sysid,
+        )
+    if kind == "leader_report":
+        if not _finite(m.position, m.formation_error) or any(math.isinf(r) for r in m.ranges):
+            return None
+        ranges = (
+            {b: (None if math.isnan(r) else float(r)) for b, r in zip(BEAMS, m.ranges, strict=True)}
+            if m.flags & 1
+            else None
+        )
+        return Report(
+            m.time_usec / 1e6, m.tick, ned_to_enu(m.position), ranges, float(m.formation_error), sysid
+        )
+    if kind == "tick":
+        return Tick(m.time_usec / 1e6, m.tick, sysid)
+    if kind == "heartbeat":
+        return m
+    raise KeyError(kind)

@@ -1,0 +1,69 @@
+"""The world process: integrates the bodies and casts the leaders' beams; it takes no part in control.
+
+Lockstep: it publishes every body's state for tick k (and, at sensor ticks, each leader's beam readings),
+waits for every agent's command for tick k, holds each command for one tick (exact step of eq. 1) and
+moves on. A command that does not arrive within the timeout is counted and the previous one held.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fcswarm.node import Node
+from simworld.bodies import hold_step
+from simworld.sensors import MultiRanger
+from simworld.world import World
+
+FIRST_TIMEOUT = 60.0
+TIMEOUT = 10.0
+
+
+def run(node: Node) -> int:
+    s = node.scenario
+    dt = s.bodies.dt
+    keys = node.keys
+    names = [a.name for a in s.agents]
+    leader_idx = [k for k, a in enumerate(s.agents) if a.role == "leader"]
+    ranger = MultiRanger(s.sensors, World.from_obstacles(s.obstacles), dt) if s.goal is not None else None
+    cmd_keys = [keys.agent_command(n) for n in names]
+    for key in cmd_keys:
+        node.subscribe(key, "agent_command")
+    node.announce()
+    p = np.array([a.position for a in s.agents], float)
+    v = np.array([a.velocity for a in s.agents], float)
+    a = np.zeros_like(p)
+    u = np.zeros_like(p)
+    box = node.mail.by_tick
+    ticks = round(s.run.duration / dt)
+    missed = 0
+    for k in range(ticks + 1):
+        t = k * dt
+        for i, name in enumerate(names):
+            key = keys.body_state(name)
+            node.publish(key, node.encoder.state(key, t, p[i], v[i], a[i]))
+        if ranger is not None and ranger.due(k):
+            readings = ranger.read(p[leader_idx])
+            for i, ranges in zip(leader_idx, readings, strict=True):
+                key = keys.body_range(names[i])
+                for beam, distance in ranges.items():
+                    node.publish(key, node.encoder.range(key, t, beam, distance, s.sensors.range))
+        node.publish(keys.tick, node.encoder.tick(keys.tick, t, k))
+        if not node.wait(
+            lambda k=k: all(k in box[key] for key in cmd_keys), FIRST_TIMEOUT if k == 0 else TIMEOUT
+        ):
+            if node.stop.is_set():
+                break
+            missed += 1
+            node.log.warning("tick %d: commands missing, holding the last ones", k)
+        with node.mail.cond:
+            for i, key in enumerate(cmd_keys):
+                if k in box[key]:
+                    u[i] = box[key][k].u
+        node.records.write({"k": k, "p": p.tolist(), "v": v.tolist(), "u": u.tolist()})
+        if k == ticks:
+            break
+        p, v, a = hold_step(p, v, a, u, dt, s.bodies.acceleration_lag)
+        if k % 100 == 0:
+            node.mail.forget_before(k - 2)
+    node.records.write({**node.summary(), "missed_ticks": missed})
+    return 0
