@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # fcswarm's developer entry point. Needs only python3 (3.11+); creates ./.venv on first use.
 #
-#   ./dev.sh run     set up, then run the main job: the Fig. 4 study on paper-sim (writes runs/...)
+#   ./dev.sh run     set up, then run the main job: experiment1 as separate processes (writes runs/...)
 #   ./dev.sh test    set up, then lint (ruff), format check, type check (mypy on fcswarm/) and pytest
 #   ./dev.sh bench   set up, then print the reference runner's throughput table
 #
@@ -29,7 +29,7 @@ cmd="${1:-}"
 case "$cmd" in
     run)
         setup
-        exec "$venv/bin/fcswarm" compare paper-sim "$@"
+        exec "$venv/bin/fcswarm" launch experiment1 "$@"
         ;;
     test)
         setup

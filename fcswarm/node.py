@@ -102,6 +102,8 @@ class Node:
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscribers: list[Any] = []
         self._last_heartbeat = 0.0
+        self.links_at_start = 0
+        """Peers linked to this session once every link was up (the mesh audit)."""
         self.log = logging.getLogger(f"fcswarm.{name}")
         self.records = Records(options.run_dir / "records" / f"{name}.msgpack")
 
@@ -162,6 +164,7 @@ class Node:
             if time.monotonic() > deadline:
                 raise FcswarmError(f"{self.name}: only {self.link_count()} of {self.options.links} links up")
             time.sleep(0.01)
+        self.links_at_start = self.link_count()
 
     def link_count(self) -> int:
         assert self.session is not None
@@ -200,7 +203,7 @@ class Node:
             "received": dict(self.decoder.received),
             "dropped": dict(self.decoder.dropped),
             "lost": dict(self.decoder.lost),
-            "links": self.link_count() if self.session is not None else 0,
+            "links": self.links_at_start,
         }
 
 

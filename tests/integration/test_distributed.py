@@ -1,0 +1,165 @@
+"""Distributed runs: real child processes, one Zenoh session each on loopback (multicast and gossip off,
+a per-run key prefix), linked only along the graph. What they must show: the same trajectory as the
+reference runner, and that every process heard exactly what the graph allows."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fcswarm.keys import AGENT, Keys
+from fcswarm.launch import launch
+from fcswarm.scenario import VIRTUAL_LEADER, load
+from fcswarm.trajectory import Trajectory
+from simworld.reference import ReferenceRunner
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def experiment1_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("exp1") / "run"
+    code, folder = launch(load("experiment1"), str(out))
+    return code, folder
+
+
+def test_distributed_experiment1_completes_the_mission(experiment1_run):
+    code, folder = experiment1_run
+    assert code == 0, (folder / "links.json").read_text()
+    m = json.loads((folder / "metrics.json").read_text())
+    assert m["goal_reached"] and m["collisions"] == 0
+    assert m["fraction_followers_inside_hull_after_T"] >= 0.99
+    assert m["acceleration_feedback"] == "delayed"
+    for name in ("fig9_trajectories.png", "fig11_errors.png", "trajectory.npz", "links.json"):
+        assert (folder / name).exists()
+
+
+def test_distributed_experiment1_equals_the_reference_tick_for_tick(experiment1_run):
+    _, folder = experiment1_run
+    s = load(str(folder / "scenario.toml"))
+    distributed = Trajectory.load(folder / "trajectory.npz")
+    reference = ReferenceRunner(s, wire=True).run()
+    assert distributed.p.shape == reference.p.shape
+    gap = float(np.abs(distributed.p - reference.p).max())
+    print(f"experiment1: max position difference distributed vs reference = {gap:.3g} m")
+    assert gap <= 1e-3
+    assert [e["mode"] for e in distributed.events] == [e["mode"] for e in reference.events]
+
+
+def _expected_heard(s, keys: Keys) -> dict[str, set[str]]:
+    expected: dict[str, set[str]] = {}
+    for a in s.agents:
+        heard = {keys.body_state(a.name)}
+        for src, dst, _ in s.directed_edges():
+            if dst == a.name:
+                heard.add(keys.reference if src == VIRTUAL_LEADER else keys.agent_state(src))
+        if a.role == "leader":
+            heard |= {keys.scale, keys.body_range(a.name)}
+        expected[AGENT.format(a.name)] = heard
+    expected["planner"] = {keys.leader_report(a.name) for a in s.leaders}
+    expected["world"] = {keys.agent_command(a.name) for a in s.agents}
+    return expected
+
+
+def test_every_process_heard_exactly_what_the_graph_allows(experiment1_run):
+    _, folder = experiment1_run
+    s = load(str(folder / "scenario.toml"))
+    links = json.loads((folder / "links.json").read_text())
+    keys = Keys(links["swarm"])
+    for process, heard in _expected_heard(s, keys).items():
+        audit = links["processes"][process]
+        assert set(audit["heard"]) == heard, process
+        assert not audit["dropped"] and not any(audit["lost"].values()), process
+    # the planner never hears a follower; the world hears no state at all
+    assert not any("/F" in k for k in links["processes"]["planner"]["heard"])
+
+
+def test_mesh_links_match_the_graph(experiment1_run):
+    _, folder = experiment1_run
+    s = load(str(folder / "scenario.toml"))
+    links = json.loads((folder / "links.json").read_text())["processes"]
+    for a in s.agents:
+        neighbours = {src for src, dst, _ in s.directed_edges() if dst == a.name and src != VIRTUAL_LEADER}
+        neighbours |= {dst for src, dst, _ in s.directed_edges() if src == a.name}
+        expected = len(neighbours) + 1 + (a.role == "leader") + 1  # graph, world, planner, launcher
+        assert links[AGENT.format(a.name)]["links"] == expected, a.name
+    assert links["planner"]["links"] == len(s.leaders) + 1
+    assert links["world"]["links"] == len(s.agents) + 1
+
+
+def test_parallel_runs_do_not_cross_talk(tmp_path):
+    env = {**os.environ, "PYTHONPATH": os.getcwd()}
+    outs = [tmp_path / f"run{k}" for k in range(2)]
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "fcswarm",
+                "launch",
+                "paper-sim",
+                "--set",
+                "run.duration=1.5",
+                "--set",
+                f"start.seed={k}",
+                "--out",
+                str(out),
+            ],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+        )
+        for k, out in enumerate(outs)
+    ]
+    for proc in procs:
+        stdout, _ = proc.communicate(timeout=240)
+        assert proc.returncode == 0, stdout.decode()
+    swarms = []
+    for out in outs:
+        links = json.loads((out / "links.json").read_text())
+        prefix = Keys(links["swarm"]).prefix
+        swarms.append(prefix)
+        for audit in links["processes"].values():
+            assert all(k.startswith(prefix + "/") for k in audit["heard"])
+        s = load(str(out / "scenario.toml"))
+        gap = np.abs(Trajectory.load(out / "trajectory.npz").p - ReferenceRunner(s, wire=True).run().p).max()
+        assert gap <= 1e-3
+    assert swarms[0] != swarms[1]
+
+
+def test_launch_refuses_what_this_version_cannot_do(fcswarm, tmp_path):
+    r = fcswarm("launch", "paper-sim", "--profile", "router", "--out", str(tmp_path / "r"))
+    assert r.code == 2 and "only the mesh profile is available" in r.err
+    r = fcswarm("launch", "paper-sim", "--set", "agents.L1.id=300", "--out", str(tmp_path / "r2"))
+    assert r.code == 2 and "id 300 cannot be a MAVLink system id" in r.err
+
+
+def test_spawned_roles_answer_help():
+    env = {**os.environ, "PYTHONPATH": os.getcwd()}
+    for module in ("agent", "planner", "simworld"):
+        proc = subprocess.run(
+            [sys.executable, "-m", module, "--help"], env=env, capture_output=True, text=True, timeout=60
+        )
+        assert proc.returncode == 0 and "--swarm" in proc.stdout, module
+
+
+def test_a_process_with_a_bad_scenario_fails_cleanly(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("schema = 1\n")
+    env = {**os.environ, "PYTHONPATH": os.getcwd()}
+    proc = subprocess.run(
+        [sys.executable, "-m", "agent", str(bad), "--name", "L1", "--swarm", "x", "--run-dir", str(tmp_path)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert proc.stderr.strip().startswith("fcswarm: error: bad.toml:")
+    assert Path(tmp_path).exists()

@@ -1,0 +1,176 @@
+"""The MAVLink wire: frames round-trip, frames convert ENU <-> NED only here, bad frames are dropped and
+counted, never raised, and the committed dialect module is what mavgen makes of fcswarm.xml."""
+
+from __future__ import annotations
+
+import random
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fcswarm.dialect import MODULE, generate
+from fcswarm.dialect import fcswarm_v20 as mav
+from fcswarm.keys import Keys
+from fcswarm.wire import Decoder, Encoder, enu_to_ned, ned_to_enu, quantise
+
+
+def test_enu_to_ned_with_known_directions():
+    assert enu_to_ned([1, 0, 0]) == (0.0, 1.0, -0.0)  # east is NED's y
+    assert enu_to_ned([0, 1, 0]) == (1.0, 0.0, -0.0)  # north is NED's x
+    assert enu_to_ned([0, 0, 1]) == (0.0, 0.0, -1.0)  # up is minus down
+    np.testing.assert_array_equal(ned_to_enu(enu_to_ned([1.5, -2.0, 0.25])), [1.5, -2.0, 0.25])
+
+
+def test_state_frame_is_ned_on_the_wire_and_enu_after_decoding():
+    enc = Encoder(7)
+    frame = enc.state("k", 1.25, [1.0, 2.0, 3.0], [0.1, 0.2, 0.3], [0.0, 0.0, -9.81])
+    raw = mav.MAVLink(None).decode(bytearray(frame))
+    assert (raw.x, raw.y, raw.z) == (2.0, 1.0, -3.0)  # north = ENU y, east = ENU x, down = -up
+    assert raw.get_srcSystem() == 7 and raw.get_type() == "LOCAL_POSITION_NED_COV"
+    s = Decoder().decode("k", "agent_state", frame)
+    np.testing.assert_array_equal(s.p, [1.0, 2.0, 3.0])
+    np.testing.assert_array_equal(s.v, quantise([0.1, 0.2, 0.3]))  # float32 on the wire
+    assert s.t == 1.25 and s.sysid == 7
+
+
+def test_every_message_round_trips():
+    enc, dec = Encoder(3), Decoder()
+    cmd = dec.decode("c", "agent_command", enc.command("c", 2.0, [0.5, -0.25, 0.125], 3))
+    np.testing.assert_array_equal(cmd.u, [0.5, -0.25, 0.125])
+    ref = dec.decode("r", "reference", enc.reference("r", 0.5, [1, 2, 3], [0.25, 0, 0], [0, 0.5, 0]))
+    np.testing.assert_array_equal(ref.p, [1, 2, 3])
+    np.testing.assert_array_equal(ref.a, [0, 0.5, 0])
+    rng = dec.decode("b", "body_range", enc.range("b", 0.1, "left", 1.234, 4.0))
+    assert (rng.beam, rng.distance) == ("left", 1.23)  # whole centimetres
+    assert dec.decode("b", "body_range", enc.range("b", 0.1, "up", None, 4.0)).distance is None
+    sc = dec.decode("s", "scale", enc.scale("s", 1.0, 100, [1.0, 0.5, 0.25], [0, -0.04, 0], "shrink"))
+    np.testing.assert_allclose(sc.scale, [1.0, 0.5, 0.25])
+    np.testing.assert_allclose(sc.rate, [0, -0.04, 0], atol=1e-8)
+    assert sc.mode == "shrink" and sc.tick == 100
+    rep = dec.decode("p", "leader_report", enc.report("p", 1.0, 100, [1, 2, 3], {"front": 1.5}, 0.05))
+    assert rep.ranges["front"] == 1.5 and rep.ranges["left"] is None
+    assert dec.decode("p", "leader_report", enc.report("p", 1.01, 101, [1, 2, 3], None, 0.05)).ranges is None
+    assert dec.decode("t", "tick", enc.tick("t", 0.5, 50)).tick == 50
+    assert dec.total_dropped == 0
+
+
+def test_sequence_numbers_are_per_key_and_reveal_loss():
+    enc, dec = Encoder(1), Decoder()
+    frames = [enc.state("a", k * 0.01, [0, 0, 0], [0, 0, 0], [0, 0, 0]) for k in range(300)]
+    other = [enc.state("b", k * 0.01, [0, 0, 0], [0, 0, 0], [0, 0, 0]) for k in range(5)]
+    for k, f in enumerate(frames):
+        if k % 10 != 3:  # drop every tenth frame on key a
+            dec.decode("a", "agent_state", f)
+    for f in other:
+        dec.decode("b", "agent_state", f)
+    assert dec.lost["a"] == 30 and dec.lost["b"] == 0  # a's gaps, b's counter is its own
+
+
+def test_wrong_type_and_non_finite_values_are_dropped_and_counted():
+    enc, dec = Encoder(2), Decoder()
+    assert dec.decode("k", "agent_command", enc.state("k", 0.0, [0, 0, 0], [0, 0, 0], [0, 0, 0])) is None
+    assert dec.decode("k", "agent_state", enc.state("k", 0.0, [np.nan, 0, 0], [0, 0, 0], [0, 0, 0])) is None
+    assert dec.decode("k", "agent_state", enc.state("k", 0.0, [0, 0, 0], [np.inf, 0, 0], [0, 0, 0])) is None
+    assert dec.decode("k", "agent_state", b"") is None
+    assert dec.dropped == {"wrong type for key": 1, "non-finite values": 2, "undecodable": 1}
+
+
+def _valid_frames() -> list[tuple[str, bytes]]:
+    enc = Encoder(9)
+    return [
+        ("agent_state", enc.state("k", 1.0, [1, 2, 3], [0.1, 0.2, 0.3], [0, 0, 1])),
+        ("agent_command", enc.command("k", 1.0, [0.1, 0.2, 0.3], 9)),
+        ("reference", enc.reference("k", 1.0, [1, 2, 3], [0, 0, 0], [0, 0, 0])),
+        ("body_range", enc.range("k", 1.0, "front", 2.0, 4.0)),
+        ("scale", enc.scale("k", 1.0, 10, [1, 1, 1], [0, 0, 0], "seek")),
+        ("leader_report", enc.report("k", 1.0, 10, [1, 2, 3], {"front": 1.0}, 0.1)),
+        ("tick", enc.tick("k", 1.0, 100)),
+    ]
+
+
+KINDS = [
+    "agent_state",
+    "agent_command",
+    "reference",
+    "body_range",
+    "scale",
+    "leader_report",
+    "tick",
+    "heartbeat",
+]
+
+
+def test_decoder_fuzz_100k_random_and_mutated_frames_never_raise():
+    rng = random.Random(1234)
+    dec = Decoder()
+    valid = _valid_frames()
+    cases = 0
+    for _ in range(100_000):
+        _, frame = valid[rng.randrange(len(valid))]
+        buf = bytearray(frame)
+        choice = rng.random()
+        if choice < 0.45:  # flip a few bytes
+            for _ in range(rng.randint(1, 4)):
+                buf[rng.randrange(len(buf))] = rng.randrange(256)
+        elif choice < 0.6:  # truncate or extend
+            buf = (
+                buf[: rng.randrange(len(buf) + 1)]
+                if rng.random() < 0.5
+                else buf + bytes(rng.randrange(256) for _ in range(rng.randint(1, 40)))
+            )
+        elif choice < 0.8:  # pure noise
+            buf = bytearray(rng.randrange(256) for _ in range(rng.randint(0, 300)))
+        # else: the valid frame on a random key kind (wrong type for most)
+        sample = dec.decode("fuzz", rng.choice(KINDS), bytes(buf))
+        cases += 1
+        assert sample is None or hasattr(sample, "sysid") or hasattr(sample, "get_type")
+    assert cases == 100_000
+    assert dec.total_dropped > 80_000  # nearly everything mutated is rejected, and counted
+    assert set(dec.dropped) <= {
+        "undecodable",
+        "unknown message",
+        "wrong type for key",
+        "non-finite values",
+        "bad values",
+    }
+
+
+@settings(max_examples=2000, deadline=None)
+@given(st.binary(max_size=300), st.sampled_from(KINDS))
+def test_decoder_survives_arbitrary_bytes(data, kind):
+    dec = Decoder()
+    dec.decode("h", kind, data)
+    assert dec.total_dropped + sum(dec.received.values()) == 1
+
+
+def test_committed_dialect_module_is_what_mavgen_generates(tmp_path):
+    out = tmp_path / "fcswarm_v20.py"
+    generate(out)
+    assert out.read_bytes() == MODULE.read_bytes(), "run 'python -m fcswarm.dialect' and commit the result"
+
+
+def test_dialect_ids_are_private():
+    for msg_id in (
+        mav.MAVLINK_MSG_ID_FCSWARM_TICK,
+        mav.MAVLINK_MSG_ID_FCSWARM_SCALE,
+        mav.MAVLINK_MSG_ID_FCSWARM_LEADER_REPORT,
+    ):
+        assert 60100 <= msg_id <= 65535
+
+
+def test_keys_are_under_the_swarm_prefix_and_classified():
+    keys = Keys("run-1")
+    assert keys.agent_state("L1") == "fcswarm/run-1/agent/L1/state"
+    assert keys.kind(keys.agent_state("L1")) == "agent_state"
+    assert keys.kind(keys.body_range("L1")) == "body_range"
+    assert keys.kind(keys.scale) == "scale"
+    assert keys.kind(keys.heartbeat("planner")) == "heartbeat"
+    assert Keys("run-2").agent_state("L1") != keys.agent_state("L1")
+
+
+@pytest.mark.parametrize("sysid", [0, 256])
+def test_sysid_range(sysid):
+    with pytest.raises(ValueError, match="system id"):
+        Encoder(sysid)
