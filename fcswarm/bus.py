@@ -72,6 +72,8 @@ class Mailbox:
         self.by_tick: dict[str, dict[int, Any]] = defaultdict(dict)
         self.latest: dict[str, Any] = {}
         self.heard: set[str] = set()
+        self.bytes = 0
+        """Payload bytes received on all subscribed keys."""
 
     def tick_of(self, t: float) -> int:
         return round(t / self.dt)
@@ -84,6 +86,7 @@ class Mailbox:
             frame = sample.payload.to_bytes()
             with self.cond:
                 self.heard.add(str(sample.key_expr))
+                self.bytes += len(frame)
                 decoded = self.decoder.decode(key, kind, frame)
                 if decoded is None:
                     return

@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -124,6 +125,13 @@ def build_parser() -> argparse.ArgumentParser:
         default="3,6,12",
         help="neighbour counts for the edge sweep at the largest size (default 3,6,12; '' to skip)",
     )
+    p.add_argument(
+        "--distributed",
+        action="store_true",
+        help="instead: launch experiment1 and paper-sim as processes and report real-time factor, bytes on "
+        "the wire and CPU, next to the reference runner",
+    )
+    p.add_argument("--out", default="runs/bench", help="where --distributed writes its run folders")
     p = sub.add_parser(
         "launch",
         help="run a scenario as separate processes over Zenoh (one per agent, a planner, a world)",
@@ -142,6 +150,26 @@ def build_parser() -> argparse.ArgumentParser:
         "--clock", choices=("lockstep", "wall"), default="lockstep", help="clock (default lockstep)"
     )
     p.add_argument("--out", help="run folder to write (must be new or empty; default runs/NAME-launch-TIME)")
+
+    p = sub.add_parser(
+        "plan",
+        help="prepare a run folder and print the command of every process (for deploy/spawn.sh)",
+        description="Write the resolved scenario into a new run folder and print, one per line, "
+        "'NAME<TAB>COMMAND' for the world, the planner and every agent of a mesh-profile lockstep run. "
+        "Run them in any order, on one machine or several (loopback endpoints here); then 'fcswarm "
+        "collect RUN_DIR' writes metrics and plots.",
+    )
+    _scenario_args(p)
+    p.add_argument("--run-dir", required=True, help="the run folder to create (must be new or empty)")
+    p.add_argument("--swarm", help="swarm name, the key prefix (default: derived from the folder)")
+
+    p = sub.add_parser(
+        "collect",
+        help="write metrics, plots and links.json of a run started with 'fcswarm plan'",
+        description="Assemble the records of a run folder prepared by 'fcswarm plan' once its processes "
+        "have exited. Exit 1 if the mission failed.",
+    )
+    p.add_argument("run_dir", help="the run folder")
 
     for role, text in (
         ("agent", "one agent process: hears its in-neighbours, commands its body"),
@@ -176,6 +204,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             "compare": _compare,
             "bench": _bench,
             "launch": _launch,
+            "plan": _plan,
+            "collect": _collect,
             "agent": _process,
             "planner": _process,
             "world": _process,
@@ -353,6 +383,58 @@ def _launch(args: argparse.Namespace) -> int:
     return code
 
 
+def _plan(args: argparse.Namespace) -> int:
+    import shlex
+    from pathlib import Path
+
+    from fcswarm.keys import valid_swarm_name
+    from fcswarm.mesh import command, make_plan
+    from fcswarm.runfolder import new_folder, write_json
+    from fcswarm.scenario import to_toml
+    from fcswarm.topology import analyse
+
+    s = _load(args).with_controller(acceleration_feedback="delayed")
+    analyse(s)
+    folder = new_folder(args.run_dir, "unused")
+    swarm = args.swarm or "".join(c if c.isalnum() or c in "-_" else "-" for c in Path(folder).name)[:64]
+    if not valid_swarm_name(swarm):
+        raise FcswarmError(f"--swarm {swarm!r}: use 1-64 letters, digits, '-' or '_'")
+    path = folder / "scenario.toml"
+    path.write_text(to_toml(s), encoding="utf-8")
+    (folder / "logs").mkdir(exist_ok=True)
+    plan = make_plan(s, monitored=False)
+    write_json(folder / "plan.json", {"swarm": swarm, "processes": list(plan.processes)})
+    for name in plan.processes:
+        print(f"{name}\t{shlex.join(command(plan, name, path, swarm, folder, 'lockstep'))}")
+    return 0
+
+
+def _collect(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from fcswarm.launch import collect
+
+    folder = Path(args.run_dir)
+    try:
+        plan = json.loads((folder / "plan.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        raise FcswarmError(
+            f"{folder}: not a run folder made by 'fcswarm plan' (no readable plan.json)"
+        ) from None
+    s = load(str(folder / "scenario.toml"))
+    codes: dict[str, int | None] = {p: None for p in plan["processes"]}
+    code = collect(
+        s,
+        folder,
+        tuple(plan["processes"]),
+        plan["swarm"],
+        codes,
+        extra={"profile": "mesh", "clock": "lockstep"},
+    )
+    _summary(json.loads((folder / "metrics.json").read_text(encoding="utf-8")), folder)
+    return code
+
+
 def _process(args: argparse.Namespace) -> int:
     import logging
     from pathlib import Path
@@ -407,6 +489,11 @@ def _process(args: argparse.Namespace) -> int:
 def _bench(args: argparse.Namespace) -> int:
     from simworld import bench
 
+    if args.distributed:
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        for line in bench.distributed_table(("experiment1", "paper-sim"), f"{args.out}/{stamp}"):
+            print(line, flush=True)
+        return 0
     try:
         sizes = tuple(int(x) for x in args.sizes.split(",") if x.strip())
         sweep = tuple(int(x) for x in args.neighbours.split(",") if x.strip())

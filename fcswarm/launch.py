@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import resource
 import secrets
 import signal
 import subprocess
@@ -52,6 +53,8 @@ def launch(s: Scenario, out: str | None, clock: str = "lockstep", profile: str =
     keys = Keys(swarm)
     plan = make_plan(s)
     (folder / "logs").mkdir()
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu_before = usage.ru_utime + usage.ru_stime
     children: dict[str, subprocess.Popen[bytes]] = {}
     alive: set[str] = set()
     last_tick = [-1]
@@ -114,19 +117,50 @@ def launch(s: Scenario, out: str | None, clock: str = "lockstep", profile: str =
             bar.close()
             _stop_all(children)
     codes = {n: c.returncode for n, c in children.items()}
-    tr, links = assemble(s, folder, plan.processes, interrupted)
+    cpu = resource.getrusage(resource.RUSAGE_CHILDREN)
+    extra = {
+        "profile": profile,
+        "clock": clock,
+        "cpu_seconds_children": cpu.ru_utime + cpu.ru_stime - cpu_before,
+    }
+    code = collect(s, folder, plan.processes, swarm, codes, interrupted, extra)
+    return code, folder
+
+
+def collect(
+    s: Scenario,
+    folder: Path,
+    processes: tuple[str, ...],
+    swarm: str,
+    codes: dict[str, int | None],
+    interrupted: bool = False,
+    extra: dict[str, Any] | None = None,
+) -> int:
+    """Turn the processes' records into the run folder's trajectory, metrics, plots and links.json;
+    the exit code: 0, 1 if a process or the mission failed, 130 if interrupted."""
+    tr, links = assemble(s, folder, processes, interrupted)
     write_json(folder / "links.json", {**links, "exit_codes": codes, "swarm": swarm})
     m = metrics.compute(s, tr)
-    m["distributed"] = {"profile": profile, "clock": clock, "processes": len(children), "exit_codes": codes}
+    world = [r for r in read_records(folder / "records" / "world.msgpack") if "wall" in r]
+    wall = world[-1]["wall"] - world[0]["wall"] if len(world) > 1 else None
+    received = sum(int(p.get("bytes_received", 0)) for p in links["processes"].values())
+    m["distributed"] = {
+        **(extra or {}),
+        "processes": len(codes),
+        "exit_codes": codes,
+        "wall_seconds": wall,
+        "real_time_factor": (tr.t[-1] / wall) if wall else None,
+        "bytes_per_agent_per_tick": received / (len(s.agents) * max(1, len(tr.t))),
+    }
     write_run(folder, s, tr, m)
     if interrupted:
-        return 130, folder
-    child_failed = any(code != 0 for code in codes.values())
+        return 130
+    child_failed = any(code not in (0, None) for code in codes.values())  # None: not known here
     if s.goal is not None:
         mission_failed = not m["goal_reached"] or m["collisions"] > 0
     else:
         mission_failed = m["reached_T"] and not m["followers_inside_hull_T"]
-    return (1 if child_failed or mission_failed else 0), folder
+    return 1 if child_failed or mission_failed else 0
 
 
 def _wait_all(children: dict[str, subprocess.Popen[bytes]], grace: float) -> None:

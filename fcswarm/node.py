@@ -204,6 +204,7 @@ class Node:
             "dropped": dict(self.decoder.dropped),
             "lost": dict(self.decoder.lost),
             "links": self.links_at_start,
+            "bytes_received": self.mail.bytes,
         }
 
 

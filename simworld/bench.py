@@ -78,3 +78,36 @@ def table(sizes: tuple[int, ...], neighbour_sweep: tuple[int, ...], sweep_agents
                     f"| {k} | {r.edges} | {fb} | {r.agent_steps_per_second:,.0f} | "
                     f"{r.nanoseconds_per_edge_step:.1f} |"
                 )
+
+
+def distributed_table(scenarios: tuple[str, ...], out_root: str) -> Iterator[str]:
+    """Lines of the distributed benchmark: each scenario launched as processes (lockstep, mesh) and run
+    in the reference runner (delayed feedback, wire rounding) for the baseline."""
+    from fcswarm.launch import launch
+    from fcswarm.scenario import load
+
+    yield (
+        f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; "
+        "lockstep clock, mesh profile, loopback"
+    )
+    yield ""
+    yield (
+        "| scenario | agent processes | ticks | wall [s] | real-time factor | reference [s] | "
+        "distributed / reference | bytes per agent per tick | CPU s per process |"
+    )
+    yield "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"
+    for name in scenarios:
+        s = load(name)
+        code, folder = launch(s, f"{out_root}/{name}")
+        import json
+
+        d = json.loads((folder / "metrics.json").read_text())["distributed"]
+        start = time.perf_counter()
+        ReferenceRunner(s.with_controller(acceleration_feedback="delayed"), wire=True).run()
+        ref = time.perf_counter() - start
+        ticks = round(s.run.duration / s.bodies.dt) + 1
+        yield (
+            f"| {name} | {len(s.agents)} | {ticks} | {d['wall_seconds']:.1f} | {d['real_time_factor']:.2f} | "
+            f"{ref:.2f} | {d['wall_seconds'] / ref:.0f}× | {d['bytes_per_agent_per_tick']:.0f} | "
+            f"{d['cpu_seconds_children'] / d['processes']:.1f} |" + ("" if code == 0 else f" (exit {code})")
+        )

@@ -7,6 +7,8 @@ moves on. A command that does not arrive within the timeout is counted and the p
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from fcswarm.node import Node
@@ -59,7 +61,9 @@ def run(node: Node) -> int:
             for i, key in enumerate(cmd_keys):
                 if k in box[key]:
                     u[i] = box[key][k].u
-        node.records.write({"k": k, "p": p.tolist(), "v": v.tolist(), "u": u.tolist()})
+        node.records.write(
+            {"k": k, "p": p.tolist(), "v": v.tolist(), "u": u.tolist(), "wall": time.monotonic()}
+        )
         if k == ticks:
             break
         p, v, a = hold_step(p, v, a, u, dt, s.bodies.acceleration_lag)

@@ -163,3 +163,22 @@ def test_a_process_with_a_bad_scenario_fails_cleanly(tmp_path):
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert proc.stderr.strip().startswith("fcswarm: error: bad.toml:")
     assert Path(tmp_path).exists()
+
+
+def test_spawn_script_starts_the_same_processes_and_collects_the_run(tmp_path):
+    """deploy/spawn.sh prints and starts every process by hand (no launcher), then collects the run."""
+    out = tmp_path / "spawned"
+    env = {**os.environ, "PYTHONPATH": os.getcwd(), "FCSWARM": f"{sys.executable} -m fcswarm"}
+    proc = subprocess.run(
+        ["bash", "deploy/spawn.sh", "paper-sim", str(out), "--set", "run.duration=1"],
+        env=env, capture_output=True, text=True, timeout=240,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    printed = [line for line in proc.stdout.splitlines() if " -m fcswarm " in line]
+    assert len(printed) == 2 + 16  # world, planner, 16 agents, each command shown before it runs
+    assert all("-l tcp/127.0.0.1:" in line for line in printed)
+    s = load(str(out / "scenario.toml"))
+    gap = np.abs(Trajectory.load(out / "trajectory.npz").p - ReferenceRunner(s, wire=True).run().p).max()
+    assert gap <= 1e-3
+    links = json.loads((out / "links.json").read_text())["processes"]
+    assert links["world"]["links"] == 16  # no launcher: agents only
