@@ -6,7 +6,8 @@ Profiles (DESIGN §4):
             scouting off; it dials only the processes it shares a link with (a graph edge, a leader and
             the planner, an agent and its body). Zenoh ≥ 1.9 peers never relay, so data cannot reach a
             process that has no link to its source.
-``router``  every process is a client of one router (``fcswarm router``); to come.
+``router``  every process is a client of one router (``fcswarm router``: a Python session in router
+            mode, so no external binary is needed; or zenohd in a container).
 
 Callbacks only decode a frame and store the sample (they never block Zenoh's threads); the main loop
 waits on the mailbox's condition for what a tick needs.
@@ -15,6 +16,7 @@ waits on the mailbox's condition for what a tick needs.
 from __future__ import annotations
 
 import json
+import re
 import socket
 import threading
 from collections import defaultdict
@@ -23,6 +25,7 @@ from typing import Any
 
 import zenoh
 
+from fcswarm.errors import FcswarmError
 from fcswarm.wire import Decoder
 
 LEASE_MS = 1000
@@ -30,13 +33,15 @@ LEASE_MS = 1000
 
 
 def config(listen: list[str], connect: list[str], mode: str = "peer") -> zenoh.Config:
-    """A loopback-only session config: explicit endpoints, no multicast, no gossip, fast reconnects."""
+    """A session config with explicit endpoints only: no multicast, no gossip, fast reconnects. The
+    launcher and the tests use loopback endpoints only; deployments name their hosts."""
     for endpoint in [*listen, *connect]:
-        if not endpoint.startswith(("tcp/127.", "tcp/localhost:")):
-            raise ValueError(f"endpoint {endpoint!r} is not on loopback")
+        if not re.fullmatch(r"tcp/[A-Za-z0-9_.\-\[\]:]+:\d+", endpoint):
+            raise FcswarmError(f"endpoint {endpoint!r}: expected tcp/HOST:PORT")
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(mode))
-    c.insert_json5("listen/endpoints", json.dumps(listen))
+    if mode != "client":
+        c.insert_json5("listen/endpoints", json.dumps(listen))
     c.insert_json5("connect/endpoints", json.dumps(connect))
     c.insert_json5("connect/timeout_ms", json.dumps(-1))
     c.insert_json5(

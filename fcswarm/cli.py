@@ -181,12 +181,32 @@ def build_parser() -> argparse.ArgumentParser:
         if role == "agent":
             p.add_argument("--name", required=True, help="the agent's name in the scenario")
         p.add_argument("--swarm", required=True, help="the run's swarm name (the key prefix)")
+        p.add_argument("-m", "--mode", choices=("peer", "client"), default="peer", help="Zenoh session mode")
         p.add_argument("-l", "--listen", action="append", default=[], help="Zenoh endpoint to listen on")
         p.add_argument("-e", "--connect", action="append", default=[], help="Zenoh endpoint to connect to")
         p.add_argument("--links", type=int, default=0, help="links to wait for before starting")
         p.add_argument("--peers", default="", help="comma-separated processes whose liveliness to wait for")
         p.add_argument("--run-dir", required=True, help="the run folder (records and logs)")
         p.add_argument("--clock", choices=("lockstep", "wall"), default="lockstep")
+    p = sub.add_parser(
+        "compose",
+        help="write a docker-compose file for the router profile (one service per process)",
+        description="Write into a new folder docker-compose.yml (router profile, lockstep: the "
+        "eclipse/zenoh router image and one fcswarm service per process built from deploy/Dockerfile), the "
+        "resolved scenario and plan.json. 'docker compose up' there runs the mission; 'fcswarm collect "
+        "FOLDER' then writes metrics and plots.",
+    )
+    _scenario_args(p)
+    p.add_argument("--out", help="folder to write (must be new or empty; default runs/NAME-compose-TIME)")
+
+    p = sub.add_parser(
+        "router",
+        help="a Zenoh router for the router profile (a Python session in router mode; no zenohd needed)",
+        description="Run a Zenoh router until SIGINT/SIGTERM: multicast and gossip scouting off, listening "
+        "on the given endpoint. Every process of a router-profile run is its client.",
+    )
+    p.add_argument("-l", "--listen", action="append", default=[], help="endpoint, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--swarm", help="declare the liveliness token alive/router under this swarm's prefix")
     return parser
 
 
@@ -205,6 +225,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             "bench": _bench,
             "launch": _launch,
             "plan": _plan,
+            "router": _router,
+            "compose": _compose,
             "collect": _collect,
             "agent": _process,
             "planner": _process,
@@ -383,6 +405,39 @@ def _launch(args: argparse.Namespace) -> int:
     return code
 
 
+def _compose(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from fcswarm.compose import compose
+
+    folder = compose(_load(args), args.out, Path.cwd())
+    compose_file = folder / "docker-compose.yml"
+    print(f"wrote {compose_file}; run 'docker compose up' there, then 'fcswarm collect {folder}'")
+    return 0
+
+
+def _router(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    import zenoh
+
+    from fcswarm import bus
+    from fcswarm.keys import Keys
+
+    listen = [e for item in args.listen for e in item.split(",") if e] or ["tcp/127.0.0.1:7447"]
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    with zenoh.open(bus.config(listen, [], mode="router")) as session:
+        token = session.liveliness().declare_token(Keys(args.swarm).alive("router")) if args.swarm else None
+        print(f"fcswarm router listening on {', '.join(listen)}", flush=True)
+        stop.wait()
+        if token is not None:
+            token.undeclare()  # type: ignore[no-untyped-call]
+    return 0
+
+
 def _plan(args: argparse.Namespace) -> int:
     import shlex
     from pathlib import Path
@@ -456,6 +511,7 @@ def _process(args: argparse.Namespace) -> int:
         links=args.links,
         run_dir=Path(args.run_dir),
         clock=args.clock,
+        mode=args.mode,
         peers=parse_list([args.peers]),
     )
     if args.command == "agent":

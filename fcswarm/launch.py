@@ -25,7 +25,7 @@ import zenoh
 from fcswarm import bus, metrics
 from fcswarm.errors import FcswarmError
 from fcswarm.keys import AGENT, PLANNER, WORLD, Keys
-from fcswarm.mesh import LAUNCHER, command, make_plan
+from fcswarm.mesh import LAUNCHER, ROUTER, command, make_plan
 from fcswarm.node import read_records
 from fcswarm.progress import Progress
 from fcswarm.runfolder import new_folder, write_json, write_run
@@ -40,8 +40,6 @@ STOP_GRACE = 10.0
 
 def launch(s: Scenario, out: str | None, clock: str = "lockstep", profile: str = "mesh") -> tuple[int, Path]:
     """Run the scenario as separate processes; returns (exit code, run folder)."""
-    if profile != "mesh":
-        raise FcswarmError(f"--profile {profile}: only the mesh profile is available in this version")
     if clock != "lockstep":
         raise FcswarmError(f"--clock {clock}: only the lockstep clock is available in this version")
     analyse(s)
@@ -51,7 +49,7 @@ def launch(s: Scenario, out: str | None, clock: str = "lockstep", profile: str =
     scenario_path.write_text(to_toml(s), encoding="utf-8")
     swarm = f"{s.name}-{os.getpid()}-{secrets.token_hex(3)}"
     keys = Keys(swarm)
-    plan = make_plan(s)
+    plan = make_plan(s, profile=profile)
     (folder / "logs").mkdir()
     usage = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu_before = usage.ru_utime + usage.ru_stime
@@ -72,7 +70,21 @@ def launch(s: Scenario, out: str | None, clock: str = "lockstep", profile: str =
         if tick is not None:
             last_tick[0] = tick.tick
 
-    conf = bus.config([plan.endpoint(LAUNCHER)], [plan.endpoint(p) for p in plan.dials(LAUNCHER)])
+    def spawn(name: str) -> None:
+        log = (folder / "logs" / f"{name}.log").open("wb")
+        children[name] = subprocess.Popen(
+            command(plan, name, scenario_path, swarm, folder, clock),
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+        )
+
+    if profile == "router":  # the launcher is a client too: its open() returns once the router is up
+        spawn(ROUTER)
+        conf = bus.config([], [plan.endpoint(ROUTER)], mode="client")
+    else:
+        conf = bus.config([plan.endpoint(LAUNCHER)], [plan.endpoint(p) for p in plan.dials(LAUNCHER)])
     bar = Progress(f"{s.name} ({len(plan.processes) - 1} processes)", s.run.duration)
     interrupted = False
     with zenoh.open(conf) as session:
@@ -80,16 +92,8 @@ def launch(s: Scenario, out: str | None, clock: str = "lockstep", profile: str =
         session.declare_subscriber(keys.tick, on_tick)
         try:
             for name in plan.processes:
-                if name == LAUNCHER:
-                    continue
-                log = (folder / "logs" / f"{name}.log").open("wb")
-                children[name] = subprocess.Popen(
-                    command(plan, name, scenario_path, swarm, folder, clock),
-                    stdout=log,
-                    stderr=subprocess.STDOUT,
-                    stdin=subprocess.DEVNULL,
-                    start_new_session=True,
-                )
+                if name not in (LAUNCHER, *children):
+                    spawn(name)
             expected = {p for p in plan.processes if p != LAUNCHER}
             deadline = time.monotonic() + START_TIMEOUT
             with cond:
@@ -110,13 +114,13 @@ def launch(s: Scenario, out: str | None, clock: str = "lockstep", profile: str =
                 if any(c.poll() not in (None, 0) for c in children.values()):
                     break
                 time.sleep(0.05)
-            _wait_all(children, STOP_GRACE)
+            _wait_all({n: c for n, c in children.items() if n != ROUTER}, STOP_GRACE)
         except KeyboardInterrupt:
             interrupted = True
         finally:
             bar.close()
             _stop_all(children)
-    codes = {n: c.returncode for n, c in children.items()}
+    codes = {n: c.returncode for n, c in children.items() if n != ROUTER}
     cpu = resource.getrusage(resource.RUSAGE_CHILDREN)
     extra = {
         "profile": profile,
@@ -188,7 +192,9 @@ def assemble(
     s: Scenario, folder: Path, processes: tuple[str, ...], interrupted: bool
 ) -> tuple[Trajectory, dict[str, Any]]:
     """Build the run's trajectory from the processes' records, and their receive audits."""
-    records = {p: read_records(folder / "records" / f"{p}.msgpack") for p in processes if p != LAUNCHER}
+    records = {
+        p: read_records(folder / "records" / f"{p}.msgpack") for p in processes if p not in (LAUNCHER, ROUTER)
+    }
     world = [r for r in records[WORLD] if "k" in r]
     planner = [r for r in records[PLANNER] if "k" in r]
     agents = {a.name: {r["k"]: r for r in records[AGENT.format(a.name)] if "k" in r} for a in s.agents}

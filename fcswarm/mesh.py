@@ -1,7 +1,11 @@
-"""The mesh profile's plan: which processes a scenario needs, which links they hold, and the command
-line of each. "The network is the graph" (DESIGN §4): a link exists only for a graph edge between two
+"""The plan of a distributed run: which processes a scenario needs, which of them talk to each other,
+how they are linked, and the command line of each.
+
+``mesh`` profile, "the network is the graph" (DESIGN §4): a link exists only for a graph edge between two
 agents, a leader and the planner, an agent and the world, and (for monitoring only) the launcher and
 each process; every process listens on its own loopback port and the lower-ranked end of a link dials.
+``router`` profile: every process is a client of one router (``fcswarm router``, or zenohd in a
+container); the same processes talk to each other, but the links all go through the router.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ from fcswarm.keys import AGENT, PLANNER, WORLD
 from fcswarm.scenario import VIRTUAL_LEADER, Scenario
 
 LAUNCHER = "launcher"
+ROUTER = "router"
 PLANNER_SYSID = 251
 WORLD_SYSID = 252
 LAUNCHER_SYSID = 253
@@ -23,18 +28,28 @@ LAUNCHER_SYSID = 253
 
 @dataclass(frozen=True)
 class Plan:
-    """Processes (in rank order), their ports and the links between them."""
+    """Processes (in rank order), their ports, who talks to whom, and the Zenoh profile."""
 
     processes: tuple[str, ...]
     ports: dict[str, int]
     links: frozenset[frozenset[str]]
+    """Pairs of processes that exchange data (and, in the mesh profile, hold a link)."""
+    profile: str = "mesh"
 
     def peers(self, name: str) -> list[str]:
-        """The processes ``name`` shares a link with (sorted by rank)."""
+        """The processes ``name`` exchanges data with (sorted by rank)."""
         return [p for p in self.processes if frozenset((name, p)) in self.links]
 
+    def linked(self, name: str) -> list[str]:
+        """The processes ``name`` holds a Zenoh link with."""
+        if self.profile == "router":
+            return [p for p in self.processes if p != name] if name == ROUTER else [ROUTER]
+        return self.peers(name)
+
     def dials(self, name: str) -> list[str]:
-        """The linked processes that ``name`` connects to (those ranked after it)."""
+        """The linked processes that ``name`` connects to (those ranked after it; the router)."""
+        if self.profile == "router":
+            return [] if name == ROUTER else [ROUTER]
         rank = self.processes.index(name)
         return [p for p in self.peers(name) if self.processes.index(p) > rank]
 
@@ -42,7 +57,7 @@ class Plan:
         return bus.endpoint(self.ports[name])
 
 
-def make_plan(s: Scenario, monitored: bool = True) -> Plan:
+def make_plan(s: Scenario, monitored: bool = True, profile: str = "mesh") -> Plan:
     """The processes and links for scenario ``s``; ports are picked free now on 127.0.0.1."""
     for a in s.agents:
         if a.id > 250:
@@ -50,7 +65,11 @@ def make_plan(s: Scenario, monitored: bool = True) -> Plan:
                 f"agents ({a.name}): id {a.id} cannot be a MAVLink system id (1..250) in a distributed run"
             )
     agents = [AGENT.format(a.name) for a in s.agents]
-    processes = ([LAUNCHER] if monitored else []) + [WORLD, PLANNER, *agents]
+    processes = (
+        ([LAUNCHER] if monitored else [])
+        + ([ROUTER] if profile == "router" else [])
+        + [WORLD, PLANNER, *agents]
+    )
     links: set[frozenset[str]] = set()
     for src, dst, _ in s.directed_edges():
         if src != VIRTUAL_LEADER:
@@ -61,11 +80,14 @@ def make_plan(s: Scenario, monitored: bool = True) -> Plan:
             links.add(frozenset((AGENT.format(a.name), PLANNER)))
     if monitored:
         links |= {frozenset((LAUNCHER, p)) for p in processes if p != LAUNCHER}
-    return Plan(tuple(processes), {p: bus.free_port() for p in processes}, frozenset(links))
+    ports = {p: bus.free_port() for p in processes if profile == "mesh" or p == ROUTER}
+    return Plan(tuple(processes), ports, frozenset(links), profile)
 
 
 def command(plan: Plan, name: str, scenario_path: Path, swarm: str, run_dir: Path, clock: str) -> list[str]:
     """The command line that starts process ``name`` of the plan."""
+    if name == ROUTER:
+        return [sys.executable, "-m", "fcswarm", "router", "-l", plan.endpoint(ROUTER), "--swarm", swarm]
     if name == WORLD:
         role = ["world"]
     elif name == PLANNER:
@@ -73,10 +95,13 @@ def command(plan: Plan, name: str, scenario_path: Path, swarm: str, run_dir: Pat
     else:
         role = ["agent", "--name", name.removeprefix("agent-")]
     args = [sys.executable, "-m", "fcswarm", *role, str(scenario_path), "--swarm", swarm]
-    args += ["-l", plan.endpoint(name)]
+    if plan.profile == "router":
+        args += ["-m", "client"]
+    else:
+        args += ["-l", plan.endpoint(name)]
     for peer in plan.dials(name):
         args += ["-e", plan.endpoint(peer)]
-    args += ["--links", str(len(plan.peers(name)))]
+    args += ["--links", str(len(plan.linked(name)))]
     peers = [p for p in plan.peers(name) if p != LAUNCHER]
     if peers:
         args += ["--peers", ",".join(peers)]

@@ -40,6 +40,8 @@ class NodeOptions:
     links: int
     run_dir: Path
     clock: str = "lockstep"
+    mode: str = "peer"
+    """Zenoh session mode: ``peer`` (mesh profile) or ``client`` (router profile)."""
     peers: tuple[str, ...] = field(default=())
     """Process names this one shares a link with (it waits for their ``alive`` tokens)."""
 
@@ -119,7 +121,7 @@ class Node:
         signal.signal(signal.SIGTERM, on_signal)
 
     def open(self) -> zenoh.Session:
-        conf = bus.config(list(self.options.listen), list(self.options.connect))
+        conf = bus.config(list(self.options.listen), list(self.options.connect), self.options.mode)
         self.session = zenoh.open(conf)
         self._subscribers.append(
             self.session.liveliness().declare_subscriber(self.keys.alive_all, self._on_token, history=True)
@@ -160,7 +162,7 @@ class Node:
         if not ok:
             missing = sorted(set(self.options.peers) - self._alive)
             raise FcswarmError(f"{self.name}: no sign of {', '.join(missing)} within {timeout:g} s")
-        while len(list(self.session.info.peers_zid())) < self.options.links and not self.stop.is_set():
+        while self.link_count() < self.options.links and not self.stop.is_set():
             if time.monotonic() > deadline:
                 raise FcswarmError(f"{self.name}: only {self.link_count()} of {self.options.links} links up")
             time.sleep(0.01)
@@ -168,7 +170,7 @@ class Node:
 
     def link_count(self) -> int:
         assert self.session is not None
-        return len(list(self.session.info.peers_zid()))
+        return len(list(self.session.info.peers_zid())) + len(list(self.session.info.routers_zid()))
 
     # -- pub/sub -----------------------------------------------------------------------------------
 

@@ -134,8 +134,8 @@ def test_parallel_runs_do_not_cross_talk(tmp_path):
 
 
 def test_launch_refuses_what_this_version_cannot_do(fcswarm, tmp_path):
-    r = fcswarm("launch", "paper-sim", "--profile", "router", "--out", str(tmp_path / "r"))
-    assert r.code == 2 and "only the mesh profile is available" in r.err
+    r = fcswarm("launch", "paper-sim", "--clock", "wall", "--out", str(tmp_path / "r"))
+    assert r.code == 2 and "only the lockstep clock is available" in r.err
     r = fcswarm("launch", "paper-sim", "--set", "agents.L1.id=300", "--out", str(tmp_path / "r2"))
     assert r.code == 2 and "id 300 cannot be a MAVLink system id" in r.err
 
@@ -171,7 +171,10 @@ def test_spawn_script_starts_the_same_processes_and_collects_the_run(tmp_path):
     env = {**os.environ, "PYTHONPATH": os.getcwd(), "FCSWARM": f"{sys.executable} -m fcswarm"}
     proc = subprocess.run(
         ["bash", "deploy/spawn.sh", "paper-sim", str(out), "--set", "run.duration=1"],
-        env=env, capture_output=True, text=True, timeout=240,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=240,
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     printed = [line for line in proc.stdout.splitlines() if " -m fcswarm " in line]
@@ -182,3 +185,60 @@ def test_spawn_script_starts_the_same_processes_and_collects_the_run(tmp_path):
     assert gap <= 1e-3
     links = json.loads((out / "links.json").read_text())["processes"]
     assert links["world"]["links"] == 16  # no launcher: agents only
+
+
+def test_router_profile_gives_the_same_run_with_one_link_each(tmp_path):
+    code, folder = launch(load("paper-sim", ["run.duration=1"]), str(tmp_path / "router"), profile="router")
+    assert code == 0
+    links = json.loads((folder / "links.json").read_text())["processes"]
+    assert set(links) == {"world", "planner", *(f"agent-{a.name}" for a in load("paper-sim").agents)}
+    assert all(audit["links"] == 1 for audit in links.values())  # each a client of the router only
+    s = load(str(folder / "scenario.toml"))
+    gap = np.abs(Trajectory.load(folder / "trajectory.npz").p - ReferenceRunner(s, wire=True).run().p).max()
+    assert gap <= 1e-3
+
+
+def test_every_command_of_the_generated_compose_file_runs_as_a_local_process(tmp_path, fcswarm):
+    """Containers cannot start here, so run each service's command as a process, with the service
+    name 'router' mapped to a loopback port and fcswarm's Python router in place of the zenohd image."""
+    import importlib.metadata
+
+    from fcswarm import bus
+    from fcswarm.compose import ZENOH_IMAGE
+
+    out = tmp_path / "compose"
+    r = fcswarm("compose", "paper-sim", "--set", "run.duration=1", "--out", str(out))
+    assert r.code == 0, r.err
+    doc = json.loads((out / "docker-compose.yml").read_text())
+    zenoh_version = importlib.metadata.version("eclipse-zenoh")
+    assert doc["services"]["router"]["image"] == ZENOH_IMAGE == f"eclipse/zenoh:{zenoh_version}"
+    port = bus.free_port()
+    env = {**os.environ, "PYTHONPATH": os.getcwd()}
+
+    def local(cmd):
+        cmd = [
+            part.replace("tcp/router:7447", f"tcp/127.0.0.1:{port}").replace("/run", str(out)) for part in cmd
+        ]
+        return [sys.executable, "-m", "fcswarm", *cmd[1:]] if cmd[0] == "fcswarm" else cmd
+
+    router = subprocess.Popen(
+        [sys.executable, "-m", "fcswarm", "router", "-l", f"tcp/127.0.0.1:{port}"], env=env
+    )
+    try:
+        procs = [
+            subprocess.Popen(
+                local(svc["command"]), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+            )
+            for name, svc in doc["services"].items()
+            if name != "router"
+        ]
+        assert len(procs) == 2 + 16
+        assert all(p.wait(timeout=240) == 0 for p in procs)
+    finally:
+        router.terminate()
+        router.wait(timeout=30)
+    r = fcswarm("collect", str(out))
+    assert r.code == 0, r.err
+    s = load(str(out / "scenario.toml"))
+    gap = np.abs(Trajectory.load(out / "trajectory.npz").p - ReferenceRunner(s, wire=True).run().p).max()
+    assert gap <= 1e-3
