@@ -16,6 +16,8 @@ has no offsets and never re-arms. The agent cannot tell a simulated body from a 
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from agent.gains import GainSchedule
@@ -63,14 +65,29 @@ def run(node: Node, name: str) -> int:
     node.announce()
 
     ticks = round(s.run.duration / dt)
+    wall = node.options.clock == "wall"
     t0, rearmed = 0.0, False
     scale = np.ones(3)
     last_error = UNKNOWN_ERROR
-    box = node.mail.by_tick
-    for k in range(ticks + 1):
+    box, latest = node.mail.by_tick, node.mail.latest
+    k = -1
+    while k < ticks:
+        if wall:  # answer the newest body sample, whatever came before it
+            previous = k
+            if not node.wait(
+                lambda previous=previous: (
+                    body_key in latest and node.mail.tick_of(latest[body_key].t) > previous
+                ),
+                TIMEOUT,
+            ):
+                return _stopped(node, previous)
+            with node.mail.cond:
+                k = node.mail.tick_of(latest[body_key].t)
+        else:
+            k += 1
         t = k * dt
         sensor_tick = sensing and k % sensor_every == 0
-        if not node.wait(
+        if not wall and not node.wait(
             lambda k=k, st=sensor_tick: (
                 k in box[body_key] and (not st or len(box[range_key].get(k, [])) >= beams)
             ),
@@ -79,27 +96,21 @@ def run(node: Node, name: str) -> int:
             return _stopped(node, k)
         with node.mail.cond:
             body = box[body_key][k]
-            readings = {r.beam: r.distance for r in box[range_key].get(k, [])} if sensor_tick else None
-        node.publish(
-            keys.agent_state(name), node.encoder.state(keys.agent_state(name), t, body.p, body.v, body.a)
-        )
+            sample = box[range_key].get(k, []) if sensor_tick else []
+            readings = {r.beam: r.distance for r in sample} if sensor_tick and len(sample) >= beams else None
+        state_key = keys.agent_state(name)
+        node.publish(state_key, node.encoder.state(state_key, t, body.p, body.v, body.a))
         if leader:
             report_key = keys.leader_report(name)
             node.publish(report_key, node.encoder.report(report_key, t, k, body.p, readings, last_error))
-
-        def inputs_ready(k: int = k) -> bool:
-            return (
-                all(k in box[key] for key in nb_keys.values())
-                and (not hears_v or k in box[keys.reference])
-                and (not leader or k in box[keys.scale])
-            )
-
-        if not node.wait(inputs_ready, TIMEOUT):
+        got = _inputs(
+            node, k, wall, nb_keys, keys.reference if hears_v else None, keys.scale if leader else None
+        )
+        if got is None:
+            if wall:
+                continue  # not everything has arrived yet: the body holds its last command
             return _stopped(node, k)
-        with node.mail.cond:
-            states = {n: box[key][k] for n, key in nb_keys.items()}
-            ref = box[keys.reference][k] if hears_v else None
-            sc = box[keys.scale][k] if leader else None
+        states, ref, sc = got
         if sc is not None:
             if not np.array_equal(sc.scale, scale):
                 scale = sc.scale
@@ -107,9 +118,10 @@ def run(node: Node, name: str) -> int:
             rate = sc.rate
         else:
             rate = np.zeros(3)
-        p_nb = np.array([ref.p if n == VIRTUAL_LEADER else states[n].p for n in names])  # type: ignore[union-attr]
-        v_nb = np.array([ref.v if n == VIRTUAL_LEADER else states[n].v for n in names])  # type: ignore[union-attr]
-        a_nb = np.array([ref.a if n == VIRTUAL_LEADER else states[n].a for n in names])  # type: ignore[union-attr]
+        sources = [ref if n == VIRTUAL_LEADER else states[n] for n in names]
+        p_nb = np.array([x.p for x in sources])
+        v_nb = np.array([x.v for x in sources])
+        a_nb = np.array([x.a for x in sources])
         if leader:
             delta = np.array([scale * (offsets[name] - offsets[n]) for n in names])
             delta_dot = (
@@ -123,11 +135,33 @@ def run(node: Node, name: str) -> int:
         cmd_key = keys.agent_command(name)
         node.publish(cmd_key, node.encoder.command(cmd_key, t, u, node.encoder.sysid))
         last_error = float(np.linalg.norm(xi))
-        node.records.write({"k": k, "xi": xi.tolist(), "zeta": zeta.tolist(), "u": u.tolist()})
+        ages = [round((t - x.t) / dt) for x in sources]
+        node.records.write({"k": k, "xi": xi.tolist(), "zeta": zeta.tolist(), "u": u.tolist(), "age": ages})
         if k % 100 == 0:
             node.mail.forget_before(k - 2)
     node.records.write(node.summary())
     return 0
+
+
+def _inputs(
+    node: Node, k: int, wall: bool, nb_keys: dict[str, str], ref_key: str | None, scale_key: str | None
+) -> tuple[dict[str, Any], Any, Any] | None:
+    """The in-neighbours' states, the reference and s for tick k: in lockstep those of tick k (waited
+    for); on the wall clock the newest that have arrived. ``None`` if they are not there."""
+    box, latest = node.mail.by_tick, node.mail.latest
+    needed = [*nb_keys.values(), *(key for key in (ref_key, scale_key) if key is not None)]
+    if wall:
+        with node.mail.cond:
+            if any(key not in latest for key in needed):
+                return None
+            pick = {key: latest[key] for key in needed}
+    else:
+        if not node.wait(lambda: all(k in box[key] for key in needed), TIMEOUT):
+            return None
+        with node.mail.cond:
+            pick = {key: box[key][k] for key in needed}
+    states = {n: pick[key] for n, key in nb_keys.items()}
+    return states, pick.get(ref_key) if ref_key else None, pick.get(scale_key) if scale_key else None
 
 
 def _stopped(node: Node, k: int) -> int:

@@ -19,6 +19,7 @@ import json
 import re
 import socket
 import threading
+import time
 from collections import defaultdict
 from collections.abc import Callable
 from typing import Any
@@ -76,6 +77,8 @@ class Mailbox:
         self.cond = threading.Condition()
         self.by_tick: dict[str, dict[int, Any]] = defaultdict(dict)
         self.latest: dict[str, Any] = {}
+        self.arrival: dict[str, dict[int, float]] = defaultdict(dict)
+        """When each sample arrived (``time.monotonic()``), by key and tick: for latency figures."""
         self.heard: set[str] = set()
         self.bytes = 0
         """Payload bytes received on all subscribed keys."""
@@ -101,6 +104,7 @@ class Mailbox:
                 else:
                     self.by_tick[key][tick] = decoded
                 self.latest[key] = decoded
+                self.arrival[key][tick] = time.monotonic()
                 self.cond.notify_all()
 
         return on_sample
@@ -113,6 +117,7 @@ class Mailbox:
     def forget_before(self, tick: int) -> None:
         """Drop samples older than ``tick`` (bounded memory in long runs)."""
         with self.cond:
-            for store in self.by_tick.values():
-                for old in [k for k in store if k < tick]:
-                    del store[old]
+            for stores in (self.by_tick, self.arrival):
+                for store in stores.values():
+                    for old in [k for k in store if k < tick]:
+                        del store[old]

@@ -131,7 +131,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="instead: launch experiment1 and paper-sim as processes and report real-time factor, bytes on "
         "the wire and CPU, next to the reference runner",
     )
-    p.add_argument("--out", default="runs/bench", help="where --distributed writes its run folders")
+    p.add_argument(
+        "--wall",
+        action="store_true",
+        help="instead: generated swarms of 6, 16 and 64 agent processes on the wall clock at 50 Hz: "
+        "neighbour-state age, sense-to-act latency, missed ticks, CPU and memory",
+    )
+    p.add_argument("--out", default="runs/bench", help="where --distributed and --wall write run folders")
     p = sub.add_parser(
         "launch",
         help="run a scenario as separate processes over Zenoh (one per agent, a planner, a world)",
@@ -500,8 +506,6 @@ def _process(args: argparse.Namespace) -> int:
 
     if not valid_swarm_name(args.swarm):
         raise FcswarmError(f"--swarm {args.swarm!r}: use 1-64 letters, digits, '-' or '_'")
-    if args.clock != "lockstep":
-        raise FcswarmError("--clock wall: not available in this version; use lockstep")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     options = NodeOptions(
         scenario=args.scenario,
@@ -545,6 +549,11 @@ def _process(args: argparse.Namespace) -> int:
 def _bench(args: argparse.Namespace) -> int:
     from simworld import bench
 
+    if args.wall:
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        for line in bench.wall_table((6, 16, 64), f"{args.out}/{stamp}"):
+            print(line, flush=True)
+        return 0
     if args.distributed:
         stamp = time.strftime("%Y%m%d-%H%M%S")
         for line in bench.distributed_table(("experiment1", "paper-sim"), f"{args.out}/{stamp}"):

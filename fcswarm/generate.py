@@ -8,6 +8,7 @@ from scipy.spatial import cKDTree
 from fcswarm.scenario import (
     Agent,
     Bodies,
+    Checks,
     Controller,
     Edge,
     Run,
@@ -15,6 +16,10 @@ from fcswarm.scenario import (
     VirtualLeader,
     validate,
 )
+
+
+def _vec(x: np.ndarray) -> tuple[float, float, float]:
+    return float(x[0]), float(x[1]), float(x[2])
 
 
 def fibonacci_sphere(n: int, radius: float) -> np.ndarray:
@@ -56,8 +61,8 @@ def sphere_swarm(
             name=f"L{k + 1}",
             id=k + 1,
             role="leader",
-            offset=tuple(offsets[k]),
-            position=tuple(offsets[k] + rng.uniform(-1, 1, 3)),
+            offset=_vec(offsets[k]),
+            position=_vec(offsets[k] + rng.uniform(-1, 1, 3)),
         )
         for k in range(n_lead)
     ]
@@ -66,7 +71,7 @@ def sphere_swarm(
             name=f"F{k + 1}",
             id=n_lead + k + 1,
             role="follower",
-            position=tuple(inside[k] + rng.uniform(-1, 1, 3)),
+            position=_vec(inside[k] + rng.uniform(-1, 1, 3)),
         )
         for k in range(n_foll)
     ]
@@ -95,6 +100,7 @@ def sphere_swarm(
         controller=controller or Controller(),
         virtual_leader=VirtualLeader((0.0, 0.0, 0.0), (0.2, 0.0, 0.0)),
         bodies=Bodies(dt=dt),
+        checks=Checks(min_target_spacing=0.0),  # benchmark swarms: followers may share a target
     )
     validate(s)
     return s

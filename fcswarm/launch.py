@@ -40,8 +40,6 @@ STOP_GRACE = 10.0
 
 def launch(s: Scenario, out: str | None, clock: str = "lockstep", profile: str = "mesh") -> tuple[int, Path]:
     """Run the scenario as separate processes; returns (exit code, run folder)."""
-    if clock != "lockstep":
-        raise FcswarmError(f"--clock {clock}: only the lockstep clock is available in this version")
     analyse(s)
     s = s.with_controller(acceleration_feedback="delayed")  # what separate processes can do (Remark 2)
     folder = new_folder(out, f"{s.name}-launch")
@@ -147,6 +145,14 @@ def collect(
     m = metrics.compute(s, tr)
     world = [r for r in read_records(folder / "records" / "world.msgpack") if "wall" in r]
     wall = world[-1]["wall"] - world[0]["wall"] if len(world) > 1 else None
+    latency = [1e3 * x for r in world for x in r.get("latency", [])]
+    ages = [
+        1e3 * s.bodies.dt * age
+        for a in s.agents
+        for r in read_records(folder / "records" / f"{AGENT.format(a.name)}.msgpack")
+        for age in r.get("age", [])
+    ]
+    missed = links["processes"].get(WORLD, {}).get("missed_ticks")
     received = sum(int(p.get("bytes_received", 0)) for p in links["processes"].values())
     m["distributed"] = {
         **(extra or {}),
@@ -155,6 +161,9 @@ def collect(
         "wall_seconds": wall,
         "real_time_factor": (tr.t[-1] / wall) if wall else None,
         "bytes_per_agent_per_tick": received / (len(s.agents) * max(1, len(tr.t))),
+        "neighbour_state_age_ms": _percentiles(ages),
+        "sense_to_act_latency_ms": _percentiles(latency),
+        "missed_tick_fraction": None if missed is None else missed / (len(s.agents) * max(1, len(world))),
     }
     write_run(folder, s, tr, m)
     if interrupted:
@@ -165,6 +174,28 @@ def collect(
     else:
         mission_failed = m["reached_T"] and not m["followers_inside_hull_T"]
     return 1 if child_failed or mission_failed else 0
+
+
+def _percentiles(values: list[float]) -> dict[str, float] | None:
+    if not values:
+        return None
+    p50, p99 = np.percentile(values, [50, 99])
+    return {"p50": float(p50), "p99": float(p99), "max": float(np.max(values)), "n": len(values)}
+
+
+def _by_tick(entries: list[dict[str, Any]], ticks: int) -> list[dict[str, Any]]:
+    """Records indexed by tick 0..ticks-1 (on the wall clock a process may skip ticks, and answers its
+    first only once every input has arrived): a missing tick takes the last record before it, leading
+    ones the first record. Empty if there is no record at all."""
+    by_k = {int(e["k"]): e for e in entries}
+    if not by_k:
+        return []
+    out: list[dict[str, Any]] = []
+    last = by_k[min(by_k)]
+    for k in range(min(ticks, max(by_k) + 1)):
+        last = by_k.get(k, last)
+        out.append(last)
+    return out
 
 
 def _wait_all(children: dict[str, subprocess.Popen[bytes]], grace: float) -> None:
@@ -196,10 +227,13 @@ def assemble(
         p: read_records(folder / "records" / f"{p}.msgpack") for p in processes if p not in (LAUNCHER, ROUTER)
     }
     world = [r for r in records[WORLD] if "k" in r]
-    planner = [r for r in records[PLANNER] if "k" in r]
-    agents = {a.name: {r["k"]: r for r in records[AGENT.format(a.name)] if "k" in r} for a in s.agents}
-    ticks = min([len(world), len(planner), *(len(v) for v in agents.values())])
+    ticks = len(world)
     n = len(s.agents)
+    planner = _by_tick([r for r in records[PLANNER] if "k" in r], ticks)
+    agents = {
+        a.name: _by_tick([r for r in records[AGENT.format(a.name)] if "k" in r], ticks) for a in s.agents
+    }
+    ticks = min([ticks, len(planner), *(len(v) for v in agents.values())])
     xi = np.zeros((ticks, n, 3))
     zeta = np.zeros((ticks, n, 3))
     for i, a in enumerate(s.agents):

@@ -111,3 +111,37 @@ def distributed_table(scenarios: tuple[str, ...], out_root: str) -> Iterator[str
             f"{ref:.2f} | {d['wall_seconds'] / ref:.0f}× | {d['bytes_per_agent_per_tick']:.0f} | "
             f"{d['cpu_seconds_children'] / d['processes']:.1f} |" + ("" if code == 0 else f" (exit {code})")
         )
+
+
+def wall_table(
+    sizes: tuple[int, ...], out_root: str, rate: float = 50.0, duration: float = 10.0
+) -> Iterator[str]:
+    """Lines of the wall-clock benchmark: generated swarms of ``sizes`` agent processes at ``rate`` Hz."""
+    import json
+    import resource
+
+    from fcswarm.launch import launch
+
+    yield (
+        f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; "
+        f"wall clock at {rate:g} Hz, {duration:g} s, mesh profile, loopback"
+    )
+    yield ""
+    yield (
+        "| agent processes | neighbour-state age p50 / p99 [ms] | sense-to-act p50 / p99 [ms] | "
+        "missed ticks | CPU per process | max RSS of a process [MB] |"
+    )
+    yield "| ---: | ---: | ---: | ---: | ---: | ---: |"
+    for n in sizes:
+        s = sphere_swarm(n, duration=duration, dt=1.0 / rate)
+        code, folder = launch(s, f"{out_root}/wall-{n}", clock="wall")
+        d = json.loads((folder / "metrics.json").read_text())["distributed"]
+        age, lat = d["neighbour_state_age_ms"] or {}, d["sense_to_act_latency_ms"] or {}
+        cpu = 100 * d["cpu_seconds_children"] / (d["processes"] * (d["wall_seconds"] or duration))
+        rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+        yield (
+            f"| {n} | {age.get('p50', float('nan')):.1f} / {age.get('p99', float('nan')):.1f} | "
+            f"{lat.get('p50', float('nan')):.2f} / {lat.get('p99', float('nan')):.2f} | "
+            f"{100 * (d['missed_tick_fraction'] or 0):.2f} % | {cpu:.1f} % | {rss:.0f} |"
+            + ("" if code == 0 else f" (exit {code})")
+        )

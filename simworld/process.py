@@ -1,8 +1,14 @@
 """The world process: integrates the bodies and casts the leaders' beams; it takes no part in control.
 
-Lockstep: it publishes every body's state for tick k (and, at sensor ticks, each leader's beam readings),
-waits for every agent's command for tick k, holds each command for one tick (exact step of eq. 1) and
-moves on. A command that does not arrive within the timeout is counted and the previous one held.
+``lockstep``: it publishes every body's state for tick k (and, at sensor ticks, each leader's beam
+readings), waits for every agent's command for tick k, holds each command for one tick (exact step of
+eq. 1) and moves on. A command that does not arrive within the timeout is counted and the previous one
+held.
+
+``wall``: the same, paced by its own timer at 1/dt in real time: at the end of each period it applies
+the newest command of each agent, whatever has arrived; a command older than the tick it should answer
+counts as a missed tick. It records the sense-to-act latency: from publishing a body's state for tick k
+to receiving that agent's command for tick k.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ def run(node: Node) -> int:
     s = node.scenario
     dt = s.bodies.dt
     keys = node.keys
+    wall = node.options.clock == "wall"
     names = [a.name for a in s.agents]
     leader_idx = [k for k, a in enumerate(s.agents) if a.role == "leader"]
     ranger = MultiRanger(s.sensors, World.from_obstacles(s.obstacles), dt) if s.goal is not None else None
@@ -38,8 +45,10 @@ def run(node: Node) -> int:
     box = node.mail.by_tick
     ticks = round(s.run.duration / dt)
     missed = 0
+    start = time.monotonic()
     for k in range(ticks + 1):
         t = k * dt
+        published = time.monotonic()
         for i, name in enumerate(names):
             key = keys.body_state(name)
             node.publish(key, node.encoder.state(key, t, p[i], v[i], a[i]))
@@ -50,20 +59,36 @@ def run(node: Node) -> int:
                 for beam, distance in ranges.items():
                     node.publish(key, node.encoder.range(key, t, beam, distance, s.sensors.range))
         node.publish(keys.tick, node.encoder.tick(keys.tick, t, k))
-        if not node.wait(
+        if wall:
+            late = start + (k + 1) * dt - time.monotonic()
+            if late > 0:
+                node.stop.wait(late)
+            if node.stop.is_set():
+                break
+        elif not node.wait(
             lambda k=k: all(k in box[key] for key in cmd_keys), FIRST_TIMEOUT if k == 0 else TIMEOUT
         ):
             if node.stop.is_set():
                 break
             missed += 1
             node.log.warning("tick %d: commands missing, holding the last ones", k)
+        latency = []
         with node.mail.cond:
             for i, key in enumerate(cmd_keys):
-                if k in box[key]:
+                newest = node.mail.latest.get(key)
+                if wall:
+                    if newest is None or round(newest.t / dt) < k:
+                        missed += 1
+                    if k in node.mail.arrival[key]:
+                        latency.append(node.mail.arrival[key][k] - published)
+                    if newest is not None:
+                        u[i] = newest.u
+                elif k in box[key]:
                     u[i] = box[key][k].u
-        node.records.write(
-            {"k": k, "p": p.tolist(), "v": v.tolist(), "u": u.tolist(), "wall": time.monotonic()}
-        )
+        entry = {"k": k, "p": p.tolist(), "v": v.tolist(), "u": u.tolist(), "wall": time.monotonic()}
+        if wall:
+            entry["latency"] = latency
+        node.records.write(entry)
         if k == ticks:
             break
         p, v, a = hold_step(p, v, a, u, dt, s.bodies.acceleration_lag)

@@ -232,3 +232,11 @@ def test_a_real_process_prints_no_traceback(tmp_path):
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr
     assert proc.stderr.strip() == "fcswarm: error: bad.toml: controller.T: must be a finite number, got nan"
+
+
+def test_generated_scenarios_round_trip_with_numpy_floats():
+    from fcswarm.generate import sphere_swarm
+
+    s = sphere_swarm(10)
+    assert "np.float64" not in to_toml(s)
+    assert loads(to_toml(s)) == s
