@@ -33,13 +33,22 @@ LEASE_MS = 1000
 """Link lease: a frozen peer is detected in about 0.75 s (research/zenoh.md §4.3)."""
 
 
-def config(listen: list[str], connect: list[str], mode: str = "peer") -> zenoh.Config:
+def config(
+    listen: list[str],
+    connect: list[str],
+    mode: str = "peer",
+    base: str | None = None,
+    entries: list[str] | None = None,
+) -> zenoh.Config:
     """A session config with explicit endpoints only: no multicast, no gossip, fast reconnects. The
     launcher and the tests use loopback endpoints only; deployments name their hosts."""
     for endpoint in [*listen, *connect]:
         if not re.fullmatch(r"tcp/[A-Za-z0-9_.\-\[\]:]+:\d+", endpoint):
             raise FcswarmError(f"endpoint {endpoint!r}: expected tcp/HOST:PORT")
-    c = zenoh.Config()
+    try:
+        c = zenoh.Config.from_file(base) if base else zenoh.Config()
+    except Exception as exc:  # zenoh raises its own error types for unreadable or invalid files
+        raise FcswarmError(f"-c {base}: cannot use this Zenoh configuration: {exc}") from None
     c.insert_json5("mode", json.dumps(mode))
     if mode != "client":
         c.insert_json5("listen/endpoints", json.dumps(listen))
@@ -53,6 +62,14 @@ def config(listen: list[str], connect: list[str], mode: str = "peer") -> zenoh.C
     c.insert_json5("scouting/gossip/enabled", "false")
     c.insert_json5("scouting/delay", json.dumps(0))
     c.insert_json5("transport/link/tx/lease", json.dumps(LEASE_MS))
+    for entry in entries or []:
+        key, sep, value = entry.partition(":")
+        if not sep or not key:
+            raise FcswarmError(f"--cfg {entry!r}: expected KEY:VALUE, e.g. transport/link/tx/lease:2000")
+        try:
+            c.insert_json5(key, value)
+        except Exception as exc:
+            raise FcswarmError(f"--cfg {entry!r}: {exc}") from None
     return c
 
 

@@ -16,6 +16,7 @@ problem and exit non-zero.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -183,9 +184,14 @@ def build_parser() -> argparse.ArgumentParser:
         ("world", "the world process: bodies and the leaders' range beams"),
     ):
         p = sub.add_parser(role, help=text, description=text + ". Normally started by 'fcswarm launch'.")
-        p.add_argument("scenario", help="the resolved scenario file of the run")
+        p.add_argument(
+            "scenario",
+            help="the resolved scenario file of the run, or 'swarm:' to fetch it from the running swarm",
+        )
         if role == "agent":
-            p.add_argument("--name", required=True, help="the agent's name in the scenario")
+            who = p.add_mutually_exclusive_group(required=True)
+            who.add_argument("--name", help="the agent's name in the scenario")
+            who.add_argument("--id", type=int, help="the agent's id in the scenario")
         p.add_argument("--swarm", required=True, help="the run's swarm name (the key prefix)")
         p.add_argument("-m", "--mode", choices=("peer", "client"), default="peer", help="Zenoh session mode")
         p.add_argument("-l", "--listen", action="append", default=[], help="Zenoh endpoint to listen on")
@@ -194,6 +200,14 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--peers", default="", help="comma-separated processes whose liveliness to wait for")
         p.add_argument("--run-dir", required=True, help="the run folder (records and logs)")
         p.add_argument("--clock", choices=("lockstep", "wall"), default="lockstep")
+        p.add_argument("-c", "--config", help="a Zenoh configuration file (JSON5) to start from")
+        p.add_argument(
+            "--cfg",
+            action="append",
+            default=[],
+            metavar="KEY:VALUE",
+            help="a Zenoh configuration entry, e.g. --cfg transport/link/tx/lease:2000 (repeatable)",
+        )
     p = sub.add_parser(
         "compose",
         help="write a docker-compose file for the router profile (one service per process)",
@@ -517,13 +531,24 @@ def _process(args: argparse.Namespace) -> int:
         clock=args.clock,
         mode=args.mode,
         peers=parse_list([args.peers]),
+        zenoh_config=args.config,
+        zenoh_cfg=tuple(args.cfg),
     )
+    if args.scenario == "swarm:":  # a late joiner: take the resolved scenario from the running swarm
+        from fcswarm.node import fetch_scenario
+
+        path = options.run_dir / f"scenario-{args.command}-{args.name or args.id or ''}.toml"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(fetch_scenario(options), encoding="utf-8")
+        options = dataclasses.replace(options, scenario=str(path))
+        args.scenario = str(path)
     if args.command == "agent":
         scenario = load(args.scenario)
-        try:
-            agent = scenario.agent(args.name)
-        except KeyError:
-            raise FcswarmError(f"--name {args.name}: no such agent in {args.scenario}") from None
+        matches = [a for a in scenario.agents if a.name == args.name or a.id == args.id]
+        if not matches:
+            which = f"--name {args.name}" if args.name is not None else f"--id {args.id}"
+            raise FcswarmError(f"{which}: no such agent in {args.scenario}")
+        agent = matches[0]
         name, sysid = AGENT.format(agent.name), agent.id
     else:
         name, sysid = (PLANNER, PLANNER_SYSID) if args.command == "planner" else (WORLD, WORLD_SYSID)
@@ -534,7 +559,7 @@ def _process(args: argparse.Namespace) -> int:
         if args.command == "agent":
             from agent.process import run as run_agent
 
-            return run_agent(node, args.name)
+            return run_agent(node, agent.name)
         if args.command == "planner":
             from planner.process import run as run_planner
 

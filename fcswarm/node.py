@@ -25,7 +25,7 @@ import zenoh
 from fcswarm import bus
 from fcswarm.errors import FcswarmError
 from fcswarm.keys import Keys
-from fcswarm.scenario import Scenario, load
+from fcswarm.scenario import Scenario, load, to_toml
 from fcswarm.wire import Decoder, Encoder
 
 
@@ -44,6 +44,10 @@ class NodeOptions:
     """Zenoh session mode: ``peer`` (mesh profile) or ``client`` (router profile)."""
     peers: tuple[str, ...] = field(default=())
     """Process names this one shares a link with (it waits for their ``alive`` tokens)."""
+    zenoh_config: str | None = None
+    """A Zenoh JSON5 configuration file to start from (``-c``)."""
+    zenoh_cfg: tuple[str, ...] = ()
+    """``KEY:VALUE`` Zenoh configuration entries applied last (``--cfg``)."""
 
 
 class Records:
@@ -121,10 +125,19 @@ class Node:
         signal.signal(signal.SIGTERM, on_signal)
 
     def open(self) -> zenoh.Session:
-        conf = bus.config(list(self.options.listen), list(self.options.connect), self.options.mode)
+        o = self.options
+        conf = bus.config(list(o.listen), list(o.connect), o.mode, o.zenoh_config, list(o.zenoh_cfg))
         self.session = zenoh.open(conf)
         self._subscribers.append(
             self.session.liveliness().declare_subscriber(self.keys.alive_all, self._on_token, history=True)
+        )
+        served = msgpack.packb(
+            {"name": self.scenario.name, "toml": to_toml(self.scenario)}, use_bin_type=True
+        )
+        self._subscribers.append(
+            self.session.declare_queryable(
+                self.keys.scenario, lambda query: query.reply(self.keys.scenario, served)
+            )
         )
         return self.session
 
@@ -208,6 +221,28 @@ class Node:
             "links": self.links_at_start,
             "bytes_received": self.mail.bytes,
         }
+
+
+def fetch_scenario(options: NodeOptions, timeout: float = 30.0) -> str:
+    """The resolved scenario that the processes of ``options.swarm`` serve (msgpack on the ``scenario``
+    key), for a process that joins late; returns its TOML text."""
+    keys = Keys(options.swarm)
+    conf = bus.config(
+        list(options.listen),
+        list(options.connect),
+        options.mode,
+        options.zenoh_config,
+        list(options.zenoh_cfg),
+    )
+    deadline = time.monotonic() + timeout
+    with zenoh.open(conf) as session:
+        while time.monotonic() < deadline:
+            for reply in session.get(keys.scenario, timeout=1.0):
+                if reply.ok is not None:
+                    data = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
+                    return str(data["toml"])
+            time.sleep(0.1)
+    raise FcswarmError(f"no process of swarm {options.swarm!r} served its scenario within {timeout:g} s")
 
 
 def parse_list(values: Iterable[str] | None) -> tuple[str, ...]:

@@ -70,7 +70,7 @@ def msec(t: float) -> int:
 
 @dataclass(frozen=True)
 class State:
-    """p, v, a of an agent or a body at time t (ENU, SI); ``sysid`` of the sender."""
+    """p, v, a at time t (ENU, SI) of an agent, a body or the virtual leader; ``sysid`` of the sender."""
 
     t: float
     p: np.ndarray
@@ -83,15 +83,6 @@ class State:
 class Command:
     t: float
     u: np.ndarray
-    sysid: int
-
-
-@dataclass(frozen=True)
-class Reference:
-    t: float
-    p: np.ndarray
-    v: np.ndarray
-    a: np.ndarray
     sysid: int
 
 
@@ -304,7 +295,7 @@ def _convert(kind: str, m: Any) -> Any:
         p, v, a = (m.x, m.y, m.z), (m.vx, m.vy, m.vz), (m.afx, m.afy, m.afz)
         if not _finite(p, v, a):
             return None
-        return Reference(m.time_boot_ms / 1e3, ned_to_enu(p), ned_to_enu(v), ned_to_enu(a), sysid)
+        return State(m.time_boot_ms / 1e3, ned_to_enu(p), ned_to_enu(v), ned_to_enu(a), sysid)
     if kind == "body_range":
         beam = _BEAM_OF[m.orientation]
         distance = None if m.current_distance > m.max_distance else m.current_distance / 100.0

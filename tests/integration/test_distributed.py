@@ -133,11 +133,12 @@ def test_parallel_runs_do_not_cross_talk(tmp_path):
     assert swarms[0] != swarms[1]
 
 
-def test_launch_refuses_what_this_version_cannot_do(fcswarm, tmp_path):
-    r = fcswarm("launch", "paper-sim", "--clock", "wall", "--out", str(tmp_path / "r"))
-    assert r.code == 2 and "only the lockstep clock is available" in r.err
+def test_launch_refuses_bad_input_in_one_line(fcswarm, tmp_path):
+    r = fcswarm("launch", "paper-sim", "--profile", "cloud", "--out", str(tmp_path / "r"))
+    assert r.code == 2 and "invalid choice: 'cloud'" in r.err
     r = fcswarm("launch", "paper-sim", "--set", "agents.L1.id=300", "--out", str(tmp_path / "r2"))
     assert r.code == 2 and "id 300 cannot be a MAVLink system id" in r.err
+    assert len(r.err.strip().splitlines()) == 1
 
 
 def test_spawned_roles_answer_help():
@@ -225,12 +226,14 @@ def test_every_command_of_the_generated_compose_file_runs_as_a_local_process(tmp
         [sys.executable, "-m", "fcswarm", "router", "-l", f"tcp/127.0.0.1:{port}"], env=env
     )
     try:
+        commands = [svc["command"] for name, svc in doc["services"].items() if name != "router"]
+        late = commands[-1]  # the last agent joins by id and takes the scenario from the running swarm
+        name_at = late.index("--name")
+        late[name_at : name_at + 2] = ["--id", str(load("paper-sim").agent(late[name_at + 1]).id)]
+        late[late.index("/run/scenario.toml")] = "swarm:"
         procs = [
-            subprocess.Popen(
-                local(svc["command"]), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
-            )
-            for name, svc in doc["services"].items()
-            if name != "router"
+            subprocess.Popen(local(cmd), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            for cmd in commands
         ]
         assert len(procs) == 2 + 16
         assert all(p.wait(timeout=240) == 0 for p in procs)

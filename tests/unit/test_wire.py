@@ -174,3 +174,20 @@ def test_keys_are_under_the_swarm_prefix_and_classified():
 def test_sysid_range(sysid):
     with pytest.raises(ValueError, match="system id"):
         Encoder(sysid)
+
+
+def test_zenoh_config_flags_are_checked():
+    from fcswarm import bus
+    from fcswarm.errors import FcswarmError
+
+    conf = bus.config(["tcp/127.0.0.1:7001"], [], entries=["transport/link/tx/lease:2000"])
+    assert conf.get_json("transport/link/tx/lease") == "2000"
+    assert conf.get_json("scouting/multicast/enabled") == "false"
+    with pytest.raises(FcswarmError, match="expected KEY:VALUE"):
+        bus.config([], [], entries=["nonsense"])
+    with pytest.raises(FcswarmError, match="no/such/key"):
+        bus.config([], [], entries=["no/such/key:1"])
+    with pytest.raises(FcswarmError, match="expected tcp/HOST:PORT"):
+        bus.config(["udp/whatever"], [])
+    with pytest.raises(FcswarmError, match="cannot use this Zenoh configuration"):
+        bus.config([], [], base="/nonexistent/zenoh.json5")
