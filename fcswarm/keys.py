@@ -82,20 +82,6 @@ class Keys:
     def scenario(self) -> str:
         return f"{self.prefix}/scenario"
 
-    def kind(self, key: str) -> str:
-        """The payload kind of a key of this swarm (``agent_state``, ``body_range`` …), for the decoder."""
-        rest = key.removeprefix(self.prefix + "/").split("/")
-        if rest[0] in ("agent", "body") and len(rest) == 3:
-            return {
-                "state": f"{rest[0]}_state",
-                "cmd": "agent_command",
-                "report": "leader_report",
-                "range": "body_range",
-            }.get(rest[2], "unknown")
-        return {"planner/reference": "reference", "planner/scale": "scale", "world/tick": "tick"}.get(
-            "/".join(rest), "heartbeat" if rest[-1] == "heartbeat" else "unknown"
-        )
-
 
 AGENT = "agent-{}"
 """Process name of an agent: ``agent-L1``."""

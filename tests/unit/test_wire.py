@@ -160,13 +160,23 @@ def test_dialect_ids_are_private():
         assert 60100 <= msg_id <= 65535
 
 
-def test_keys_are_under_the_swarm_prefix_and_classified():
+def test_keys_are_under_the_swarm_prefix():
     keys = Keys("run-1")
     assert keys.agent_state("L1") == "fcswarm/run-1/agent/L1/state"
-    assert keys.kind(keys.agent_state("L1")) == "agent_state"
-    assert keys.kind(keys.body_range("L1")) == "body_range"
-    assert keys.kind(keys.scale) == "scale"
-    assert keys.kind(keys.heartbeat("planner")) == "heartbeat"
+    every = [
+        keys.agent_state("L1"),
+        keys.agent_command("L1"),
+        keys.leader_report("L1"),
+        keys.body_state("L1"),
+        keys.body_range("L1"),
+        keys.reference,
+        keys.scale,
+        keys.tick,
+        keys.heartbeat("planner"),
+        keys.alive("planner"),
+        keys.scenario,
+    ]
+    assert len(set(every)) == len(every) and all(k.startswith("fcswarm/run-1/") for k in every)
     assert Keys("run-2").agent_state("L1") != keys.agent_state("L1")
 
 
