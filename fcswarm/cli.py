@@ -156,6 +156,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--clock", choices=("lockstep", "wall"), default="lockstep", help="clock (default lockstep)"
     )
+    p.add_argument(
+        "--sign",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="MAVLink 2 signing with a swarm key (default: on for the router profile, off for mesh)",
+    )
+    p.add_argument(
+        "--key-file", help="the swarm key (64 hex digits; default $FCSWARM_SWARM_KEY, else a new one)"
+    )
     p.add_argument("--out", help="run folder to write (must be new or empty; default runs/NAME-launch-TIME)")
 
     p = sub.add_parser(
@@ -202,6 +211,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--clock", choices=("lockstep", "wall"), default="lockstep")
         p.add_argument("-c", "--config", help="a Zenoh configuration file (JSON5) to start from")
         p.add_argument(
+            "--key-file", help="sign and verify frames with this swarm key (else $FCSWARM_SWARM_KEY)"
+        )
+        p.add_argument(
             "--cfg",
             action="append",
             default=[],
@@ -218,6 +230,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _scenario_args(p)
     p.add_argument("--out", help="folder to write (must be new or empty; default runs/NAME-compose-TIME)")
+
+    p = sub.add_parser(
+        "keys",
+        help="make a swarm key for MAVLink 2 signing",
+        description="Write a new random swarm key (32 bytes as 64 hex digits, readable by its owner only) to "
+        "FOLDER/swarm.key. Give it to every process with --key-file or $FCSWARM_SWARM_KEY; never put it in a "
+        "scenario.",
+    )
+    p.add_argument("--out", required=True, help="folder to write swarm.key into (created if needed)")
 
     p = sub.add_parser(
         "router",
@@ -247,6 +268,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "plan": _plan,
             "router": _router,
             "compose": _compose,
+            "keys": _keys,
             "collect": _collect,
             "agent": _process,
             "planner": _process,
@@ -419,7 +441,9 @@ def _launch(args: argparse.Namespace) -> int:
     from fcswarm.launch import launch
 
     s = _load(args, [f"controller.law={args.law}"] if args.law else [])
-    code, folder = launch(s, args.out, clock=args.clock, profile=args.profile)
+    code, folder = launch(
+        s, args.out, clock=args.clock, profile=args.profile, sign=args.sign, key_file=args.key_file
+    )
     m = json.loads((folder / "metrics.json").read_text(encoding="utf-8"))
     _summary(m, folder)
     return code
@@ -433,6 +457,24 @@ def _compose(args: argparse.Namespace) -> int:
     folder = compose(_load(args), args.out, Path.cwd())
     compose_file = folder / "docker-compose.yml"
     print(f"wrote {compose_file}; run 'docker compose up' there, then 'fcswarm collect {folder}'")
+    return 0
+
+
+def _keys(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from fcswarm.wire import new_key, write_key
+
+    folder = Path(args.out)
+    path = folder / "swarm.key"
+    if path.exists():
+        raise FcswarmError(f"{path}: already exists; refusing to overwrite a swarm key")
+    try:
+        folder.mkdir(parents=True, exist_ok=True, mode=0o700)
+        write_key(path, new_key())
+    except OSError as exc:
+        raise FcswarmError(f"{path}: cannot write the key: {exc.strerror or exc}") from None
+    print(f"wrote {path}")
     return 0
 
 
@@ -451,7 +493,9 @@ def _router(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     with zenoh.open(bus.config(listen, [], mode="router")) as session:
         token = session.liveliness().declare_token(Keys(args.swarm).alive("router")) if args.swarm else None
-        print(f"fcswarm router listening on {', '.join(listen)}", flush=True)
+        print(
+            f"fcswarm router listening on {', '.join(listen)} for swarm {args.swarm or '(any)'}", flush=True
+        )
         stop.wait()
         if token is not None:
             token.undeclare()  # type: ignore[no-untyped-call]
@@ -533,6 +577,7 @@ def _process(args: argparse.Namespace) -> int:
         peers=parse_list([args.peers]),
         zenoh_config=args.config,
         zenoh_cfg=tuple(args.cfg),
+        key_file=args.key_file,
     )
     if args.scenario == "swarm:":  # a late joiner: take the resolved scenario from the running swarm
         from fcswarm.node import fetch_scenario

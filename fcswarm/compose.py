@@ -2,7 +2,9 @@
 
 One service per process: the Zenoh router (the eclipse/zenoh image, pinned to the Zenoh release fcswarm
 is built against), the world, the planner and one per agent, all from the image ``deploy/Dockerfile``
-builds, sharing the run folder as a volume. The file is written as JSON, which is valid YAML.
+builds, sharing the run folder as a volume. Frames are signed with a swarm key written to
+``secrets/swarm.key`` ($FCSWARM_SWARM_KEY if set, else a new one). The file is written as JSON, which is
+valid YAML.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from fcswarm.mesh import ROUTER, command, make_plan
 from fcswarm.runfolder import new_folder, write_json
 from fcswarm.scenario import Scenario, to_toml
 from fcswarm.topology import analyse
+from fcswarm.wire import load_key, new_key, write_key
 
 ZENOH_IMAGE = "eclipse/zenoh:1.10.2"
 ROUTER_ENDPOINT = "tcp/router:7447"
@@ -32,6 +35,8 @@ def compose(s: Scenario, out: str | None, repo: Path) -> Path:
     (folder / "logs").mkdir(exist_ok=True)
     plan = make_plan(s, monitored=False, profile="router")
     write_json(folder / "plan.json", {"swarm": swarm, "processes": list(plan.processes)})
+    (folder / "secrets").mkdir(mode=0o700, exist_ok=True)
+    write_key(folder / "secrets" / "swarm.key", load_key() or new_key())  # signing: on for the router profile
     local_router = plan.endpoint(ROUTER)
     services: dict[str, Any] = {
         ROUTER: {
@@ -47,7 +52,15 @@ def compose(s: Scenario, out: str | None, repo: Path) -> Path:
     for name in plan.processes:
         if name == ROUTER:
             continue
-        cmd = command(plan, name, Path(RUN) / "scenario.toml", swarm, Path(RUN), "lockstep")
+        cmd = command(
+            plan,
+            name,
+            Path(RUN) / "scenario.toml",
+            swarm,
+            Path(RUN),
+            "lockstep",
+            Path(RUN) / "secrets" / "swarm.key",
+        )
         cmd = ["fcswarm", *cmd[3:]] if cmd[:3] == [sys.executable, "-m", "fcswarm"] else cmd
         services[name] = {
             "image": "fcswarm:local",

@@ -32,14 +32,25 @@ from fcswarm.runfolder import new_folder, write_json, write_run
 from fcswarm.scenario import Scenario, to_toml
 from fcswarm.topology import analyse
 from fcswarm.trajectory import Trajectory
-from fcswarm.wire import Decoder
+from fcswarm.wire import Decoder, load_key, new_key, write_key
 
 START_TIMEOUT = 60.0
 STOP_GRACE = 10.0
 
 
-def launch(s: Scenario, out: str | None, clock: str = "lockstep", profile: str = "mesh") -> tuple[int, Path]:
-    """Run the scenario as separate processes; returns (exit code, run folder)."""
+def launch(
+    s: Scenario,
+    out: str | None,
+    clock: str = "lockstep",
+    profile: str = "mesh",
+    sign: bool | None = None,
+    key_file: str | None = None,
+) -> tuple[int, Path]:
+    """Run the scenario as separate processes; returns (exit code, run folder).
+
+    ``sign``: MAVLink 2 signing with a swarm key (default: on for the router profile). The key comes from
+    ``key_file``, else $FCSWARM_SWARM_KEY, else a fresh one written to ``secrets/swarm.key`` (mode 600).
+    """
     analyse(s)
     s = s.with_controller(acceleration_feedback="delayed")  # what separate processes can do (Remark 2)
     folder = new_folder(out, f"{s.name}-launch")
@@ -48,6 +59,12 @@ def launch(s: Scenario, out: str | None, clock: str = "lockstep", profile: str =
     swarm = f"{s.name}-{os.getpid()}-{secrets.token_hex(3)}"
     keys = Keys(swarm)
     plan = make_plan(s, profile=profile)
+    secret, key_path = None, None
+    if sign if sign is not None else profile == "router":
+        secret = load_key(key_file) or new_key()
+        (folder / "secrets").mkdir(mode=0o700)
+        key_path = folder / "secrets" / "swarm.key"
+        write_key(key_path, secret)
     (folder / "logs").mkdir()
     usage = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu_before = usage.ru_utime + usage.ru_stime
@@ -55,7 +72,7 @@ def launch(s: Scenario, out: str | None, clock: str = "lockstep", profile: str =
     alive: set[str] = set()
     last_tick = [-1]
     cond = threading.Condition()
-    decoder = Decoder()
+    decoder = Decoder(secret)
 
     def on_token(sample: zenoh.Sample) -> None:
         name = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -71,7 +88,7 @@ def launch(s: Scenario, out: str | None, clock: str = "lockstep", profile: str =
     def spawn(name: str) -> None:
         log = (folder / "logs" / f"{name}.log").open("wb")
         children[name] = subprocess.Popen(
-            command(plan, name, scenario_path, swarm, folder, clock),
+            command(plan, name, scenario_path, swarm, folder, clock, key_path),
             stdout=log,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
@@ -123,6 +140,7 @@ def launch(s: Scenario, out: str | None, clock: str = "lockstep", profile: str =
     extra = {
         "profile": profile,
         "clock": clock,
+        "signed": secret is not None,
         "cpu_seconds_children": cpu.ru_utime + cpu.ru_stime - cpu_before,
     }
     code = collect(s, folder, plan.processes, swarm, codes, interrupted, extra)

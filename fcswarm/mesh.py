@@ -84,8 +84,16 @@ def make_plan(s: Scenario, monitored: bool = True, profile: str = "mesh") -> Pla
     return Plan(tuple(processes), ports, frozenset(links), profile)
 
 
-def command(plan: Plan, name: str, scenario_path: Path, swarm: str, run_dir: Path, clock: str) -> list[str]:
-    """The command line that starts process ``name`` of the plan."""
+def command(
+    plan: Plan,
+    name: str,
+    scenario_path: Path,
+    swarm: str,
+    run_dir: Path,
+    clock: str,
+    key_file: Path | None = None,
+) -> list[str]:
+    """The command line that starts process ``name`` of the plan (``key_file``: sign with this swarm key)."""
     if name == ROUTER:
         return [sys.executable, "-m", "fcswarm", "router", "-l", plan.endpoint(ROUTER), "--swarm", swarm]
     if name == WORLD:
@@ -106,4 +114,6 @@ def command(plan: Plan, name: str, scenario_path: Path, swarm: str, run_dir: Pat
     if peers:
         args += ["--peers", ",".join(peers)]
     args += ["--run-dir", str(run_dir), "--clock", clock]
+    if key_file is not None:
+        args += ["--key-file", str(key_file)]
     return args

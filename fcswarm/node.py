@@ -26,7 +26,7 @@ from fcswarm import bus
 from fcswarm.errors import FcswarmError
 from fcswarm.keys import Keys
 from fcswarm.scenario import Scenario, load, to_toml
-from fcswarm.wire import Decoder, Encoder
+from fcswarm.wire import Decoder, Encoder, load_key
 
 
 @dataclass(frozen=True)
@@ -48,6 +48,8 @@ class NodeOptions:
     """A Zenoh JSON5 configuration file to start from (``-c``)."""
     zenoh_cfg: tuple[str, ...] = ()
     """``KEY:VALUE`` Zenoh configuration entries applied last (``--cfg``)."""
+    key_file: str | None = None
+    """The swarm key for MAVLink 2 signing (else $FCSWARM_SWARM_KEY, else unsigned)."""
 
 
 class Records:
@@ -98,8 +100,9 @@ class Node:
         self.options = options
         self.scenario: Scenario = load(options.scenario)
         self.keys = Keys(options.swarm)
-        self.encoder = Encoder(sysid)
-        self.decoder = Decoder()
+        secret = load_key(options.key_file)
+        self.encoder = Encoder(sysid, secret)
+        self.decoder = Decoder(secret)
         self.mail = bus.Mailbox(self.decoder, self.scenario.bodies.dt)
         self.stop = threading.Event()
         self.session: zenoh.Session | None = None

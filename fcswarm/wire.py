@@ -10,11 +10,21 @@ so every value crosses the wire rounded to float32 (:func:`quantise`); ranges tr
 key (pymavlink's ``pack()`` does not advance it; research/mavlink.md §1.2). :class:`Decoder` never raises:
 a frame that does not decode, has the wrong message type for its key or carries non-finite values is
 dropped and counted, and gaps in a key's sequence numbers are counted as lost frames.
+
+With a swarm key (32 bytes, never in a scenario: :func:`load_key`), frames are MAVLink 2 signed: each
+published key is its own signing stream (its own link id) whose timestamp follows the wall clock, and the
+decoder drops, and counts, unsigned, forged and replayed frames. It verifies the signature before it
+stores a stream's timestamp, as MAVLink's C library does; pymavlink stores it first, so one forged frame
+with a far-future timestamp would lock a stream out (research/mavlink.md §2.4).
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
+import secrets
+import time
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
@@ -22,6 +32,51 @@ from typing import Any
 import numpy as np
 
 from fcswarm.dialect import fcswarm_v20 as mav
+from fcswarm.errors import FcswarmError
+
+KEY_ENV = "FCSWARM_SWARM_KEY"
+"""Environment variable that may hold the swarm key (64 hex digits)."""
+_EPOCH_2015 = 1420070400
+
+
+def new_key() -> bytes:
+    """A fresh 32-byte swarm key."""
+    return secrets.token_bytes(32)
+
+
+def write_key(path: Any, key: bytes) -> None:
+    """Write a key file (64 hex digits) readable by its owner only."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(key.hex() + "\n")
+
+
+def load_key(path: str | None = None) -> bytes | None:
+    """The swarm key from a key file, else from $FCSWARM_SWARM_KEY, else ``None`` (unsigned links)."""
+    text, origin = None, None
+    if path:
+        try:
+            with open(path, encoding="utf-8") as f:
+                text, origin = f.read().strip(), path
+        except OSError as exc:
+            raise FcswarmError(f"{path}: cannot read the swarm key: {exc.strerror or exc}") from None
+    elif os.environ.get(KEY_ENV):
+        text, origin = os.environ[KEY_ENV].strip(), f"${KEY_ENV}"
+    if text is None:
+        return None
+    try:
+        key = bytes.fromhex(text)
+    except ValueError:
+        raise FcswarmError(f"{origin}: a swarm key is 64 hexadecimal digits") from None
+    if len(key) != 32:
+        raise FcswarmError(f"{origin}: a swarm key is 32 bytes (64 hex digits), got {len(key)} bytes")
+    return key
+
+
+def _now_10us() -> int:
+    """MAVLink signing time: units of 10 µs since 2015-01-01."""
+    return int((time.time() - _EPOCH_2015) * 1e5)
+
 
 BEAMS = ("front", "back", "left", "right", "up", "down")
 """Beam order of FCSWARM_LEADER_REPORT.ranges."""
@@ -128,17 +183,23 @@ class Tick:
 class Encoder:
     """Builds frames for one process (one system id), with one sequence counter per key."""
 
-    def __init__(self, sysid: int, link_id: int = 0) -> None:
+    def __init__(self, sysid: int, secret: bytes | None = None) -> None:
         if not 1 <= sysid <= 255:
             raise ValueError(f"MAVLink system id must be 1..255, got {sysid}")
         self.sysid = sysid
-        self.link_id = link_id
+        self.secret = secret
         self._links: dict[str, mav.MAVLink] = {}
 
     def _pack(self, key: str, msg: Any) -> bytes:
         link = self._links.get(key)
         if link is None:
             link = self._links[key] = mav.MAVLink(None, srcSystem=self.sysid, srcComponent=COMPONENT)
+            if self.secret is not None:  # one signing stream per key: its own link id
+                link.signing.secret_key = self.secret
+                link.signing.sign_outgoing = True
+                link.signing.link_id = (len(self._links) - 1) % 256
+        if self.secret is not None:
+            link.signing.timestamp = max(link.signing.timestamp, _now_10us())
         frame = bytes(msg.pack(link))
         link.seq = (link.seq + 1) % 256
         return frame
@@ -227,10 +288,40 @@ _EXPECTED = {
 }
 
 
+class _Verifying(mav.MAVLink):  # type: ignore[misc]
+    """pymavlink's link with the signature checked before the stream timestamp is stored."""
+
+    reject: str | None = None
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        key = self.signing.secret_key
+        if hashlib.sha256(key + bytes(msgbuf[:-6])).digest()[:6] != bytes(msgbuf[-6:]):
+            self.reject = "forged"
+            return False
+        link_id = msgbuf[-13]
+        low, high = self.mav_sign_unpacker.unpack(msgbuf[-12:-6])
+        stamp = low + (high << 32)
+        stream = (link_id, srcSystem, srcComponent)
+        last = self.signing.stream_timestamps.get(stream)
+        if last is not None and stamp <= last:
+            self.reject = "replayed"
+            return False
+        if last is None and stamp + 6_000_000 < self.signing.timestamp:
+            self.reject = "replayed"  # a "new" stream more than a minute old
+            return False
+        self.signing.stream_timestamps[stream] = stamp
+        self.signing.timestamp = max(self.signing.timestamp, stamp)
+        return True
+
+
 @dataclass
 class Decoder:
-    """Decodes frames for one receiving process. Never raises; counts what it drops and what it lost."""
+    """Decodes frames for one receiving process. Never raises; counts what it drops and what it lost.
 
+    With a ``secret`` (the swarm key) only frames correctly signed with it, and not replayed, get through.
+    """
+
+    secret: bytes | None = None
     dropped: Counter[str] = field(default_factory=Counter)
     received: Counter[str] = field(default_factory=Counter)
     lost: Counter[str] = field(default_factory=Counter)
@@ -238,15 +329,24 @@ class Decoder:
     _mav: Any = None
 
     def __post_init__(self) -> None:
-        self._mav = mav.MAVLink(None)
+        self._mav = _Verifying(None)
         self._mav.robust_parsing = False
+        if self.secret is not None:
+            self._mav.signing.secret_key = self.secret
+            self._mav.signing.timestamp = _now_10us()
 
     def decode(self, key: str, kind: str, frame: bytes) -> Any:
         """The sample a frame on ``key`` (of payload ``kind``) carries, or ``None`` if it is dropped."""
+        self._mav.reject = None
         try:
             msg = self._mav.decode(bytearray(frame))
-        except Exception:  # pymavlink raises MAVError, IndexError, struct.error … on garbage
-            self.dropped["undecodable"] += 1
+        except Exception as exc:  # pymavlink raises MAVError, IndexError, struct.error … on garbage
+            if self._mav.reject is not None:
+                self.dropped[self._mav.reject] += 1
+            elif self.secret is not None and "signature" in str(exc):
+                self.dropped["unsigned"] += 1
+            else:
+                self.dropped["undecodable"] += 1
             return None
         if msg is None or msg.get_msgId() < 0:
             self.dropped["unknown message"] += 1

@@ -259,3 +259,69 @@ def test_wall_clock_run_has_the_same_mission_outcome(tmp_path):
     print(
         f"wall clock: neighbour age {d['neighbour_state_age_ms']}, sense-to-act {d['sense_to_act_latency_ms']}"
     )
+
+
+def test_rogue_frames_are_rejected_by_signature_and_never_change_a_command(tmp_path):
+    """A process without the swarm key joins the router, and publishes forged, unsigned and replayed
+    frames on an agent's command key and a body's state key during a signed run."""
+    import re
+    import threading
+    import time
+
+    import zenoh
+
+    from fcswarm import bus
+    from fcswarm.wire import Encoder, new_key
+
+    out = tmp_path / "signed"
+    result = {}
+    run = threading.Thread(
+        target=lambda: result.update(
+            zip(
+                ("code", "folder"),
+                launch(load("paper-sim", ["run.duration=4"]), str(out), profile="router"),
+                strict=True,
+            )
+        ),
+    )
+    run.start()
+    log = out / "logs" / "router.log"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not (log.exists() and "listening" in log.read_text()):
+        time.sleep(0.05)
+    endpoint, swarm = re.search(r"listening on (\S+) for swarm (\S+)", log.read_text()).groups()
+    keys = Keys(swarm)
+    captured = []
+    forger, plain = Encoder(9, new_key()), Encoder(9)
+    ticking = threading.Event()
+    with zenoh.open(bus.config([], [endpoint], mode="client")) as rogue:
+        rogue.declare_subscriber(keys.agent_command("L1"), lambda s: captured.append(s.payload.to_bytes()))
+        rogue.declare_subscriber(keys.tick, lambda s: ticking.set())
+        assert ticking.wait(60)  # attack while the mission runs
+        while not captured and run.is_alive():
+            time.sleep(0.001)
+        replay = captured[0]  # a real, signed command of L1 (captured before the rogue's own frames)
+        stop_at = time.monotonic() + 60
+        while run.is_alive() and time.monotonic() < stop_at:
+            rogue.put(
+                keys.agent_command("L1"), forger.command(keys.agent_command("L1"), 0.5, [9.0, 9.0, 9.0], 9)
+            )
+            rogue.put(
+                keys.agent_command("L1"), plain.command(keys.agent_command("L1"), 0.5, [9.0, 9.0, 9.0], 9)
+            )
+            rogue.put(
+                keys.body_state("F1"),
+                plain.state(keys.body_state("F1"), 0.5, [50.0, 0, 0], [0, 0, 0], [0, 0, 0]),
+            )
+            rogue.put(keys.agent_command("L1"), replay)
+            time.sleep(0.005)
+    run.join(240)
+    assert result["code"] == 0
+    folder = result["folder"]
+    links = json.loads((folder / "links.json").read_text())["processes"]
+    world, follower = links["world"]["dropped"], links["agent-F1"]["dropped"]
+    assert world.get("forged", 0) > 0 and world.get("unsigned", 0) > 0 and world.get("replayed", 0) > 0
+    assert follower.get("unsigned", 0) > 0
+    s = load(str(folder / "scenario.toml"))
+    gap = np.abs(Trajectory.load(folder / "trajectory.npz").p - ReferenceRunner(s, wire=True).run().p).max()
+    assert gap == 0.0  # not one rogue frame changed a command

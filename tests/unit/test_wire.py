@@ -201,3 +201,87 @@ def test_zenoh_config_flags_are_checked():
         bus.config(["udp/whatever"], [])
     with pytest.raises(FcswarmError, match="cannot use this Zenoh configuration"):
         bus.config([], [], base="/nonexistent/zenoh.json5")
+
+
+# -- signing -------------------------------------------------------------------------------------
+
+
+def test_signed_frames_round_trip_and_bad_ones_are_dropped_by_reason():
+    from fcswarm.wire import new_key
+
+    key = new_key()
+    good, dec = Encoder(4, key), Decoder(key)
+    frame = good.state("k", 0.1, [1, 2, 3], [0, 0, 0], [0, 0, 0])
+    assert dec.decode("k", "agent_state", frame) is not None
+    assert dec.decode("k", "agent_state", frame) is None  # replayed
+    forged = Encoder(4, new_key()).state("k", 0.2, [9, 9, 9], [0, 0, 0], [0, 0, 0])
+    assert dec.decode("k", "agent_state", forged) is None
+    unsigned = Encoder(4).state("k", 0.2, [9, 9, 9], [0, 0, 0], [0, 0, 0])
+    assert dec.decode("k", "agent_state", unsigned) is None
+    tampered = bytearray(good.state("k", 0.3, [1, 2, 3], [0, 0, 0], [0, 0, 0]))
+    tampered[12] ^= 0xFF  # a payload byte; the CRC no longer matches either
+    assert dec.decode("k", "agent_state", bytes(tampered)) is None
+    assert dec.decode("k", "agent_state", good.state("k", 0.4, [1, 2, 3], [0, 0, 0], [0, 0, 0])) is not None
+    assert dec.dropped["replayed"] == 1 and dec.dropped["forged"] == 1 and dec.dropped["unsigned"] == 1
+    assert dec.total_dropped == 4 and dec.received["k"] == 2
+
+
+def test_a_forged_frame_with_a_future_timestamp_does_not_lock_out_the_stream():
+    """pymavlink stores a stream's timestamp before checking the signature; fcswarm checks first."""
+    from fcswarm.wire import new_key
+
+    key = new_key()
+    good, dec = Encoder(4, key), Decoder(key)
+    assert dec.decode("k", "agent_state", good.state("k", 0.1, [1, 2, 3], [0, 0, 0], [0, 0, 0])) is not None
+    attacker = mav.MAVLink(None, srcSystem=4, srcComponent=mav.MAV_COMP_ID_ONBOARD_COMPUTER)
+    attacker.signing.secret_key = new_key()
+    attacker.signing.sign_outgoing = True
+    attacker.signing.link_id = 0  # the victim's stream
+    attacker.signing.timestamp = 2**47  # far in the future
+    msg = mav.MAVLink_local_position_ned_cov_message(
+        0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, [float("nan")] + [0.0] * 44
+    )
+    assert dec.decode("k", "agent_state", bytes(msg.pack(attacker))) is None
+    assert dec.decode("k", "agent_state", good.state("k", 0.2, [1, 2, 3], [0, 0, 0], [0, 0, 0])) is not None
+
+
+def test_decoder_fuzz_on_signed_frames_never_raises():
+    from fcswarm.wire import new_key
+
+    key = new_key()
+    enc, dec = Encoder(5, key), Decoder(key)
+    rng = random.Random(7)
+    for k in range(20_000):
+        frame = bytearray(enc.state("k", k * 0.01, [1, 2, 3], [0, 0, 0], [0, 0, 0]))
+        for _ in range(rng.randint(1, 3)):
+            frame[rng.randrange(len(frame))] = rng.randrange(256)
+        dec.decode("k", rng.choice(KINDS), bytes(frame))
+    assert dec.total_dropped + sum(dec.received.values()) == 20_000
+    assert dec.total_dropped > 19_000
+
+
+def test_swarm_keys_load_from_file_or_environment_with_clear_errors(tmp_path, monkeypatch, fcswarm):
+    import os
+
+    from fcswarm.errors import FcswarmError
+    from fcswarm.wire import KEY_ENV, load_key
+
+    r = fcswarm("keys", "--out", str(tmp_path / "k"))
+    assert r.code == 0
+    path = tmp_path / "k" / "swarm.key"
+    assert oct(os.stat(path).st_mode & 0o777) == "0o600"
+    assert len(load_key(str(path))) == 32
+    assert fcswarm("keys", "--out", str(tmp_path / "k")).code == 2  # never overwrites a key
+    monkeypatch.setenv(KEY_ENV, "ab" * 32)
+    assert load_key() == bytes.fromhex("ab" * 32)
+    monkeypatch.setenv(KEY_ENV, "xyz")
+    with pytest.raises(FcswarmError, match="64 hexadecimal digits"):
+        load_key()
+    monkeypatch.delenv(KEY_ENV)
+    assert load_key() is None
+    short = tmp_path / "short.key"
+    short.write_text("abcd")
+    with pytest.raises(FcswarmError, match="32 bytes"):
+        load_key(str(short))
+    with pytest.raises(FcswarmError, match="cannot read the swarm key"):
+        load_key(str(tmp_path / "missing.key"))
