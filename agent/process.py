@@ -16,6 +16,7 @@ has no offsets and never re-arms. The agent cannot tell a simulated body from a 
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
@@ -56,10 +57,10 @@ def run(node: Node, name: str) -> int:
     if sensing:
         node.subscribe(range_key, "body_range", multi=True)
     nb_keys = {n: keys.agent_state(n) for n in names if n != VIRTUAL_LEADER}
-    for key in nb_keys.values():
-        node.subscribe(key, "agent_state")
+    for n, key in nb_keys.items():
+        node.subscribe(key, "agent_state", source=n)
     if hears_v:
-        node.subscribe(keys.reference, "reference")
+        node.subscribe(keys.reference, "reference", source=VIRTUAL_LEADER)
     if leader:
         node.subscribe(keys.scale, "scale")
     node.announce()
@@ -71,6 +72,8 @@ def run(node: Node, name: str) -> int:
     last_error = UNKNOWN_ERROR
     box, latest = node.mail.by_tick, node.mail.latest
     k = -1
+    started = False  # every input heard at least once (wall clock)
+    hold: np.ndarray | None = None  # where the agent hovers while no in-neighbour is live
     while k < ticks:
         if wall:  # answer the newest body sample, whatever came before it
             previous = k
@@ -107,10 +110,12 @@ def run(node: Node, name: str) -> int:
             node, k, wall, nb_keys, keys.reference if hears_v else None, keys.scale if leader else None
         )
         if got is None:
-            if wall:
+            if wall and not started:
                 continue  # not everything has arrived yet: the body holds its last command
-            return _stopped(node, k)
-        states, ref, sc = got
+            if not wall:
+                return _stopped(node, k)
+        started = True
+        states, ref, sc = got if got is not None else _newest(node, nb_keys, hears_v, leader)
         if sc is not None:
             if not np.array_equal(sc.scale, scale):
                 scale = sc.scale
@@ -118,29 +123,76 @@ def run(node: Node, name: str) -> int:
             rate = sc.rate
         else:
             rate = np.zeros(3)
-        sources = [ref if n == VIRTUAL_LEADER else states[n] for n in names]
+        # link health (wall clock): leave out in-neighbours whose newest state is stale (eqs. 3-6 over the
+        # live ones, gamma_i renormalised); the virtual leader is extrapolated for a while first
+        live = [j for j, n in enumerate(names) if _fresh(n, states, ref, t, s.links)]
+        if not live:
+            if hold is None:
+                hold = body.p.copy()
+                node.log.warning("t = %.2f s: no live in-neighbour; holding position", t)
+            u = limit_command(
+                -c.kp_after * (body.p - hold) - c.kv_after * body.v, body.v, dt, c.u_max, c.v_max
+            )
+            cmd_key = keys.agent_command(name)
+            node.publish(cmd_key, node.encoder.command(cmd_key, t, u, node.encoder.sysid))
+            node.records.write(
+                {"k": k, "xi": [0.0] * 3, "zeta": [0.0] * 3, "u": u.tolist(), "age": [], "mode": "hold"}
+            )
+            continue
+        hold = None
+        use = [names[j] for j in live]
+        sources = [_extrapolated(ref, t) if n == VIRTUAL_LEADER else states[n] for n in use]
         p_nb = np.array([x.p for x in sources])
         v_nb = np.array([x.v for x in sources])
         a_nb = np.array([x.a for x in sources])
+        w = weights[live]
         if leader:
-            delta = np.array([scale * (offsets[name] - offsets[n]) for n in names])
-            delta_dot = (
-                np.array([rate * (offsets[name] - offsets[n]) for n in names]) if np.any(rate) else None
-            )
+            delta = np.array([scale * (offsets[name] - offsets[n]) for n in use])
+            delta_dot = np.array([rate * (offsets[name] - offsets[n]) for n in use]) if np.any(rate) else None
         else:
             delta, delta_dot = None, None
-        xi, zeta = local_errors(body.p, body.v, p_nb, v_nb, weights, delta, delta_dot)
+        xi, zeta = local_errors(body.p, body.v, p_nb, v_nb, w, delta, delta_dot)
         k1, k2 = schedule.gains(t, t0, rearmed)
-        u = limit_command(local_command(xi, zeta, weights, a_nb, k1, k2), body.v, dt, c.u_max, c.v_max)
+        u = limit_command(local_command(xi, zeta, w, a_nb, k1, k2), body.v, dt, c.u_max, c.v_max)
         cmd_key = keys.agent_command(name)
         node.publish(cmd_key, node.encoder.command(cmd_key, t, u, node.encoder.sysid))
         last_error = float(np.linalg.norm(xi))
         ages = [round((t - x.t) / dt) for x in sources]
-        node.records.write({"k": k, "xi": xi.tolist(), "zeta": zeta.tolist(), "u": u.tolist(), "age": ages})
+        mode = "normal" if len(live) == len(names) else "degraded"
+        node.records.write(
+            {"k": k, "xi": xi.tolist(), "zeta": zeta.tolist(), "u": u.tolist(), "age": ages, "mode": mode}
+        )
         if k % 100 == 0:
             node.mail.forget_before(k - 2)
     node.records.write(node.summary())
     return 0
+
+
+def _fresh(n: str, states: dict[str, Any], ref: Any, t: float, links: Any) -> bool:
+    sample = ref if n == VIRTUAL_LEADER else states.get(n)
+    limit = links.planner_timeout if n == VIRTUAL_LEADER else links.stale_after
+    return sample is not None and t - sample.t <= limit + 1e-9
+
+
+def _extrapolated(ref: Any, t: float) -> Any:
+    """The virtual leader's reference carried forward to t at its last velocity and acceleration."""
+    gap = t - ref.t
+    if gap <= 0:
+        return ref
+    return dataclasses.replace(
+        ref, t=t, p=ref.p + ref.v * gap + 0.5 * ref.a * gap * gap, v=ref.v + ref.a * gap
+    )
+
+
+def _newest(
+    node: Node, nb_keys: dict[str, str], hears_v: bool, leader: bool
+) -> tuple[dict[str, Any], Any, Any]:
+    latest = node.mail.latest
+    with node.mail.cond:
+        states = {n: latest.get(key) for n, key in nb_keys.items()}
+        ref = latest.get(node.keys.reference) if hears_v else None
+        sc = latest.get(node.keys.scale) if leader else None
+    return states, ref, sc
 
 
 def _inputs(

@@ -103,9 +103,12 @@ class Mailbox:
     def tick_of(self, t: float) -> int:
         return round(t / self.dt)
 
-    def handler(self, key: str, kind: str, multi: bool = False) -> Callable[[zenoh.Sample], None]:
+    def handler(
+        self, key: str, kind: str, multi: bool = False, source: str | None = None, injector: Any = None
+    ) -> Callable[[zenoh.Sample], None]:
         """A callback for ``key``: decode, then store by tick (``multi``: several frames per tick, e.g.
-        one per beam, kept as a list)."""
+        one per beam, kept as a list). With an ``injector`` (fault injection), samples from ``source`` may
+        be dropped or delivered late."""
 
         def on_sample(sample: zenoh.Sample) -> None:
             frame = sample.payload.to_bytes()
@@ -115,12 +118,25 @@ class Mailbox:
                 decoded = self.decoder.decode(key, kind, frame)
                 if decoded is None:
                     return
+                verdict = injector.verdict(source, decoded.t) if injector and source else 0.0
+            if verdict is None:
+                return
+            if verdict > 0:
+                timer = threading.Timer(verdict, store, (decoded,))
+                timer.daemon = True
+                timer.start()
+            else:
+                store(decoded)
+
+        def store(decoded: Any) -> None:
+            with self.cond:
                 tick = self.tick_of(decoded.t) if hasattr(decoded, "t") else -1
                 if multi:
                     self.by_tick[key].setdefault(tick, []).append(decoded)
                 else:
                     self.by_tick[key][tick] = decoded
-                self.latest[key] = decoded
+                if key not in self.latest or decoded.t >= self.latest[key].t:  # a late sample stays late
+                    self.latest[key] = decoded
                 self.arrival[key][tick] = time.monotonic()
                 self.cond.notify_all()
 

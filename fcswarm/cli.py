@@ -165,6 +165,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--key-file", help="the swarm key (64 hex digits; default $FCSWARM_SWARM_KEY, else a new one)"
     )
+    p.add_argument(
+        "--faults",
+        metavar="FILE",
+        help="inject the faults of a TOML file (dropped edges, loss, delay: fcswarm/faults.py); wall clock",
+    )
     p.add_argument("--out", help="run folder to write (must be new or empty; default runs/NAME-launch-TIME)")
 
     p = sub.add_parser(
@@ -213,6 +218,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument(
             "--key-file", help="sign and verify frames with this swarm key (else $FCSWARM_SWARM_KEY)"
         )
+        p.add_argument("--faults", metavar="FILE", help="a fault file to apply to what this process receives")
         p.add_argument(
             "--cfg",
             action="append",
@@ -442,7 +448,13 @@ def _launch(args: argparse.Namespace) -> int:
 
     s = _load(args, [f"controller.law={args.law}"] if args.law else [])
     code, folder = launch(
-        s, args.out, clock=args.clock, profile=args.profile, sign=args.sign, key_file=args.key_file
+        s,
+        args.out,
+        clock=args.clock,
+        profile=args.profile,
+        sign=args.sign,
+        key_file=args.key_file,
+        faults=args.faults,
     )
     m = json.loads((folder / "metrics.json").read_text(encoding="utf-8"))
     _summary(m, folder)
@@ -578,6 +590,7 @@ def _process(args: argparse.Namespace) -> int:
         zenoh_config=args.config,
         zenoh_cfg=tuple(args.cfg),
         key_file=args.key_file,
+        faults=args.faults,
     )
     if args.scenario == "swarm:":  # a late joiner: take the resolved scenario from the running swarm
         from fcswarm.node import fetch_scenario

@@ -12,6 +12,7 @@ import contextlib
 import os
 import resource
 import secrets
+import shutil
 import signal
 import subprocess
 import threading
@@ -24,6 +25,7 @@ import zenoh
 
 from fcswarm import bus, metrics
 from fcswarm.errors import FcswarmError
+from fcswarm.faults import load_faults
 from fcswarm.keys import AGENT, PLANNER, WORLD, Keys
 from fcswarm.mesh import LAUNCHER, ROUTER, command, make_plan
 from fcswarm.node import read_records
@@ -45,6 +47,7 @@ def launch(
     profile: str = "mesh",
     sign: bool | None = None,
     key_file: str | None = None,
+    faults: str | None = None,
 ) -> tuple[int, Path]:
     """Run the scenario as separate processes; returns (exit code, run folder).
 
@@ -53,7 +56,14 @@ def launch(
     """
     analyse(s)
     s = s.with_controller(acceleration_feedback="delayed")  # what separate processes can do (Remark 2)
+    fault_list = load_faults(faults, s) if faults else ()
+    if fault_list and clock != "wall":
+        raise FcswarmError("--faults needs --clock wall: in lockstep a lost sample would stop the tick")
     folder = new_folder(out, f"{s.name}-launch")
+    fault_path = None
+    if faults:
+        fault_path = folder / "faults.toml"
+        shutil.copyfile(faults, fault_path)
     scenario_path = folder / "scenario.toml"
     scenario_path.write_text(to_toml(s), encoding="utf-8")
     swarm = f"{s.name}-{os.getpid()}-{secrets.token_hex(3)}"
@@ -88,7 +98,7 @@ def launch(
     def spawn(name: str) -> None:
         log = (folder / "logs" / f"{name}.log").open("wb")
         children[name] = subprocess.Popen(
-            command(plan, name, scenario_path, swarm, folder, clock, key_path),
+            command(plan, name, scenario_path, swarm, folder, clock, key_path, fault_path),
             stdout=log,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,

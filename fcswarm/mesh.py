@@ -92,6 +92,7 @@ def command(
     run_dir: Path,
     clock: str,
     key_file: Path | None = None,
+    faults: Path | None = None,
 ) -> list[str]:
     """The command line that starts process ``name`` of the plan (``key_file``: sign with this swarm key)."""
     if name == ROUTER:
@@ -116,4 +117,6 @@ def command(
     args += ["--run-dir", str(run_dir), "--clock", clock]
     if key_file is not None:
         args += ["--key-file", str(key_file)]
+    if faults is not None and role[0] == "agent":
+        args += ["--faults", str(faults)]
     return args

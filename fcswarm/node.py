@@ -24,6 +24,7 @@ import zenoh
 
 from fcswarm import bus
 from fcswarm.errors import FcswarmError
+from fcswarm.faults import Injector, load_faults
 from fcswarm.keys import Keys
 from fcswarm.scenario import Scenario, load, to_toml
 from fcswarm.wire import Decoder, Encoder, load_key
@@ -50,6 +51,8 @@ class NodeOptions:
     """``KEY:VALUE`` Zenoh configuration entries applied last (``--cfg``)."""
     key_file: str | None = None
     """The swarm key for MAVLink 2 signing (else $FCSWARM_SWARM_KEY, else unsigned)."""
+    faults: str | None = None
+    """A fault file (:mod:`fcswarm.faults`) to apply to what this process receives."""
 
 
 class Records:
@@ -115,6 +118,10 @@ class Node:
         """Peers linked to this session once every link was up (the mesh audit)."""
         self.log = logging.getLogger(f"fcswarm.{name}")
         self.records = Records(options.run_dir / "records" / f"{name}.msgpack")
+        receiver = name.removeprefix("agent-")
+        self.injector = Injector(
+            load_faults(options.faults, self.scenario) if options.faults else (), receiver
+        )
 
     # -- lifecycle ---------------------------------------------------------------------------------
 
@@ -190,9 +197,11 @@ class Node:
 
     # -- pub/sub -----------------------------------------------------------------------------------
 
-    def subscribe(self, key: str, kind: str, multi: bool = False) -> None:
+    def subscribe(self, key: str, kind: str, multi: bool = False, source: str | None = None) -> None:
+        """Subscribe to ``key``; ``source`` names the graph node it comes from, for fault injection."""
         assert self.session is not None
-        self._subscribers.append(self.session.declare_subscriber(key, self.mail.handler(key, kind, multi)))
+        handler = self.mail.handler(key, kind, multi, source, self.injector)
+        self._subscribers.append(self.session.declare_subscriber(key, handler))
 
     def publish(self, key: str, frame: bytes) -> None:
         assert self.session is not None
@@ -223,6 +232,7 @@ class Node:
             "lost": dict(self.decoder.lost),
             "links": self.links_at_start,
             "bytes_received": self.mail.bytes,
+            "faults_applied": dict(self.injector.applied),
         }
 
 

@@ -274,6 +274,16 @@ class Sensors:
 
 
 @dataclass(frozen=True)
+class Links:
+    """Link health thresholds (wall clock): an in-neighbour whose newest state is older than
+    ``stale_after`` [s] of mission time is left out of eqs. (3)–(6); the virtual leader's reference is
+    extrapolated for up to ``planner_timeout`` [s] before it counts as stale too."""
+
+    stale_after: float = 0.25
+    planner_timeout: float = 1.0
+
+
+@dataclass(frozen=True)
 class Checks:
     """Thresholds of ``fcswarm check``: the smallest allowed distance between formation targets [m]."""
 
@@ -299,6 +309,7 @@ class Scenario:
     planner: PlannerConfig = PlannerConfig()
     sensors: Sensors = Sensors()
     obstacles: tuple[Obstacle, ...] = ()
+    links: Links = Links()
 
     @property
     def leaders(self) -> tuple[Agent, ...]:
@@ -530,6 +541,8 @@ def _validate_world(s: Scenario) -> None:
             f"planner.Q: the repulsion range Q* = {pc.Q} m must exceed the safe radius r_s = {pc.r_s} m "
             "(Sec. III-D)"
         )
+    _positive("links.stale_after", s.links.stale_after)
+    _positive("links.planner_timeout", s.links.planner_timeout)
     _positive("sensors.range", s.sensors.range)
     _positive("sensors.rate", s.sensors.rate)
     _positive("sensors.noise", s.sensors.noise, allow_zero=True)

@@ -1,0 +1,128 @@
+"""Fault injection: what a run's ``--faults FILE`` does to the links, applied where samples are received.
+
+A fault file is TOML with one ``[[faults]]`` table per fault (times are mission time, seconds)::
+
+    [[faults]]
+    kind = "drop-edge"      # samples from `src` never reach `dst` between start and end
+    src = "L2"              # an agent name, or "V" for the virtual leader (the planner)
+    dst = "L1"
+    start = 10.0
+    end = 20.0              # optional: restored then
+
+    [[faults]]
+    kind = "loss"           # drop each sample with probability `fraction` (seeded)
+    fraction = 0.2
+    src = "L2"              # optional: every source when absent
+    dst = "L1"              # optional: every receiver when absent
+    seed = 1
+
+    [[faults]]
+    kind = "delay"          # hold each sample back by `delay` ± `jitter` seconds
+    delay = 0.05
+    jitter = 0.01
+
+Faults need the wall clock: in lockstep a lost sample would stop the tick. Every fault a receiver applies is
+counted in its receive audit (``links.json``).
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from fcswarm import schema
+from fcswarm.errors import ScenarioError
+from fcswarm.scenario import VIRTUAL_LEADER, Scenario
+
+_INF = {"allow_inf": True}
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One injected fault (see the module docstring)."""
+
+    kind: Literal["drop-edge", "loss", "delay"]
+    src: str | None = None
+    dst: str | None = None
+    start: float = 0.0
+    end: float = field(default=math.inf, metadata=_INF)
+    fraction: float = 0.0
+    delay: float = 0.0
+    jitter: float = 0.0
+    seed: int = 0
+
+    def active(self, t: float) -> bool:
+        return self.start <= t < self.end
+
+    def applies(self, src: str, dst: str) -> bool:
+        return (self.src is None or self.src == src) and (self.dst is None or self.dst == dst)
+
+
+@dataclass(frozen=True)
+class FaultFile:
+    faults: tuple[Fault, ...] = ()
+
+
+def load_faults(path: str, s: Scenario) -> tuple[Fault, ...]:
+    """Read and check a fault file against the scenario; errors name the offending entry."""
+    try:
+        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot read the fault file: {exc.strerror or exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+    except UnicodeDecodeError:
+        raise ScenarioError(f"{path}: not UTF-8 text") from None
+    try:
+        faults = schema.build(FaultFile, data).faults
+    except ScenarioError as exc:
+        raise ScenarioError(f"{path}: {exc}") from None
+    names = {a.name for a in s.agents} | {VIRTUAL_LEADER}
+    edges = {(src, dst) for src, dst, _ in s.directed_edges()}
+    for k, f in enumerate(faults):
+        where = f"{path}: faults[{k}] ({f.kind})"
+        for end in (f.src, f.dst):
+            if end is not None and end not in names:
+                raise ScenarioError(f"{where}: unknown agent {end!r}")
+        if f.kind == "drop-edge" and (f.src is None or f.dst is None):
+            raise ScenarioError(f"{where}: a dropped edge needs both src and dst")
+        if f.kind == "drop-edge" and (f.src, f.dst) not in edges:
+            raise ScenarioError(f"{where}: the graph has no edge {f.src} -> {f.dst}")
+        if f.end <= f.start or f.start < 0:
+            raise ScenarioError(f"{where}: needs 0 <= start < end, got start {f.start}, end {f.end}")
+        if f.kind == "loss" and not 0 < f.fraction <= 1:
+            raise ScenarioError(f"{where}: fraction must be in (0, 1], got {f.fraction}")
+        if f.kind == "delay" and (f.delay <= 0 or f.jitter < 0 or f.jitter > f.delay):
+            raise ScenarioError(f"{where}: needs delay > 0 and 0 <= jitter <= delay")
+    return faults
+
+
+class Injector:
+    """Decides, for a receiver, what happens to each sample: delivered, dropped or delayed."""
+
+    def __init__(self, faults: tuple[Fault, ...], receiver: str) -> None:
+        self.faults = [f for f in faults if f.dst in (None, receiver)]
+        self.receiver = receiver
+        self._rng = {id(f): random.Random(f.seed) for f in self.faults}
+        self.applied: dict[str, int] = {}
+
+    def __bool__(self) -> bool:
+        return bool(self.faults)
+
+    def verdict(self, src: str, t: float) -> float | None:
+        """``None`` to drop the sample from ``src`` stamped ``t``; else the delay [s] to deliver it after."""
+        delay = 0.0
+        for f in self.faults:
+            if not (f.active(t) and f.applies(src, self.receiver)):
+                continue
+            if f.kind == "drop-edge" or (f.kind == "loss" and self._rng[id(f)].random() < f.fraction):
+                self.applied[f.kind] = self.applied.get(f.kind, 0) + 1
+                return None
+            if f.kind == "delay":
+                delay += f.delay + self._rng[id(f)].uniform(-f.jitter, f.jitter)
+                self.applied["delay"] = self.applied.get("delay", 0) + 1
+        return delay
