@@ -177,7 +177,7 @@ def _fresh(n: str, states: dict[str, Any], ref: Any, t: float, links: Any) -> bo
 def _extrapolated(ref: Any, t: float) -> Any:
     """The virtual leader's reference carried forward to t at its last velocity and acceleration."""
     gap = t - ref.t
-    if gap <= 0:
+    if gap <= 1e-6:  # the reference of this very tick (its time went through whole milliseconds)
         return ref
     return dataclasses.replace(
         ref, t=t, p=ref.p + ref.v * gap + 0.5 * ref.a * gap * gap, v=ref.v + ref.a * gap
