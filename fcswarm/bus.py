@@ -39,6 +39,7 @@ def config(
     mode: str = "peer",
     base: str | None = None,
     entries: list[str] | None = None,
+    connect_timeout: float | None = None,
 ) -> zenoh.Config:
     """A session config with explicit endpoints only: no multicast, no gossip, fast reconnects. The
     launcher and the tests use loopback endpoints only; deployments name their hosts."""
@@ -53,7 +54,9 @@ def config(
     if mode != "client":
         c.insert_json5("listen/endpoints", json.dumps(listen))
     c.insert_json5("connect/endpoints", json.dumps(connect))
-    c.insert_json5("connect/timeout_ms", json.dumps(-1))
+    # peers retry in the background; a client waits at most connect_timeout (default: 60 s) in open()
+    timeout_ms = -1 if mode != "client" else round(1000 * (connect_timeout or 60.0))
+    c.insert_json5("connect/timeout_ms", json.dumps(timeout_ms))
     c.insert_json5(
         "connect/retry",
         json.dumps({"period_init_ms": 50, "period_max_ms": 250, "period_increase_factor": 1.5}),
@@ -71,6 +74,14 @@ def config(
         except Exception as exc:
             raise FcswarmError(f"--cfg {entry!r}: {exc}") from None
     return c
+
+
+def open_session(conf: zenoh.Config) -> zenoh.Session:
+    """``zenoh.open`` with its errors (a busy port, no router to connect to) as one-line FcswarmErrors."""
+    try:
+        return zenoh.open(conf)
+    except Exception as exc:  # zenoh.ZError and friends
+        raise FcswarmError(f"cannot open the Zenoh session: {exc}") from None
 
 
 def free_port() -> int:

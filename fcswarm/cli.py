@@ -344,7 +344,7 @@ def _check(args: argparse.Namespace) -> int:
 
 def _matrix(title: str, m: np.ndarray, rows: list[str], cols: list[str]) -> None:
     print(f"{title}:")
-    width = max(6, *(len(c) + 1 for c in cols))
+    width = max([6, *(len(c) + 1 for c in cols)])
     print("  " + " " * 6 + "".join(f"{c:>{width}s}" for c in cols))
     for name, row in zip(rows, m, strict=True):
         cells = "".join(f"{(0.0 if abs(x) < 5e-13 else x):>{width}.3g}" for x in row)
@@ -415,7 +415,7 @@ def _compare(args: argparse.Namespace) -> int:
     from fcswarm.runfolder import new_folder
     from simworld import study
 
-    laws = tuple(x.strip() for x in args.laws.split(",") if x.strip())
+    laws = tuple(dict.fromkeys(x.strip() for x in args.laws.split(",") if x.strip()))  # each law once
     unknown = [x for x in laws if x not in LAWS]
     if unknown or not laws:
         raise FcswarmError(
@@ -439,7 +439,7 @@ def _compare(args: argparse.Namespace) -> int:
             bars[-1].close()
     print((folder / "comparison.md").read_text(encoding="utf-8"), end="")
     print(f"run folder: {folder}")
-    interrupted = len(rows) < len(laws)
+    interrupted = len(rows) < len(laws) or any(row.get("interrupted") for row in rows)
     return EXIT_INTERRUPTED if interrupted else 0
 
 
@@ -494,16 +494,16 @@ def _router(args: argparse.Namespace) -> int:
     import signal
     import threading
 
-    import zenoh
-
     from fcswarm import bus
-    from fcswarm.keys import Keys
+    from fcswarm.keys import Keys, valid_swarm_name
 
     listen = [e for item in args.listen for e in item.split(",") if e] or ["tcp/127.0.0.1:7447"]
+    if args.swarm is not None and not valid_swarm_name(args.swarm):
+        raise FcswarmError(f"--swarm {args.swarm!r}: use 1-64 letters, digits, '-' or '_'")
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    with zenoh.open(bus.config(listen, [], mode="router")) as session:
+    with bus.open_session(bus.config(listen, [], mode="router")) as session:
         token = session.liveliness().declare_token(Keys(args.swarm).alive("router")) if args.swarm else None
         print(
             f"fcswarm router listening on {', '.join(listen)} for swarm {args.swarm or '(any)'}", flush=True
@@ -518,7 +518,7 @@ def _plan(args: argparse.Namespace) -> int:
     import shlex
     from pathlib import Path
 
-    from fcswarm.keys import valid_swarm_name
+    from fcswarm.keys import swarm_name, valid_swarm_name
     from fcswarm.mesh import command, make_plan
     from fcswarm.runfolder import new_folder, write_json
     from fcswarm.scenario import to_toml
@@ -527,14 +527,17 @@ def _plan(args: argparse.Namespace) -> int:
     s = _load(args).with_controller(acceleration_feedback="delayed")
     analyse(s)
     folder = new_folder(args.run_dir, "unused")
-    swarm = args.swarm or "".join(c if c.isalnum() or c in "-_" else "-" for c in Path(folder).name)[:64]
+    swarm = args.swarm or swarm_name(Path(folder).name)
     if not valid_swarm_name(swarm):
         raise FcswarmError(f"--swarm {swarm!r}: use 1-64 letters, digits, '-' or '_'")
     path = folder / "scenario.toml"
     path.write_text(to_toml(s), encoding="utf-8")
     (folder / "logs").mkdir(exist_ok=True)
     plan = make_plan(s, monitored=False)
-    write_json(folder / "plan.json", {"swarm": swarm, "processes": list(plan.processes)})
+    write_json(
+        folder / "plan.json",
+        {"swarm": swarm, "processes": list(plan.processes), "profile": "mesh", "clock": "lockstep"},
+    )
     for name in plan.processes:
         print(f"{name}\t{shlex.join(command(plan, name, path, swarm, folder, 'lockstep'))}")
     return 0
@@ -548,20 +551,15 @@ def _collect(args: argparse.Namespace) -> int:
     folder = Path(args.run_dir)
     try:
         plan = json.loads((folder / "plan.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+        processes, swarm = tuple(str(p) for p in plan["processes"]), str(plan["swarm"])
+    except (OSError, ValueError, KeyError, TypeError):
         raise FcswarmError(
-            f"{folder}: not a run folder made by 'fcswarm plan' (no readable plan.json)"
+            f"{folder}: not a run folder made by 'fcswarm plan', 'launch' or 'compose' (no usable plan.json)"
         ) from None
     s = load(str(folder / "scenario.toml"))
-    codes: dict[str, int | None] = {p: None for p in plan["processes"]}
-    code = collect(
-        s,
-        folder,
-        tuple(plan["processes"]),
-        plan["swarm"],
-        codes,
-        extra={"profile": "mesh", "clock": "lockstep"},
-    )
+    codes: dict[str, int | None] = {p: None for p in processes if p not in ("launcher", "router")}
+    extra = {"profile": plan.get("profile", "mesh"), "clock": plan.get("clock", "lockstep")}
+    code = collect(s, folder, processes, swarm, codes, extra=extra)
     _summary(json.loads((folder / "metrics.json").read_text(encoding="utf-8")), folder)
     return code
 
@@ -610,10 +608,12 @@ def _process(args: argparse.Namespace) -> int:
         name, sysid = AGENT.format(agent.name), agent.id
     else:
         name, sysid = (PLANNER, PLANNER_SYSID) if args.command == "planner" else (WORLD, WORLD_SYSID)
+    if args.command == "agent" and not 1 <= sysid <= 250:
+        raise FcswarmError(f"agents ({agent.name}): id {sysid} cannot be a MAVLink system id (1..250)")
     node = Node(name, sysid, options)
     node.install_signal_handlers()
-    node.open()
     try:
+        node.open()
         if args.command == "agent":
             from agent.process import run as run_agent
 

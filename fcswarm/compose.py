@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from fcswarm.keys import swarm_name
 from fcswarm.mesh import ROUTER, command, make_plan
 from fcswarm.runfolder import new_folder, write_json
 from fcswarm.scenario import Scenario, to_toml
@@ -30,11 +31,14 @@ def compose(s: Scenario, out: str | None, repo: Path) -> Path:
     s = s.with_controller(acceleration_feedback="delayed")
     analyse(s)
     folder = new_folder(out, f"{s.name}-compose")
-    swarm = f"{s.name}-compose"
+    swarm = swarm_name(s.name, "-compose")
     (folder / "scenario.toml").write_text(to_toml(s), encoding="utf-8")
     (folder / "logs").mkdir(exist_ok=True)
     plan = make_plan(s, monitored=False, profile="router")
-    write_json(folder / "plan.json", {"swarm": swarm, "processes": list(plan.processes)})
+    write_json(
+        folder / "plan.json",
+        {"swarm": swarm, "processes": list(plan.processes), "profile": "router", "clock": "lockstep"},
+    )
     (folder / "secrets").mkdir(mode=0o700, exist_ok=True)
     write_key(folder / "secrets" / "swarm.key", load_key() or new_key())  # signing: on for the router profile
     local_router = plan.endpoint(ROUTER)

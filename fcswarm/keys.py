@@ -31,6 +31,12 @@ def valid_swarm_name(name: str) -> bool:
     return bool(_SWARM.match(name))
 
 
+def swarm_name(base: str, suffix: str = "") -> str:
+    """A valid swarm name from any text (a scenario or folder name): other characters become '-'."""
+    clean = re.sub(r"[^A-Za-z0-9_-]", "-", base).strip("-") or "swarm"
+    return (clean[: 64 - len(suffix)] + suffix)[:64]
+
+
 @dataclass(frozen=True)
 class Keys:
     """The key expressions of one swarm."""

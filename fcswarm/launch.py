@@ -26,7 +26,7 @@ import zenoh
 from fcswarm import bus, metrics
 from fcswarm.errors import FcswarmError
 from fcswarm.faults import load_faults
-from fcswarm.keys import AGENT, PLANNER, WORLD, Keys
+from fcswarm.keys import AGENT, PLANNER, WORLD, Keys, swarm_name
 from fcswarm.mesh import LAUNCHER, ROUTER, command, make_plan
 from fcswarm.node import read_records
 from fcswarm.progress import Progress
@@ -55,6 +55,7 @@ def launch(
     ``key_file``, else $FCSWARM_SWARM_KEY, else a fresh one written to ``secrets/swarm.key`` (mode 600).
     """
     analyse(s)
+    check_distributable(s)
     s = s.with_controller(acceleration_feedback="delayed")  # what separate processes can do (Remark 2)
     fault_list = load_faults(faults, s) if faults else ()
     if fault_list and clock != "wall":
@@ -66,7 +67,7 @@ def launch(
         shutil.copyfile(faults, fault_path)
     scenario_path = folder / "scenario.toml"
     scenario_path.write_text(to_toml(s), encoding="utf-8")
-    swarm = f"{s.name}-{os.getpid()}-{secrets.token_hex(3)}"
+    swarm = swarm_name(s.name, f"-{os.getpid()}-{secrets.token_hex(3)}")
     keys = Keys(swarm)
     plan = make_plan(s, profile=profile)
     secret, key_path = None, None
@@ -76,6 +77,10 @@ def launch(
         key_path = folder / "secrets" / "swarm.key"
         write_key(key_path, secret)
     (folder / "logs").mkdir()
+    write_json(
+        folder / "plan.json",
+        {"swarm": swarm, "processes": list(plan.processes), "profile": profile, "clock": clock},
+    )
     usage = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu_before = usage.ru_utime + usage.ru_stime
     children: dict[str, subprocess.Popen[bytes]] = {}
@@ -96,23 +101,29 @@ def launch(
             last_tick[0] = tick.tick
 
     def spawn(name: str) -> None:
-        log = (folder / "logs" / f"{name}.log").open("wb")
-        children[name] = subprocess.Popen(
-            command(plan, name, scenario_path, swarm, folder, clock, key_path, fault_path),
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            start_new_session=True,
-        )
+        with (folder / "logs" / f"{name}.log").open("wb") as log:  # the child keeps its own descriptor
+            children[name] = subprocess.Popen(
+                command(plan, name, scenario_path, swarm, folder, clock, key_path, fault_path),
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                start_new_session=True,
+            )
 
     if profile == "router":  # the launcher is a client too: its open() returns once the router is up
-        spawn(ROUTER)
-        conf = bus.config([], [plan.endpoint(ROUTER)], mode="client")
+        conf = bus.config([], [plan.endpoint(ROUTER)], mode="client", connect_timeout=START_TIMEOUT)
     else:
         conf = bus.config([plan.endpoint(LAUNCHER)], [plan.endpoint(p) for p in plan.dials(LAUNCHER)])
     bar = Progress(f"{s.name} ({len(plan.processes) - 1} processes)", s.run.duration)
     interrupted = False
-    with zenoh.open(conf) as session:
+    try:
+        if profile == "router":
+            spawn(ROUTER)
+        session = bus.open_session(conf)
+    except BaseException:
+        _stop_all(children)
+        raise
+    with session:
         session.liveliness().declare_subscriber(keys.alive_all, on_token, history=True)
         session.declare_subscriber(keys.tick, on_tick)
         try:
@@ -202,6 +213,20 @@ def collect(
     else:
         mission_failed = m["reached_T"] and not m["followers_inside_hull_T"]
     return 1 if child_failed or mission_failed else 0
+
+
+def check_distributable(s: Scenario) -> None:
+    """What a scenario needs to run as processes: ticks of whole milliseconds (times travel in ms on the
+    wire) and no body noise (the world process does not add it yet)."""
+    ms = s.bodies.dt * 1000
+    if ms < 1 or abs(ms - round(ms)) > 1e-9:
+        raise FcswarmError(
+            f"bodies.dt: a distributed run needs a whole number of milliseconds, got {s.bodies.dt} s"
+        )
+    if s.bodies.position_noise > 0 or s.bodies.velocity_noise > 0:
+        raise FcswarmError(
+            "bodies.*_noise: the world process does not add measurement noise yet; set them to 0"
+        )
 
 
 def _percentiles(values: list[float]) -> dict[str, float] | None:

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from fcswarm.errors import FcswarmError
 from fcswarm.geometry import box_distances, contact_events, hull_distance, min_pairwise_distance
 from fcswarm.scenario import Scenario
 from fcswarm.trajectory import Trajectory
@@ -43,6 +44,8 @@ def settling_time(t: np.ndarray, error: np.ndarray, band: float) -> float | None
 
 def compute(s: Scenario, tr: Trajectory) -> dict[str, Any]:
     """The metrics of one run (see the module docstring)."""
+    if len(tr.t) == 0:
+        raise FcswarmError("no tick was recorded, so there is nothing to measure")
     c = s.controller
     k0 = 0
     kT = tr.index_at(c.T)

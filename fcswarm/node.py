@@ -117,7 +117,10 @@ class Node:
         self.links_at_start = 0
         """Peers linked to this session once every link was up (the mesh audit)."""
         self.log = logging.getLogger(f"fcswarm.{name}")
-        self.records = Records(options.run_dir / "records" / f"{name}.msgpack")
+        try:
+            self.records = Records(options.run_dir / "records" / f"{name}.msgpack")
+        except OSError as exc:
+            raise FcswarmError(f"{options.run_dir}: cannot write records: {exc.strerror or exc}") from None
         receiver = name.removeprefix("agent-")
         self.injector = Injector(
             load_faults(options.faults, self.scenario) if options.faults else (), receiver
@@ -128,8 +131,9 @@ class Node:
     def install_signal_handlers(self) -> None:
         def on_signal(signum: int, frame: Any) -> None:
             self.stop.set()
-            with self.mail.cond:
-                self.mail.cond.notify_all()
+            for cond in (self.mail.cond, self._alive_cond):
+                with cond:
+                    cond.notify_all()
 
         signal.signal(signal.SIGINT, on_signal)
         signal.signal(signal.SIGTERM, on_signal)
@@ -137,7 +141,7 @@ class Node:
     def open(self) -> zenoh.Session:
         o = self.options
         conf = bus.config(list(o.listen), list(o.connect), o.mode, o.zenoh_config, list(o.zenoh_cfg))
-        self.session = zenoh.open(conf)
+        self.session = bus.open_session(conf)
         self._subscribers.append(
             self.session.liveliness().declare_subscriber(self.keys.alive_all, self._on_token, history=True)
         )
@@ -152,10 +156,12 @@ class Node:
         return self.session
 
     def close(self) -> None:
-        self.records.close()
-        if self.session is not None:
-            self.session.close()  # type: ignore[no-untyped-call]
-            self.session = None
+        try:
+            self.records.close()
+        finally:
+            if self.session is not None:
+                self.session.close()  # type: ignore[no-untyped-call]
+                self.session = None
 
     def _on_token(self, sample: zenoh.Sample) -> None:
         name = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -248,12 +254,15 @@ def fetch_scenario(options: NodeOptions, timeout: float = 30.0) -> str:
         list(options.zenoh_cfg),
     )
     deadline = time.monotonic() + timeout
-    with zenoh.open(conf) as session:
+    with bus.open_session(conf) as session:
         while time.monotonic() < deadline:
             for reply in session.get(keys.scenario, timeout=1.0):
-                if reply.ok is not None:
-                    data = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
-                    return str(data["toml"])
+                if reply.ok is None:
+                    continue
+                try:
+                    return str(msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)["toml"])
+                except (ValueError, KeyError, TypeError, msgpack.UnpackException):
+                    continue  # not a scenario record: ask again
             time.sleep(0.1)
     raise FcswarmError(f"no process of swarm {options.swarm!r} served its scenario within {timeout:g} s")
 

@@ -541,6 +541,13 @@ def _validate_world(s: Scenario) -> None:
             f"planner.Q: the repulsion range Q* = {pc.Q} m must exceed the safe radius r_s = {pc.r_s} m "
             "(Sec. III-D)"
         )
+    for path, seed in (
+        ("start.seed", s.start.seed),
+        ("bodies.seed", s.bodies.seed),
+        ("sensors.seed", s.sensors.seed),
+    ):
+        if seed < 0:
+            raise ScenarioError(f"{path}: must be >= 0, got {seed}")
     _positive("links.stale_after", s.links.stale_after)
     _positive("links.planner_timeout", s.links.planner_timeout)
     _positive("sensors.range", s.sensors.range)

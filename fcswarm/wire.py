@@ -356,7 +356,7 @@ class Decoder:
             return None
         try:
             sample = _convert(kind, msg)
-        except (ValueError, KeyError, TypeError):
+        except (ValueError, KeyError, TypeError, IndexError):
             self.dropped["bad values"] += 1
             return None
         if sample is None:

@@ -71,6 +71,11 @@ def run(node: Node) -> int:
             if node.stop.is_set():
                 break
             missed += 1
+            gone = [p for p in node.options.peers if not node.is_alive(p)]
+            if gone:  # a process of the swarm has left: the lockstep run cannot go on
+                node.log.error("tick %d: %s gone; stopping", k, ", ".join(gone))
+                node.records.write({**node.summary(), "missed_ticks": missed})
+                return 3
             node.log.warning("tick %d: commands missing, holding the last ones", k)
         latency = []
         with node.mail.cond:

@@ -51,7 +51,13 @@ def run(
         write_run(sub, s_law, tr, m)
         schedule = GainSchedule.from_controller(s_law.controller, s_law.bodies.dt)
         xi_T = scalar.response(schedule, np.array([0.0, s.controller.T]))[0][-1]
-        rows.append({**{k: m[k] for k, _ in COLUMNS if k in m}, "scalar_xi_T": abs(float(xi_T))})
+        rows.append(
+            {
+                **{k: m[k] for k, _ in COLUMNS if k in m},
+                "scalar_xi_T": abs(float(xi_T)),
+                "interrupted": tr.interrupted,
+            }
+        )
         runs[law] = tr
         if tr.interrupted:
             break
@@ -73,7 +79,10 @@ def markdown(s: Scenario, rows: list[dict[str, Any]]) -> str:
         "| --- " * len(COLUMNS) + "|",
     ]
     for row in rows:
-        lines.append("| " + " | ".join(_cell(row.get(key)) for key, _ in COLUMNS) + " |")
+        cells = [_cell(row.get(key)) for key, _ in COLUMNS]
+        if row.get("interrupted"):
+            cells[0] += " (interrupted: partial run)"
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

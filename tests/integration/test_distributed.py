@@ -8,7 +8,6 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -48,7 +47,9 @@ def test_distributed_experiment1_equals_the_reference_tick_for_tick(experiment1_
     assert distributed.p.shape == reference.p.shape
     gap = float(np.abs(distributed.p - reference.p).max())
     print(f"experiment1: max position difference distributed vs reference = {gap:.3g} m")
-    assert gap <= 1e-3
+    assert gap <= 1e-9  # README: 1.2e-15 m
+    assert np.abs(distributed.u - reference.u).max() <= 1e-9
+    assert np.abs(distributed.xi - reference.xi).max() <= 1e-9
     assert [e["mode"] for e in distributed.events] == [e["mode"] for e in reference.events]
 
 
@@ -129,7 +130,7 @@ def test_parallel_runs_do_not_cross_talk(tmp_path):
             assert all(k.startswith(prefix + "/") for k in audit["heard"])
         s = load(str(out / "scenario.toml"))
         gap = np.abs(Trajectory.load(out / "trajectory.npz").p - ReferenceRunner(s, wire=True).run().p).max()
-        assert gap <= 1e-3
+        assert gap <= 1e-9
     assert swarms[0] != swarms[1]
 
 
@@ -163,7 +164,6 @@ def test_a_process_with_a_bad_scenario_fails_cleanly(tmp_path):
     )
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert proc.stderr.strip().startswith("fcswarm: error: bad.toml:")
-    assert Path(tmp_path).exists()
 
 
 def test_spawn_script_starts_the_same_processes_and_collects_the_run(tmp_path):
@@ -183,7 +183,7 @@ def test_spawn_script_starts_the_same_processes_and_collects_the_run(tmp_path):
     assert all("-l tcp/127.0.0.1:" in line for line in printed)
     s = load(str(out / "scenario.toml"))
     gap = np.abs(Trajectory.load(out / "trajectory.npz").p - ReferenceRunner(s, wire=True).run().p).max()
-    assert gap <= 1e-3
+    assert gap <= 1e-9
     links = json.loads((out / "links.json").read_text())["processes"]
     assert links["world"]["links"] == 16  # no launcher: agents only
 
@@ -196,7 +196,7 @@ def test_router_profile_gives_the_same_run_with_one_link_each(tmp_path):
     assert all(audit["links"] == 1 for audit in links.values())  # each a client of the router only
     s = load(str(folder / "scenario.toml"))
     gap = np.abs(Trajectory.load(folder / "trajectory.npz").p - ReferenceRunner(s, wire=True).run().p).max()
-    assert gap <= 1e-3
+    assert gap <= 1e-9
 
 
 def test_every_command_of_the_generated_compose_file_runs_as_a_local_process(tmp_path, fcswarm):
@@ -244,7 +244,7 @@ def test_every_command_of_the_generated_compose_file_runs_as_a_local_process(tmp
     assert r.code == 0, r.err
     s = load(str(out / "scenario.toml"))
     gap = np.abs(Trajectory.load(out / "trajectory.npz").p - ReferenceRunner(s, wire=True).run().p).max()
-    assert gap <= 1e-3
+    assert gap <= 1e-9
 
 
 def test_wall_clock_run_has_the_same_mission_outcome(tmp_path):

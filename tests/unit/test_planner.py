@@ -69,6 +69,7 @@ class PerfectTeam:
         self.ranger = MultiRanger(self.scenario.sensors, World.from_obstacles(tuple(obstacles)), 0.01)
         self.leaders = [(a.name, np.array(a.offset)) for a in self.scenario.leaders]
         self.seen: list[np.ndarray] = []
+        self.min_scale = np.ones(3)
 
     def fly(self, duration, dt=0.01):
         track = []
@@ -88,6 +89,7 @@ class PerfectTeam:
                         if rng is not None:
                             self.seen.append(rep.position + rng * np.array(BEAM_DIRECTIONS[beam]))
             self.planner.step(t, dt, reports)
+            self.min_scale = np.minimum(self.min_scale, self.planner.scale)
             track.append(self.planner.reference.p.copy())
         return np.array(track)
 
@@ -145,8 +147,8 @@ def test_algorithm2_shrinks_only_the_blocked_axis_and_restores_it(exp1):
     modes = [e["mode"] for e in team.planner.events]
     assert modes[:4] == ["seek", "choke-stop", "shrink", "pass"], modes
     assert track[-1][0] > 4.0
-    scales = team.planner.events[3]["note"]
-    assert "1.0" in scales  # s_x and s_z untouched
+    assert team.min_scale[1] < 0.7  # s_y shrunk ...
+    assert team.min_scale[0] == 1.0 and team.min_scale[2] == 1.0  # ... s_x and s_z never touched
     assert "restore" in modes and np.allclose(team.planner.scale, 1.0)
 
 
@@ -160,9 +162,16 @@ def test_planner_map_holds_only_points_some_leader_saw(exp1):
         assert np.min(np.linalg.norm(seen - q, axis=1)) < 1e-12
 
 
-def test_planner_never_imports_the_world():
-    """The planner learns obstacles from leader reports only: no import of simworld anywhere in it."""
-    for path in pathlib.Path("planner").glob("*.py"):
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+
+
+@pytest.mark.parametrize("package", ["planner", "agent"])
+def test_roles_never_import_the_world_or_the_hardware(package):
+    """The planner learns obstacles from leader reports only; an agent cannot tell a simulated body from
+    a Crazyflie: neither imports simworld or hwbridge."""
+    files = list((ROOT / package).glob("*.py"))
+    assert len(files) >= 3
+    for path in files:
         tree = ast.parse(path.read_text())
         for node in ast.walk(tree):
             if isinstance(node, ast.ImportFrom | ast.Import):
