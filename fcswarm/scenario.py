@@ -237,7 +237,7 @@ class PlannerConfig:
     a_max: float = 0.5
     d_clear: float = 1.5
     shrink_rate: float = 0.04
-    restore_rate: float = 0.04
+    restore_rate: float = 0.1
     s_min: float = 0.3
     settle_error: float = 0.1
     margin: float = 0.1

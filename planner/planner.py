@@ -18,7 +18,7 @@ fcswarm's readings of the paper's gaps (``research/theory.md`` §4, DESIGN §8):
   ``d_clear``. The team then stops (v_ref = 0), s of eq. (39) shrinks along the choked axes only while
   every leader's formation error is settled, until no blocked leader sees the obstruction, and then by
   ``margin`` more. The team passes; once the obstruction is behind the formation and the leaders'
-  lateral beams are clear, s grows back to 1.
+  lateral beams are clear and no obstacle point is within Q*, s grows back to 1.
 - Distances to obstacle points are measured in the formation's scaled frame, (p_o − p)/s, so the safe
   radius r_s of Assumption 2 scales with s and a shrunk formation meets the choke's walls as a full-size
   one would meet walls 1/s further away.
@@ -178,10 +178,16 @@ class Planner:
         behind = (self._choke_points - p) @ d < -(reach + self.radius + self.cfg.margin)
         return bool(np.all(behind))
 
-    def _restore(self, dt: float) -> bool:
-        """Grow s back toward 1 while no choke is being passed, the lateral beams are clear and the
-        formation errors are settled. Returns whether s grew."""
+    def _restore(self, dt: float, p: np.ndarray, points: np.ndarray) -> bool:
+        """Grow s back toward 1 while no choke is being passed, the lateral beams are clear, no remembered
+        obstacle point is within Q* of V (the formation must not widen into an obstacle it is passing)
+        and the formation errors are settled. Returns whether s grew."""
         if self._passing or not np.any(self.scale < 1.0) or not self._lateral_clear() or not self._settled():
+            return False
+        if (
+            len(points)
+            and np.linalg.norm((points - p) / np.maximum(self.scale, 1e-6), axis=1).min() <= self.cfg.Q
+        ):
             return False
         new = np.minimum(1.0, self.scale + self.cfg.restore_rate * dt)
         self.scale_rate = (new - self.scale) / dt
@@ -315,7 +321,7 @@ class Planner:
         self.scale_rate = np.zeros(3)
         target = np.zeros(3)
         if self.mode == "arrived":
-            self._restore(dt)  # the formation regains its full size at the goal
+            self._restore(dt, p, points)  # the formation regains its full size at the goal
         elif float(np.linalg.norm(p - self.goal)) <= cfg.arrive_tolerance:
             self._set_mode(t, "arrived", f"at {np.round(p, 3).tolist()}")
         elif self.mode in ("choke-stop", "shrink"):
@@ -331,7 +337,7 @@ class Planner:
             if self._passing and self._choke_behind(p):
                 self._passing = False
                 note = "choke point behind the formation"
-            restoring = self._restore(dt)
+            restoring = self._restore(dt, p, points)
             target, label = self._algorithm1(p, points)
             speed = float(np.linalg.norm(target))
             if speed > cfg.v_max:
