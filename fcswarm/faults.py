@@ -21,6 +21,11 @@ A fault file is TOML with one ``[[faults]]`` table per fault (times are mission 
     delay = 0.05
     jitter = 0.01
 
+    [[faults]]
+    kind = "kill"           # SIGKILL a process at `start` (or "freeze": SIGSTOP from start to end)
+    process = "F1"          # an agent's name, "planner" or "world"
+    start = 5.0
+
 Faults need the wall clock: in lockstep a lost sample would stop the tick. Every fault a receiver applies is
 counted in its receive audit (``links.json``).
 """
@@ -45,7 +50,9 @@ _INF = {"allow_inf": True}
 class Fault:
     """One injected fault (see the module docstring)."""
 
-    kind: Literal["drop-edge", "loss", "delay"]
+    kind: Literal["drop-edge", "loss", "delay", "kill", "freeze"]
+    process: str | None = None
+    """For kill and freeze: an agent's name, "planner" or "world"."""
     src: str | None = None
     dst: str | None = None
     start: float = 0.0
@@ -98,6 +105,15 @@ def load_faults(path: str, s: Scenario) -> tuple[Fault, ...]:
             raise ScenarioError(f"{where}: fraction must be in (0, 1], got {f.fraction}")
         if f.kind == "delay" and (f.delay <= 0 or f.jitter < 0 or f.jitter > f.delay):
             raise ScenarioError(f"{where}: needs delay > 0 and 0 <= jitter <= delay")
+        if f.kind in ("kill", "freeze") and f.process not in (names - {VIRTUAL_LEADER}) | {
+            "planner",
+            "world",
+        }:
+            raise ScenarioError(
+                f"{where}: process must be an agent's name, 'planner' or 'world', got {f.process!r}"
+            )
+        if f.kind == "freeze" and math.isinf(f.end):
+            raise ScenarioError(f"{where}: a freeze needs an end")
     return faults
 
 
@@ -105,7 +121,9 @@ class Injector:
     """Decides, for a receiver, what happens to each sample: delivered, dropped or delayed."""
 
     def __init__(self, faults: tuple[Fault, ...], receiver: str) -> None:
-        self.faults = [f for f in faults if f.dst in (None, receiver)]
+        self.faults = [
+            f for f in faults if f.kind in ("drop-edge", "loss", "delay") and f.dst in (None, receiver)
+        ]
         self.receiver = receiver
         self._rng = {id(f): random.Random(f.seed) for f in self.faults}
         self.applied: dict[str, int] = {}

@@ -58,6 +58,7 @@ def launch(
     check_distributable(s)
     s = s.with_controller(acceleration_feedback="delayed")  # what separate processes can do (Remark 2)
     fault_list = load_faults(faults, s) if faults else ()
+    injected: dict[str, dict[str, Any]] = {}
     if fault_list and clock != "wall":
         raise FcswarmError("--faults needs --clock wall: in lockstep a lost sample would stop the tick")
     folder = new_folder(out, f"{s.name}-launch")
@@ -89,10 +90,16 @@ def launch(
     cond = threading.Condition()
     decoder = Decoder(secret)
 
+    gone_at: dict[str, float] = {}
+
     def on_token(sample: zenoh.Sample) -> None:
         name = str(sample.key_expr).rsplit("/", 1)[-1]
         with cond:
-            (alive.add if sample.kind == zenoh.SampleKind.PUT else alive.discard)(name)
+            if sample.kind == zenoh.SampleKind.PUT:
+                alive.add(name)
+            else:
+                alive.discard(name)
+                gone_at[name] = time.monotonic()
             cond.notify_all()
 
     def on_tick(sample: zenoh.Sample) -> None:
@@ -142,14 +149,14 @@ def launch(
                         missing = ", ".join(sorted(expected - alive))
                         raise FcswarmError(f"no sign of {missing} within {START_TIMEOUT:g} s")
                     cond.wait(0.1)
+            pending = [f for f in fault_list if f.kind in ("kill", "freeze")]
             while children[WORLD].poll() is None:
-                bar(
-                    max(last_tick[0], 0) * s.bodies.dt,
-                    f"{len(alive & expected)}/{len(expected)} processes alive",
-                )
-                if any(c.poll() not in (None, 0) for c in children.values()):
+                now = max(last_tick[0], 0) * s.bodies.dt
+                bar(now, f"{len(alive & expected)}/{len(expected)} processes alive")
+                pending = _inject(pending, now, children, injected, gone_at)
+                if any(c.poll() not in (None, 0) for n, c in children.items() if n not in injected):
                     break
-                time.sleep(0.05)
+                time.sleep(0.02)
             _wait_all({n: c for n, c in children.items() if n != ROUTER}, STOP_GRACE)
         except KeyboardInterrupt:
             interrupted = True
@@ -157,6 +164,8 @@ def launch(
             bar.close()
             _stop_all(children)
     codes = {n: c.returncode for n, c in children.items() if n != ROUTER}
+    if fault_list:
+        write_json(folder / "faults.json", [_fault_record(event, gone_at) for event in injected.values()])
     cpu = resource.getrusage(resource.RUSAGE_CHILDREN)
     extra = {
         "profile": profile,
@@ -164,7 +173,8 @@ def launch(
         "signed": secret is not None,
         "cpu_seconds_children": cpu.ru_utime + cpu.ru_stime - cpu_before,
     }
-    code = collect(s, folder, plan.processes, swarm, codes, interrupted, extra)
+    killed = {n for n, e in injected.items() if e["kind"] == "kill"}
+    code = collect(s, folder, plan.processes, swarm, codes, interrupted, extra, ignore=killed)
     return code, folder
 
 
@@ -176,6 +186,7 @@ def collect(
     codes: dict[str, int | None],
     interrupted: bool = False,
     extra: dict[str, Any] | None = None,
+    ignore: set[str] | None = None,
 ) -> int:
     """Turn the processes' records into the run folder's trajectory, metrics, plots and links.json;
     the exit code: 0, 1 if a process or the mission failed, 130 if interrupted."""
@@ -207,7 +218,8 @@ def collect(
     write_run(folder, s, tr, m)
     if interrupted:
         return 130
-    child_failed = any(code not in (0, None) for code in codes.values())  # None: not known here
+    # None: not known here; ``ignore``: processes a fault killed on purpose
+    child_failed = any(code not in (0, None) for n, code in codes.items() if n not in (ignore or set()))
     if s.goal is not None:
         mission_failed = not m["goal_reached"] or m["collisions"] > 0
     else:
@@ -229,6 +241,49 @@ def check_distributable(s: Scenario) -> None:
         )
 
 
+def _inject(
+    pending: list[Any],
+    now: float,
+    children: dict[str, subprocess.Popen[bytes]],
+    injected: dict[str, dict[str, Any]],
+    gone_at: dict[str, float],
+) -> list[Any]:
+    """Kill or freeze the processes whose fault is due at mission time ``now``; thaw frozen ones whose
+    freeze (wall-clock length end - start) is over. Returns the faults still pending."""
+    left = []
+    for f in pending:
+        name = f.process if f.process in (PLANNER, WORLD) else AGENT.format(f.process)
+        child = children.get(name)
+        if child is None or child.poll() is not None:
+            continue
+        event = injected.get(name)
+        if event is None and now >= f.start:
+            child.send_signal(signal.SIGKILL if f.kind == "kill" else signal.SIGSTOP)
+            injected[name] = {
+                "kind": f.kind,
+                "process": name,
+                "t": now,
+                "wall": time.monotonic(),
+                "end": f.end - f.start,
+            }
+            gone_at.pop(name, None)
+            if f.kind == "freeze":
+                left.append(f)
+        elif event is not None and f.kind == "freeze" and time.monotonic() - event["wall"] >= event["end"]:
+            child.send_signal(signal.SIGCONT)
+            event["resumed_after"] = time.monotonic() - event["wall"]
+        else:
+            left.append(f)
+    return left
+
+
+def _fault_record(event: dict[str, Any], gone_at: dict[str, float]) -> dict[str, Any]:
+    """An injected fault with how long the swarm took to see the process go (liveliness)."""
+    seen = gone_at.get(event["process"])
+    detected = None if seen is None or seen < event["wall"] else seen - event["wall"]
+    return {k: v for k, v in {**event, "detected_after": detected}.items() if k != "wall"}
+
+
 def _percentiles(values: list[float]) -> dict[str, float] | None:
     if not values:
         return None
@@ -245,7 +300,7 @@ def _by_tick(entries: list[dict[str, Any]], ticks: int) -> list[dict[str, Any]]:
         return []
     out: list[dict[str, Any]] = []
     last = by_k[min(by_k)]
-    for k in range(min(ticks, max(by_k) + 1)):
+    for k in range(ticks):  # a process killed early keeps its last record
         last = by_k.get(k, last)
         out.append(last)
     return out

@@ -7,8 +7,9 @@ held.
 
 ``wall``: the same, paced by its own timer at 1/dt in real time: at the end of each period it applies
 the newest command of each agent, whatever has arrived; a command older than the tick it should answer
-counts as a missed tick. It records the sense-to-act latency: from publishing a body's state for tick k
-to receiving that agent's command for tick k.
+counts as a missed tick, and a body whose agent has been quiet for 0.5 s brakes to a stop. It records
+the sense-to-act latency: from publishing a body's state for tick k to receiving that agent's command
+for tick k.
 """
 
 from __future__ import annotations
@@ -24,6 +25,8 @@ from simworld.world import World
 
 FIRST_TIMEOUT = 60.0
 TIMEOUT = 10.0
+WATCHDOG = 0.5
+"""Wall clock: a command older than this [s of mission time] is no longer obeyed; the body brakes."""
 
 
 def run(node: Node) -> int:
@@ -86,8 +89,10 @@ def run(node: Node) -> int:
                         missed += 1
                     if k in node.mail.arrival[key]:
                         latency.append(node.mail.arrival[key][k] - published)
-                    if newest is not None:
+                    if newest is not None and t - newest.t <= WATCHDOG:
                         u[i] = newest.u
+                    elif newest is not None:  # the agent has gone quiet: brake, as a setpoint watchdog does
+                        u[i] = -2.0 * v[i]
                 elif k in box[key]:
                     u[i] = box[key][k].u
         entry = {"k": k, "p": p.tolist(), "v": v.tolist(), "u": u.tolist(), "wall": time.monotonic()}

@@ -125,3 +125,24 @@ def test_dropped_edges_and_loss_degrade_and_the_errors_reconverge(tmp_path):
         f"fault run: max |xi| at the end {final:.3g} m, followers in hull at T {m['followers_inside_hull_T']}"
     )
     assert final < 0.05
+
+
+@pytest.mark.slow
+def test_a_killed_agent_is_seen_gone_at_once_and_the_run_keeps_its_records(tmp_path):
+    faults = tmp_path / "faults.toml"
+    faults.write_text('[[faults]]\nkind = "kill"\nprocess = "F3"\nstart = 3.0\n')
+    s = load(
+        "paper-sim", ["run.duration=6", "controller.T=2.5", "controller.law=prescribed", "bodies.dt=0.02"]
+    )
+    code, folder = launch(s, str(tmp_path / "run"), clock="wall", faults=str(faults))
+    assert code == 0  # the kill was intended; the rest of the swarm finished
+    (event,) = json.loads((folder / "faults.json").read_text())
+    assert event["kind"] == "kill" and event["process"] == "agent-F3" and event["t"] >= 3.0
+    print(f"kill detected after {event['detected_after']:.4f} s")
+    assert event["detected_after"] is not None and event["detected_after"] < 0.5
+    tr = np.load(folder / "trajectory.npz")
+    assert len(tr["t"]) == round(6 / 0.02) + 1  # metrics still cover the whole run
+    records = read_records(folder / "records" / "agent-F3.msgpack")
+    assert len([r for r in records if "k" in r]) >= 50  # what F3 flushed before it died is kept
+    m = json.loads((folder / "metrics.json").read_text())
+    assert m["followers_inside_hull_T"] is True  # T = 2.5 s, before the kill
