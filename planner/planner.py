@@ -211,8 +211,9 @@ class Planner:
             rel = (points - p) / s
             dist = np.linalg.norm(rel, axis=1)
             D = float(dist.min())
+            D_world = float(np.linalg.norm(points - p, axis=1).min())
         else:
-            D = np.inf
+            D = D_world = np.inf
         if D > cfg.Q:  # outer if of Algorithm 1 fails: eq. (32)
             self._rotation = None
             return -attraction, "seek"
@@ -226,20 +227,21 @@ class Planner:
                 self._rotation = None
                 self._progress.clear()
             else:
-                return self._escape(attraction, repulsion, D), "escape"
+                return self._escape(attraction, repulsion, min(D, D_world)), "escape"
         ahead = (points - p) @ (self.goal - p) > 0
         if ahead.any() and (np.linalg.norm(v35) <= cfg.P or self._stalled()):  # trapped: eqs. (36)-(38)
             rho = potentials.signed_angle_xy(self.goal - p, repulsion)
             self._rotation = potentials.rotation(rho)
             push = np.where(ahead, np.linalg.norm(grads, axis=1), -1.0)
             self._escape_point = points[int(np.argmax(push))].copy()
-            return self._escape(attraction, repulsion, D), "escape"
+            return self._escape(attraction, repulsion, min(D, D_world)), "escape"
         return v35, "avoid"
 
     def _escape(self, attraction: np.ndarray, repulsion: np.ndarray, D: float) -> np.ndarray:
-        """Eq. (38), v_ref = −∇U_a − R∇U_b; inside the safe radius r_s the plain repulsion −∇U_b is added
-        back. Eq. (38) alone rotates away the push that keeps the safe region clear, and sliding along
-        a wall the attraction then draws the formation into it."""
+        """Eq. (38), v_ref = −∇U_a − R∇U_b; inside the safe radius r_s (in the world frame or the scaled
+        one, whichever is nearer, so a shrunk formation keeps an absolute margin) the plain repulsion
+        −∇U_b is added back. Eq. (38) alone rotates away the push that keeps the safe region clear, and
+        sliding along a wall the attraction then draws the formation into it."""
         assert self._rotation is not None
         v: np.ndarray = -attraction - self._rotation @ repulsion
         if self.cfg.r_s > D:
