@@ -109,13 +109,17 @@ def run(node: Node, name: str) -> int:
         got = _inputs(
             node, k, wall, nb_keys, keys.reference if hears_v else None, keys.scale if leader else None
         )
-        if got is None:
-            if wall and not started:
-                continue  # not everything has arrived yet: the body holds its last command
-            if not wall:
-                return _stopped(node, k)
-        started = True
-        states, ref, sc = got if got is not None else _newest(node, nb_keys, hears_v, leader)
+        if got is None:  # lockstep: the tick's inputs did not arrive
+            return _stopped(node, k)
+        states, ref, sc = got
+        if not started:  # wall clock: wait until every input has been heard once
+            if (
+                any(x is None for x in states.values())
+                or (hears_v and ref is None)
+                or (leader and sc is None)
+            ):
+                continue  # the body holds its last command
+            started = True
         if sc is not None:
             if not np.array_equal(sc.scale, scale):
                 scale = sc.scale
@@ -184,29 +188,17 @@ def _extrapolated(ref: Any, t: float) -> Any:
     )
 
 
-def _newest(
-    node: Node, nb_keys: dict[str, str], hears_v: bool, leader: bool
-) -> tuple[dict[str, Any], Any, Any]:
-    latest = node.mail.latest
-    with node.mail.cond:
-        states = {n: latest.get(key) for n, key in nb_keys.items()}
-        ref = latest.get(node.keys.reference) if hears_v else None
-        sc = latest.get(node.keys.scale) if leader else None
-    return states, ref, sc
-
-
 def _inputs(
     node: Node, k: int, wall: bool, nb_keys: dict[str, str], ref_key: str | None, scale_key: str | None
 ) -> tuple[dict[str, Any], Any, Any] | None:
     """The in-neighbours' states, the reference and s for tick k: in lockstep those of tick k (waited
-    for); on the wall clock the newest that have arrived. ``None`` if they are not there."""
+    for; ``None`` if they did not arrive); on the wall clock the newest that have arrived (``None`` for
+    what has not arrived yet)."""
     box, latest = node.mail.by_tick, node.mail.latest
     needed = [*nb_keys.values(), *(key for key in (ref_key, scale_key) if key is not None)]
     if wall:
         with node.mail.cond:
-            if any(key not in latest for key in needed):
-                return None
-            pick = {key: latest[key] for key in needed}
+            pick = {key: latest.get(key) for key in needed}
     else:
         if not node.wait(lambda: all(k in box[key] for key in needed), TIMEOUT):
             return None
