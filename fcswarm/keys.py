@@ -7,13 +7,16 @@ key                                    payload                                  
 ``agent/<name>/state``                 LOCAL_POSITION_NED_COV (p, v, a)            agent <name>
 ``agent/<name>/cmd``                   SET_POSITION_TARGET_LOCAL_NED (accel)       agent <name>
 ``agent/<name>/report``                FCSWARM_LEADER_REPORT                       leader <name>
+``agent/<name>/health``                msgpack: the agent's link table (1 Hz)      agent <name>
 ``body/<name>/state``                  LOCAL_POSITION_NED_COV (p, v, a)            world / bridge
 ``body/<name>/range``                  DISTANCE_SENSOR, one frame per beam         world / bridge
+``body/<name>/health``                 msgpack: radio link and log staleness       bridge
 ``planner/reference``                  POSITION_TARGET_LOCAL_NED (virtual leader)  planner
 ``planner/scale``                      FCSWARM_SCALE (s, ds/dt, mode)              planner
 ``world/tick``                         FCSWARM_TICK (lockstep clock)               world
 ``<process>/heartbeat``                HEARTBEAT at 1 Hz                           every process
 ``alive/<process>``                    liveliness token                            every process
+``estop``                              COMMAND_LONG DO_FLIGHTTERMINATION           operator / any
 ``scenario``                           msgpack: the resolved scenario (queryable)  launcher / planner
 =====================================  ==========================================  =================
 """
@@ -56,11 +59,17 @@ class Keys:
     def leader_report(self, name: str) -> str:
         return f"{self.prefix}/agent/{name}/report"
 
+    def agent_health(self, name: str) -> str:
+        return f"{self.prefix}/agent/{name}/health"
+
     def body_state(self, name: str) -> str:
         return f"{self.prefix}/body/{name}/state"
 
     def body_range(self, name: str) -> str:
         return f"{self.prefix}/body/{name}/range"
+
+    def body_health(self, name: str) -> str:
+        return f"{self.prefix}/body/{name}/health"
 
     @property
     def reference(self) -> str:
@@ -83,6 +92,11 @@ class Keys:
     @property
     def alive_all(self) -> str:
         return f"{self.prefix}/alive/*"
+
+    @property
+    def estop(self) -> str:
+        """The emergency stop: every process obeys one frame on it (bodies land or stop, agents halt)."""
+        return f"{self.prefix}/estop"
 
     @property
     def scenario(self) -> str:

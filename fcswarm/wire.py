@@ -177,6 +177,18 @@ class Tick:
     sysid: int
 
 
+@dataclass(frozen=True)
+class Estop:
+    """An emergency stop: ``reason`` is a short code (0 operator, 1 geofence, 2 separation, 3 watchdog)."""
+
+    t: float
+    reason: int
+    sysid: int
+
+
+ESTOP_REASONS = ("operator", "geofence", "separation", "watchdog")
+
+
 # -- encoding --------------------------------------------------------------------------------------
 
 
@@ -255,6 +267,14 @@ class Encoder:
     def tick(self, key: str, t: float, tick: int) -> bytes:
         return self._pack(key, mav.MAVLink_fcswarm_tick_message(usec(t), tick))
 
+    def estop(self, key: str, t: float, reason: str = "operator") -> bytes:
+        """COMMAND_LONG MAV_CMD_DO_FLIGHTTERMINATION: param1 = 1 (terminate), param2 = reason code,
+        param3 = mission time [s]."""
+        msg = mav.MAVLink_command_long_message(
+            0, 0, mav.MAV_CMD_DO_FLIGHTTERMINATION, 0, 1.0, ESTOP_REASONS.index(reason), t, 0, 0, 0, 0
+        )
+        return self._pack(key, msg)
+
     def heartbeat(self, key: str, active: bool = True) -> bytes:
         msg = mav.MAVLink_heartbeat_message(
             mav.MAV_TYPE_QUADROTOR,
@@ -284,6 +304,7 @@ _EXPECTED = {
     "scale": "FCSWARM_SCALE",
     "leader_report": "FCSWARM_LEADER_REPORT",
     "tick": "FCSWARM_TICK",
+    "estop": "COMMAND_LONG",
     "heartbeat": "HEARTBEAT",
 }
 
@@ -424,6 +445,11 @@ def _convert(kind: str, m: Any) -> Any:
         )
     if kind == "tick":
         return Tick(m.time_usec / 1e6, m.tick, sysid)
+    if kind == "estop":
+        if m.command != mav.MAV_CMD_DO_FLIGHTTERMINATION or m.param1 < 0.5 or not _finite(m.param3):
+            return None
+        reason = int(m.param2)
+        return Estop(float(m.param3), reason if 0 <= reason < len(ESTOP_REASONS) else 0, sysid)
     if kind == "heartbeat":
         return m
     raise KeyError(kind)

@@ -53,7 +53,10 @@ def test_every_message_round_trips():
     assert rep.ranges["front"] == 1.5 and rep.ranges["left"] is None
     assert dec.decode("p", "leader_report", enc.report("p", 1.01, 101, [1, 2, 3], None, 0.05)).ranges is None
     assert dec.decode("t", "tick", enc.tick("t", 0.5, 50)).tick == 50
+    stop = dec.decode("e", "estop", enc.estop("e", 3.5, "separation"))
+    assert (stop.t, stop.reason, stop.sysid) == (3.5, 2, 3)
     assert dec.total_dropped == 0
+    assert dec.decode("e", "estop", enc.heartbeat("e")) is None  # only the termination command stops
 
 
 def test_sequence_numbers_are_per_key_and_reveal_loss():
