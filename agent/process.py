@@ -17,12 +17,15 @@ has no offsets and never re-arms. The agent cannot tell a simulated body from a 
 from __future__ import annotations
 
 import dataclasses
+import time
 from typing import Any
 
 import numpy as np
 
 from agent.gains import GainSchedule
 from agent.protocol import limit_command, local_command, local_errors
+from fcswarm import health
+from fcswarm.keys import AGENT, PLANNER
 from fcswarm.node import Node
 from fcswarm.scenario import VIRTUAL_LEADER
 from fcswarm.topology import Topology
@@ -30,6 +33,8 @@ from planner.virtual_leader import UNKNOWN_ERROR
 
 TIMEOUT = 30.0
 """How long a lockstep tick may wait for its inputs [s] before the agent gives up."""
+LATE_JOIN = 1.0
+"""An agent whose first full set of inputs comes after this mission time [s] has joined late."""
 
 
 def run(node: Node, name: str) -> int:
@@ -48,6 +53,17 @@ def run(node: Node, name: str) -> int:
     offsets = {a.name: np.array(a.offset if a.offset is not None else (0.0, 0.0, 0.0)) for a in s.agents}
     offsets[VIRTUAL_LEADER] = np.zeros(3)
     schedule = GainSchedule.from_controller(c, dt, s.planner.rearm_T)
+    fence = s.safety.geofence_min, s.safety.geofence_max
+
+    def fenced(u: np.ndarray, body: Any, mode: str) -> tuple[np.ndarray, str]:
+        """Safety limits in every mode: outside the geofence, brake back towards it; then the bounds on
+        |u| and |v|."""
+        if fence[0] is not None and fence[1] is not None:
+            inside = np.clip(body.p, fence[0], fence[1])
+            if not np.array_equal(inside, body.p):
+                u, mode = -c.kp_after * (body.p - inside) - c.kv_after * body.v, "geofence"
+        return limit_command(u, body.v, dt, c.u_max, c.v_max), mode
+
     sensing = leader and s.goal is not None
     beams = len(s.sensors.beams)
     sensor_every = max(1, round(1.0 / (s.sensors.rate * dt)))
@@ -65,6 +81,18 @@ def run(node: Node, name: str) -> int:
         node.subscribe(keys.scale, "scale")
     node.announce()
 
+    sources = {n: (key, AGENT.format(n)) for n, key in nb_keys.items()}
+    if hears_v:
+        sources[VIRTUAL_LEADER] = (keys.reference, PLANNER)
+    node.watch_heartbeats({process for _, process in sources.values()})
+    alarms = Alarms(node, s.safety.min_separation)
+
+    def publish_health(t: float, mode: str) -> None:
+        if node.health_due():
+            record = health.table(name, t, mode, node.link_rows(sources, t), alarms.active())
+            node.publish_record(keys.agent_health(name), record)
+            node.records.write({"health": record})
+
     ticks = round(s.run.duration / dt)
     wall = node.options.clock == "wall"
     t0, rearmed = 0.0, False
@@ -76,14 +104,8 @@ def run(node: Node, name: str) -> int:
     hold: np.ndarray | None = None  # where the agent hovers while no in-neighbour is live
     while k < ticks:
         if wall:  # answer the newest body sample, whatever came before it
-            previous = k
-            if not node.wait(
-                lambda previous=previous: (
-                    body_key in latest and node.mail.tick_of(latest[body_key].t) > previous
-                ),
-                TIMEOUT,
-            ):
-                return _stopped(node, previous)
+            if not _next_body_sample(node, body_key, k, lambda mode, k=k: publish_health(k * dt, mode)):
+                return _stopped(node, k)
             with node.mail.cond:
                 k = node.mail.tick_of(latest[body_key].t)
         else:
@@ -120,6 +142,9 @@ def run(node: Node, name: str) -> int:
             ):
                 continue  # the body holds its last command
             started = True
+            if t > LATE_JOIN:  # a late joiner or a restarted process: its own window re-arms now
+                t0, rearmed = t, True
+                node.log.info("t = %.2f s: joined late; the fixed-time window re-arms", t)
         if sc is not None:
             if not np.array_equal(sc.scale, scale):
                 scale = sc.scale
@@ -130,25 +155,31 @@ def run(node: Node, name: str) -> int:
         # link health (wall clock): leave out in-neighbours whose newest state is stale (eqs. 3-6 over the
         # live ones, gamma_i renormalised); the virtual leader is extrapolated for a while first
         live = [j for j, n in enumerate(names) if _fresh(n, states, ref, t, s.links)]
-        if not live:
+        alarms.check(t, {names[j]: states[names[j]].p for j in live if names[j] != VIRTUAL_LEADER}, body.p)
+        planner_lost = sc is not None and t - sc.t > s.links.planner_timeout + 1e-9
+        if not live or planner_lost:  # hover where it is (DESIGN: degraded modes)
+            why = "planner-lost" if planner_lost else "hold"
             if hold is None:
                 hold = body.p.copy()
-                node.log.warning("t = %.2f s: no live in-neighbour; holding position", t)
-            u = limit_command(
-                -c.kp_after * (body.p - hold) - c.kv_after * body.v, body.v, dt, c.u_max, c.v_max
-            )
+                node.log.warning(
+                    "t = %.2f s: %s; holding position",
+                    t,
+                    "the planner is lost" if planner_lost else "no live in-neighbour",
+                )
+            u, mode = fenced(-c.kp_after * (body.p - hold) - c.kv_after * body.v, body, why)
             cmd_key = keys.agent_command(name)
             node.publish(cmd_key, node.encoder.command(cmd_key, t, u, node.encoder.sysid))
             node.records.write(
-                {"k": k, "xi": [0.0] * 3, "zeta": [0.0] * 3, "u": u.tolist(), "age": [], "mode": "hold"}
+                {"k": k, "xi": [0.0] * 3, "zeta": [0.0] * 3, "u": u.tolist(), "age": [], "mode": mode}
             )
+            publish_health(t, mode)
             continue
         hold = None
         use = [names[j] for j in live]
-        sources = [_extrapolated(ref, t) if n == VIRTUAL_LEADER else states[n] for n in use]
-        p_nb = np.array([x.p for x in sources])
-        v_nb = np.array([x.v for x in sources])
-        a_nb = np.array([x.a for x in sources])
+        used = [_extrapolated(ref, t) if n == VIRTUAL_LEADER else states[n] for n in use]
+        p_nb = np.array([x.p for x in used])
+        v_nb = np.array([x.v for x in used])
+        a_nb = np.array([x.a for x in used])
         w = weights[live]
         if leader:
             delta = np.array([scale * (offsets[name] - offsets[n]) for n in use])
@@ -157,19 +188,66 @@ def run(node: Node, name: str) -> int:
             delta, delta_dot = None, None
         xi, zeta = local_errors(body.p, body.v, p_nb, v_nb, w, delta, delta_dot)
         k1, k2 = schedule.gains(t, t0, rearmed)
-        u = limit_command(local_command(xi, zeta, w, a_nb, k1, k2), body.v, dt, c.u_max, c.v_max)
+        mode = "normal" if len(live) == len(names) else "degraded"
+        u, mode = fenced(local_command(xi, zeta, w, a_nb, k1, k2), body, mode)
         cmd_key = keys.agent_command(name)
         node.publish(cmd_key, node.encoder.command(cmd_key, t, u, node.encoder.sysid))
         last_error = float(np.linalg.norm(xi))
-        ages = [round((t - x.t) / dt) for x in sources]
-        mode = "normal" if len(live) == len(names) else "degraded"
+        ages = [round((t - x.t) / dt) for x in used]
         node.records.write(
             {"k": k, "xi": xi.tolist(), "zeta": zeta.tolist(), "u": u.tolist(), "age": ages, "mode": mode}
         )
+        publish_health(t, mode)
         if k % 100 == 0:
             node.mail.forget_before(k - 2)
     node.records.write(node.summary())
     return 0
+
+
+class Alarms:
+    """The minimum-separation alarm over the neighbours an agent hears: raised (logged, recorded) when a
+    neighbour comes closer than ``min_separation``, cleared when it moves away again."""
+
+    def __init__(self, node: Node, min_separation: float) -> None:
+        self.node = node
+        self.min_separation = min_separation
+        self._close: dict[str, float] = {}
+
+    def check(self, t: float, positions: dict[str, np.ndarray], p: np.ndarray) -> None:
+        if self.min_separation <= 0:
+            return
+        for n, q in positions.items():
+            d = float(np.linalg.norm(q - p))
+            if d < self.min_separation and n not in self._close:
+                self.node.log.warning("t = %.2f s: separation alarm: %s at %.3f m", t, n, d)
+                self.node.records.write({"alarm": "separation", "t": t, "with": n, "distance": d})
+            if d < self.min_separation:
+                self._close[n] = d
+            else:
+                self._close.pop(n, None)
+
+    def active(self) -> list[str]:
+        return [f"separation {n} {d:.2f} m" for n, d in sorted(self._close.items())]
+
+
+def _next_body_sample(node: Node, body_key: str, previous: int, report: Any) -> bool:
+    """Wall clock: wait for a body sample newer than tick ``previous``. A body silent for longer than
+    ``links.lost_after`` is lost: the agent stops commanding (it has nothing to answer), says so once and
+    keeps waiting, up to TIMEOUT, for the body to come back. False on stop or timeout."""
+    latest, lost = node.mail.latest, node.scenario.links.lost_after
+    start = time.monotonic()
+    said = False
+    while not node.wait(
+        lambda: body_key in latest and node.mail.tick_of(latest[body_key].t) > previous, lost
+    ):
+        if node.stop.is_set() or time.monotonic() - start > TIMEOUT:
+            return False
+        if not said and previous >= 0:
+            node.log.warning("the body has been silent for %.1f s: lost; not commanding", lost)
+            node.records.write({"event": "body-lost", "after_tick": previous})
+            said = True
+        report("body-lost")
+    return True
 
 
 def _fresh(n: str, states: dict[str, Any], ref: Any, t: float, links: Any) -> bool:

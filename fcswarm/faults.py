@@ -22,9 +22,16 @@ A fault file is TOML with one ``[[faults]]`` table per fault (times are mission 
     jitter = 0.01
 
     [[faults]]
+    kind = "partition"      # no sample crosses between `group` and the rest between start and end
+    group = ["L1", "F1"]    # agent names, and "V" to put the planner on this side
+    start = 10.0
+    end = 15.0
+
+    [[faults]]
     kind = "kill"           # SIGKILL a process at `start` (or "freeze": SIGSTOP from start to end)
     process = "F1"          # an agent's name, "planner" or "world"
     start = 5.0
+    restart = 8.0           # optional (kill only): start it again then; it fetches the served scenario
 
 Faults need the wall clock: in lockstep a lost sample would stop the tick. Every fault a receiver applies is
 counted in its receive audit (``links.json``).
@@ -50,7 +57,7 @@ _INF = {"allow_inf": True}
 class Fault:
     """One injected fault (see the module docstring)."""
 
-    kind: Literal["drop-edge", "loss", "delay", "kill", "freeze"]
+    kind: Literal["drop-edge", "loss", "delay", "partition", "kill", "freeze"]
     process: str | None = None
     """For kill and freeze: an agent's name, "planner" or "world"."""
     src: str | None = None
@@ -61,11 +68,17 @@ class Fault:
     delay: float = 0.0
     jitter: float = 0.0
     seed: int = 0
+    group: tuple[str, ...] = ()
+    """For a partition: the agents (and "V") cut off from the others."""
+    restart: float = field(default=math.inf, metadata=_INF)
+    """For a kill: the mission time at which the launcher starts the process again."""
 
     def active(self, t: float) -> bool:
         return self.start <= t < self.end
 
     def applies(self, src: str, dst: str) -> bool:
+        if self.kind == "partition":
+            return (src in self.group) != (dst in self.group)
         return (self.src is None or self.src == src) and (self.dst is None or self.dst == dst)
 
 
@@ -92,9 +105,15 @@ def load_faults(path: str, s: Scenario) -> tuple[Fault, ...]:
     edges = {(src, dst) for src, dst, _ in s.directed_edges()}
     for k, f in enumerate(faults):
         where = f"{path}: faults[{k}] ({f.kind})"
-        for end in (f.src, f.dst):
+        for end in (f.src, f.dst, *f.group):
             if end is not None and end not in names:
                 raise ScenarioError(f"{where}: unknown agent {end!r}")
+        if f.kind == "partition" and not 0 < len(set(f.group)) < len(names):
+            raise ScenarioError(f"{where}: a partition needs a group of some, not all, agents")
+        if f.kind != "partition" and f.group:
+            raise ScenarioError(f"{where}: only a partition takes a group")
+        if f.restart != math.inf and (f.kind != "kill" or f.restart <= f.start):
+            raise ScenarioError(f"{where}: restart needs kind 'kill' and restart > start")
         if f.kind == "drop-edge" and (f.src is None or f.dst is None):
             raise ScenarioError(f"{where}: a dropped edge needs both src and dst")
         if f.kind == "drop-edge" and (f.src, f.dst) not in edges:
@@ -122,7 +141,9 @@ class Injector:
 
     def __init__(self, faults: tuple[Fault, ...], receiver: str) -> None:
         self.faults = [
-            f for f in faults if f.kind in ("drop-edge", "loss", "delay") and f.dst in (None, receiver)
+            f
+            for f in faults
+            if f.kind in ("drop-edge", "loss", "delay", "partition") and f.dst in (None, receiver)
         ]
         self.receiver = receiver
         self._rng = {id(f): random.Random(f.seed) for f in self.faults}
@@ -137,7 +158,8 @@ class Injector:
         for f in self.faults:
             if not (f.active(t) and f.applies(src, self.receiver)):
                 continue
-            if f.kind == "drop-edge" or (f.kind == "loss" and self._rng[id(f)].random() < f.fraction):
+            cut = f.kind in ("drop-edge", "partition")
+            if cut or (f.kind == "loss" and self._rng[id(f)].random() < f.fraction):
                 self.applied[f.kind] = self.applied.get(f.kind, 0) + 1
                 return None
             if f.kind == "delay":

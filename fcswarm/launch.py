@@ -9,6 +9,7 @@ to their liveliness tokens and the world's tick; it publishes nothing.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import resource
 import secrets
@@ -91,15 +92,17 @@ def launch(
     decoder = Decoder(secret)
 
     gone_at: dict[str, float] = {}
+    back_at: dict[str, float] = {}
 
     def on_token(sample: zenoh.Sample) -> None:
         name = str(sample.key_expr).rsplit("/", 1)[-1]
         with cond:
             if sample.kind == zenoh.SampleKind.PUT:
                 alive.add(name)
+                back_at[name] = time.monotonic()
             else:
                 alive.discard(name)
-                gone_at[name] = time.monotonic()
+                gone_at.setdefault(name, time.monotonic())  # the first departure (a fault clears it)
             cond.notify_all()
 
     def on_tick(sample: zenoh.Sample) -> None:
@@ -107,10 +110,13 @@ def launch(
         if tick is not None:
             last_tick[0] = tick.tick
 
-    def spawn(name: str) -> None:
-        with (folder / "logs" / f"{name}.log").open("wb") as log:  # the child keeps its own descriptor
+    def spawn(name: str, again: bool = False) -> None:
+        """Start process ``name``; ``again`` (a restart): it appends to its log and records and takes the
+        scenario the running swarm serves."""
+        scenario_arg = "swarm:" if again else str(scenario_path)
+        with (folder / "logs" / f"{name}.log").open("ab" if again else "wb") as log:  # the child keeps it
             children[name] = subprocess.Popen(
-                command(plan, name, scenario_path, swarm, folder, clock, key_path, fault_path),
+                command(plan, name, scenario_arg, swarm, folder, clock, key_path, fault_path),
                 stdout=log,
                 stderr=subprocess.STDOUT,
                 stdin=subprocess.DEVNULL,
@@ -153,7 +159,7 @@ def launch(
             while children[WORLD].poll() is None:
                 now = max(last_tick[0], 0) * s.bodies.dt
                 bar(now, f"{len(alive & expected)}/{len(expected)} processes alive")
-                pending = _inject(pending, now, children, injected, gone_at)
+                pending = _inject(pending, now, children, injected, gone_at, spawn)
                 if any(c.poll() not in (None, 0) for n, c in children.items() if n not in injected):
                     break
                 time.sleep(0.02)
@@ -165,7 +171,9 @@ def launch(
             _stop_all(children)
     codes = {n: c.returncode for n, c in children.items() if n != ROUTER}
     if fault_list:
-        write_json(folder / "faults.json", [_fault_record(event, gone_at) for event in injected.values()])
+        write_json(
+            folder / "faults.json", [_fault_record(event, gone_at, back_at) for event in injected.values()]
+        )
     cpu = resource.getrusage(resource.RUSAGE_CHILDREN)
     extra = {
         "profile": profile,
@@ -173,7 +181,7 @@ def launch(
         "signed": secret is not None,
         "cpu_seconds_children": cpu.ru_utime + cpu.ru_stime - cpu_before,
     }
-    killed = {n for n, e in injected.items() if e["kind"] == "kill"}
+    killed = {n for n, e in injected.items() if e["kind"] == "kill" and "restarted_t" not in e}
     code = collect(s, folder, plan.processes, swarm, codes, interrupted, extra, ignore=killed)
     return code, folder
 
@@ -247,17 +255,22 @@ def _inject(
     children: dict[str, subprocess.Popen[bytes]],
     injected: dict[str, dict[str, Any]],
     gone_at: dict[str, float],
+    spawn: Any,
 ) -> list[Any]:
     """Kill or freeze the processes whose fault is due at mission time ``now``; thaw frozen ones whose
-    freeze (wall-clock length end - start) is over. Returns the faults still pending."""
+    freeze (wall-clock length end - start) is over; start killed ones again whose restart is due. Returns
+    the faults still pending."""
     left = []
     for f in pending:
         name = f.process if f.process in (PLANNER, WORLD) else AGENT.format(f.process)
         child = children.get(name)
-        if child is None or child.poll() is not None:
-            continue
         event = injected.get(name)
-        if event is None and now >= f.start:
+        if event is None:  # not applied yet
+            if child is None or child.poll() is not None:
+                continue  # nothing left to fault
+            if now < f.start:
+                left.append(f)
+                continue
             child.send_signal(signal.SIGKILL if f.kind == "kill" else signal.SIGSTOP)
             injected[name] = {
                 "kind": f.kind,
@@ -267,21 +280,36 @@ def _inject(
                 "end": f.end - f.start,
             }
             gone_at.pop(name, None)
-            if f.kind == "freeze":
-                left.append(f)
-        elif event is not None and f.kind == "freeze" and time.monotonic() - event["wall"] >= event["end"]:
-            child.send_signal(signal.SIGCONT)
+            if f.kind == "freeze" or f.restart != math.inf:
+                left.append(f)  # to thaw, or to start again
+        elif f.kind == "freeze" and time.monotonic() - event["wall"] >= event["end"]:
+            if child is not None and child.poll() is None:
+                child.send_signal(signal.SIGCONT)
             event["resumed_after"] = time.monotonic() - event["wall"]
+        elif f.kind == "kill" and now >= f.restart:
+            if child is not None:
+                child.wait()
+            event["restarted_t"] = now
+            event["restarted_wall"] = time.monotonic()
+            spawn(name, again=True)
         else:
             left.append(f)
     return left
 
 
-def _fault_record(event: dict[str, Any], gone_at: dict[str, float]) -> dict[str, Any]:
-    """An injected fault with how long the swarm took to see the process go (liveliness)."""
+def _fault_record(
+    event: dict[str, Any], gone_at: dict[str, float], back_at: dict[str, float]
+) -> dict[str, Any]:
+    """An injected fault with how long the swarm took to see the process go (liveliness) and, after a
+    restart, to see it back."""
     seen = gone_at.get(event["process"])
     detected = None if seen is None or seen < event["wall"] else seen - event["wall"]
-    return {k: v for k, v in {**event, "detected_after": detected}.items() if k != "wall"}
+    record = {**event, "detected_after": detected}
+    restarted = event.get("restarted_wall")
+    if restarted is not None:
+        back = back_at.get(event["process"])
+        record["rejoined_after"] = None if back is None or back < restarted else back - restarted
+    return {k: v for k, v in record.items() if k not in ("wall", "restarted_wall")}
 
 
 def _percentiles(values: list[float]) -> dict[str, float] | None:

@@ -87,14 +87,15 @@ def make_plan(s: Scenario, monitored: bool = True, profile: str = "mesh") -> Pla
 def command(
     plan: Plan,
     name: str,
-    scenario_path: Path,
+    scenario: str | Path,
     swarm: str,
     run_dir: Path,
     clock: str,
     key_file: Path | None = None,
     faults: Path | None = None,
 ) -> list[str]:
-    """The command line that starts process ``name`` of the plan (``key_file``: sign with this swarm key)."""
+    """The command line that starts process ``name`` of the plan (``scenario``: a file, or "swarm:" to
+    fetch the one the running swarm serves; ``key_file``: sign with this swarm key)."""
     if name == ROUTER:
         return [sys.executable, "-m", "fcswarm", "router", "-l", plan.endpoint(ROUTER), "--swarm", swarm]
     if name == WORLD:
@@ -103,7 +104,7 @@ def command(
         role = ["planner"]
     else:
         role = ["agent", "--name", name.removeprefix("agent-")]
-    args = [sys.executable, "-m", "fcswarm", *role, str(scenario_path), "--swarm", swarm]
+    args = [sys.executable, "-m", "fcswarm", *role, str(scenario), "--swarm", swarm]
     if plan.profile == "router":
         args += ["-m", "client"]
     else:

@@ -25,9 +25,10 @@ import zenoh
 from fcswarm import bus
 from fcswarm.errors import FcswarmError
 from fcswarm.faults import Injector, load_faults
+from fcswarm.health import LinkRow, link_state
 from fcswarm.keys import Keys
 from fcswarm.scenario import Scenario, load, to_toml
-from fcswarm.wire import Decoder, Encoder, load_key
+from fcswarm.wire import ESTOP_REASONS, Decoder, Encoder, Estop, load_key
 
 
 @dataclass(frozen=True)
@@ -114,6 +115,11 @@ class Node:
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscribers: list[Any] = []
         self._last_heartbeat = 0.0
+        self._heartbeats: dict[str, float] = {}
+        self._rate_base: dict[str, tuple[int, float]] = {}
+        self._last_health = 0.0
+        self.estop: Estop | None = None
+        """The emergency stop this process obeyed, if any (it also sets :attr:`stop`)."""
         self.links_at_start = 0
         """Peers linked to this session once every link was up (the mesh audit)."""
         self.log = logging.getLogger(f"fcswarm.{name}")
@@ -130,13 +136,32 @@ class Node:
 
     def install_signal_handlers(self) -> None:
         def on_signal(signum: int, frame: Any) -> None:
-            self.stop.set()
-            for cond in (self.mail.cond, self._alive_cond):
-                with cond:
-                    cond.notify_all()
+            self.halt()
 
         signal.signal(signal.SIGINT, on_signal)
         signal.signal(signal.SIGTERM, on_signal)
+
+    def halt(self) -> None:
+        """Set the stop flag and wake every wait."""
+        self.stop.set()
+        for cond in (self.mail.cond, self._alive_cond):
+            with cond:
+                cond.notify_all()
+
+    def _on_estop(self, sample: zenoh.Sample) -> None:
+        with self.mail.cond:
+            stop = self.decoder.decode(self.keys.estop, "estop", sample.payload.to_bytes())
+        if stop is None or self.estop is not None:
+            return  # unsigned, forged or replayed frames are dropped (and counted) by the decoder
+        self.estop = stop
+        self.log.warning(
+            "emergency stop (%s) from system %d at t = %.2f s",
+            ESTOP_REASONS[stop.reason],
+            stop.sysid,
+            stop.t,
+        )
+        self.records.write({"estop": {"t": stop.t, "reason": ESTOP_REASONS[stop.reason], "by": stop.sysid}})
+        self.halt()
 
     def open(self) -> zenoh.Session:
         o = self.options
@@ -153,6 +178,7 @@ class Node:
                 self.keys.scenario, lambda query: query.reply(self.keys.scenario, served)
             )
         )
+        self._subscribers.append(self.session.declare_subscriber(self.keys.estop, self._on_estop))
         return self.session
 
     def close(self) -> None:
@@ -224,6 +250,63 @@ class Node:
             key = self.keys.heartbeat(self.name)
             assert self.session is not None
             self.session.put(key, self.encoder.heartbeat(key))
+
+    # -- link health -------------------------------------------------------------------------------
+
+    def watch_heartbeats(self, processes: Iterable[str]) -> None:
+        """Note when each of these processes' HEARTBEATs arrives (for the link table)."""
+        assert self.session is not None
+        for process in processes:
+            key = self.keys.heartbeat(process)
+
+            def on_beat(sample: zenoh.Sample, key: str = key, process: str = process) -> None:
+                with self.mail.cond:
+                    if self.decoder.decode(key, "heartbeat", sample.payload.to_bytes()) is not None:
+                        self._heartbeats[process] = time.monotonic()
+
+            self._subscribers.append(self.session.declare_subscriber(key, on_beat))
+
+    def link_rows(self, sources: dict[str, tuple[str, str]], t: float) -> list[LinkRow]:
+        """One row per source ``{name: (key, process)}``, with the newest samples as of mission time t."""
+        now = time.monotonic()
+        rows = []
+        with self.mail.cond:
+            for source, (key, process) in sources.items():
+                sample = self.mail.latest.get(key)
+                received = self.decoder.received[key]
+                base, since = self._rate_base.get(key, (0, now))
+                self._rate_base[key] = (received, now)
+                beat = self._heartbeats.get(process)
+                age = None if sample is None else max(0.0, t - sample.t)
+                heartbeat_age = None if beat is None else now - beat
+                alive = self.is_alive(process) if self.session is not None else False
+                rows.append(
+                    LinkRow(
+                        source=source,
+                        seq=self.decoder.last_seq(key),
+                        received=received,
+                        lost=self.decoder.lost[key],
+                        age=age,
+                        rate=(received - base) / (now - since) if now > since else 0.0,
+                        heartbeat_age=heartbeat_age,
+                        alive=alive,
+                        state=link_state(age, heartbeat_age, alive, self.scenario.links),
+                    )
+                )
+        return rows
+
+    def health_due(self) -> bool:
+        """True once every 1/links.health_rate seconds of wall time."""
+        now = time.monotonic()
+        if now - self._last_health < 1.0 / self.scenario.links.health_rate:
+            return False
+        self._last_health = now
+        return True
+
+    def publish_record(self, key: str, record: dict[str, Any]) -> None:
+        """A msgpack record (not telemetry) on ``key``."""
+        assert self.session is not None
+        self.session.put(key, msgpack.packb(record, use_bin_type=True))
 
     def wait(self, ready: Any, timeout: float) -> bool:
         return self.mail.wait(ready, timeout, self.stop)

@@ -281,6 +281,24 @@ class Links:
 
     stale_after: float = 0.25
     planner_timeout: float = 1.0
+    lost_after: float = 1.0
+    """A link whose newest sample is older than this [s], or whose sender's liveliness token is gone, is
+    ``lost`` in the link table (``fcswarm/health.py``)."""
+    health_rate: float = 1.0
+    """How often each agent publishes its link table [Hz]."""
+
+
+@dataclass(frozen=True)
+class Safety:
+    """Limits every agent applies in every mode (normal, degraded, hold), on top of ``controller.u_max``
+    and ``controller.v_max``: outside the ``geofence`` box (corners ``geofence_min``/``geofence_max``, ENU
+    [m]; none by default) an agent brakes back towards the nearest point inside; closer than
+    ``min_separation`` [m] to a neighbour it hears (or, in the world, to any body) raises a separation
+    alarm (0: off)."""
+
+    geofence_min: Vec3 | None = None
+    geofence_max: Vec3 | None = None
+    min_separation: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -310,6 +328,7 @@ class Scenario:
     sensors: Sensors = Sensors()
     obstacles: tuple[Obstacle, ...] = ()
     links: Links = Links()
+    safety: Safety = Safety()
 
     @property
     def leaders(self) -> tuple[Agent, ...]:
@@ -550,6 +569,22 @@ def _validate_world(s: Scenario) -> None:
             raise ScenarioError(f"{path}: must be >= 0, got {seed}")
     _positive("links.stale_after", s.links.stale_after)
     _positive("links.planner_timeout", s.links.planner_timeout)
+    _positive("links.health_rate", s.links.health_rate)
+    if s.links.lost_after <= s.links.stale_after:
+        raise ScenarioError(
+            f"links.lost_after: must be longer than links.stale_after ({s.links.stale_after} s), "
+            f"got {s.links.lost_after}"
+        )
+    _positive("safety.min_separation", s.safety.min_separation, allow_zero=True)
+    low, high = s.safety.geofence_min, s.safety.geofence_max
+    if (low is None) != (high is None):
+        raise ScenarioError("safety.geofence_min, safety.geofence_max: give both corners or neither")
+    if low is not None and high is not None:
+        if any(lo >= hi for lo, hi in zip(low, high, strict=True)):
+            raise ScenarioError("safety.geofence_min: must be below safety.geofence_max on every axis")
+        outside = [a.name for a in s.agents if a.position is not None and not _inside(a.position, low, high)]
+        if outside:
+            raise ScenarioError(f"safety.geofence_min: agent {outside[0]} starts outside the geofence")
     _positive("sensors.range", s.sensors.range)
     _positive("sensors.rate", s.sensors.rate)
     _positive("sensors.noise", s.sensors.noise, allow_zero=True)
@@ -609,6 +644,10 @@ def resolve(s: Scenario) -> Scenario:
     resolved = s.replace(agents=tuple(agents))
     check_starts(resolved)
     return resolved
+
+
+def _inside(p: Vec3, lo: Vec3, hi: Vec3) -> bool:
+    return all(a <= x <= b for x, a, b in zip(p, lo, hi, strict=True))
 
 
 def to_toml(s: Scenario) -> str:

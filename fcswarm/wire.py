@@ -391,6 +391,10 @@ class Decoder:
         self.received[key] += 1
         return sample
 
+    def last_seq(self, key: str) -> int | None:
+        """The sequence number of the newest frame decoded on ``key``."""
+        return self._last_seq.get(key)
+
     @property
     def total_dropped(self) -> int:
         return sum(self.dropped.values())
