@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from agent.gains import GainSchedule
-from agent.protocol import limit_command, local_command, local_errors
+from agent.protocol import fence_command, limit_command, local_command, local_errors
 from fcswarm import health
 from fcswarm.keys import AGENT, PLANNER
 from fcswarm.node import Node
@@ -56,12 +56,9 @@ def run(node: Node, name: str) -> int:
     fence = s.safety.geofence_min, s.safety.geofence_max
 
     def fenced(u: np.ndarray, body: Any, mode: str) -> tuple[np.ndarray, str]:
-        """Safety limits in every mode: outside the geofence, brake back towards it; then the bounds on
-        |u| and |v|."""
-        if fence[0] is not None and fence[1] is not None:
-            inside = np.clip(body.p, fence[0], fence[1])
-            if not np.array_equal(inside, body.p):
-                u, mode = -c.kp_after * (body.p - inside) - c.kv_after * body.v, "geofence"
+        """Safety limits in every mode: the geofence, then the bounds on |u| and |v|."""
+        u, acted = fence_command(u, body.p, body.v, *fence, c.kp_after, c.kv_after)
+        mode = "geofence" if acted else mode
         return limit_command(u, body.v, dt, c.u_max, c.v_max), mode
 
     sensing = leader and s.goal is not None

@@ -22,6 +22,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import cached_property
 
+from typing import Any
+
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
@@ -90,6 +92,20 @@ def limit_command(u: np.ndarray, v: np.ndarray, dt: float, u_max: float, v_max: 
             capped = v_next * (v_max / np.maximum(speed, 1e-300))
             u = np.where(over, (capped - v) / dt, u)
     return u
+
+
+def fence_command(
+    u: np.ndarray, p: np.ndarray, v: np.ndarray, low: Any, high: Any, kp: float, kv: float
+) -> tuple[np.ndarray, bool]:
+    """The geofence (scenario ``[safety]``): outside the box [low, high] the command u is replaced by a
+    brake back towards the nearest point inside, -kp (p - clip(p)) - kv v; inside (or with no fence) u is
+    kept. Returns (command, whether the fence acted). Apply :func:`limit_command` after it."""
+    if low is None or high is None:
+        return u, False
+    inside = np.clip(p, low, high)
+    if np.array_equal(inside, p):
+        return u, False
+    return -kp * (p - inside) - kv * v, True
 
 
 def scaled_offsets(h: np.ndarray, s: np.ndarray) -> np.ndarray:

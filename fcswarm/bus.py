@@ -16,6 +16,7 @@ waits on the mailbox's condition for what a tick needs.
 from __future__ import annotations
 
 import json
+import random
 import re
 import socket
 import threading
@@ -84,11 +85,25 @@ def open_session(conf: zenoh.Config) -> zenoh.Session:
         raise FcswarmError(f"cannot open the Zenoh session: {exc}") from None
 
 
+PORTS = range(21000, 32000)
+"""Where listening ports are picked: below Linux's ephemeral range (32768-60999), so an outgoing
+connection of a process already running can never take the port a process not yet started will listen
+on (the OS's own pick, port 0, comes from the ephemeral range and can)."""
+
+_PICK = random.SystemRandom()  # not the seeded global generator: parallel runs must not pick alike
+
+
 def free_port() -> int:
-    """A TCP port on 127.0.0.1 that is free right now (the OS picks it)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    """A TCP port on 127.0.0.1 that is free right now, picked at random from :data:`PORTS`."""
+    for _ in range(200):
+        port = _PICK.choice(PORTS)
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    raise FcswarmError(f"no free TCP port on 127.0.0.1 in {PORTS.start}-{PORTS.stop - 1}")
 
 
 def endpoint(port: int) -> str:

@@ -227,6 +227,40 @@ def build_parser() -> argparse.ArgumentParser:
             help="a Zenoh configuration entry, e.g. --cfg transport/link/tx/lease:2000 (repeatable)",
         )
     p = sub.add_parser(
+        "status",
+        help="show the link table of every agent of a running swarm, live",
+        description="Connect to the processes of a running swarm (from its run folder's plan.json) and show "
+        "each agent's link table: per in-neighbour its state (live, stale, lost), sample age, rate, loss "
+        "from sequence gaps, last sequence number and heartbeat age, plus the agent's mode and alarms. "
+        "Redrawn every second until Ctrl-C or the swarm has gone. Exit 0 if every link is live.",
+    )
+    p.add_argument("run_dir", help="the run folder of a running 'fcswarm launch' or 'fcswarm plan' run")
+    p.add_argument(
+        "-e", "--connect", action="append", default=[], help="endpoints to use instead of the plan's"
+    )
+    p.add_argument("--once", action="store_true", help="print one table once every agent's has arrived")
+    p.add_argument("--timeout", type=float, default=10.0, help="--once: wait at most this long [s]")
+
+    p = sub.add_parser(
+        "estop",
+        help="emergency stop: every process of a running swarm stops (bodies stop or land)",
+        description="Publish an emergency stop (MAVLink COMMAND_LONG DO_FLIGHTTERMINATION) on the swarm's "
+        "estop key, signed with the swarm key when the run signs, repeated until every process has gone. "
+        "Exit 1 if some process is still alive after the timeout.",
+    )
+    p.add_argument("run_dir", help="the run folder of the running swarm")
+    p.add_argument(
+        "--reason", default="operator", help="operator (default), geofence, separation or watchdog"
+    )
+    p.add_argument(
+        "-e", "--connect", action="append", default=[], help="endpoints to use instead of the plan's"
+    )
+    p.add_argument("--key-file", help="the swarm key (default $FCSWARM_SWARM_KEY, else the run folder's)")
+    p.add_argument(
+        "--timeout", type=float, default=5.0, help="wait at most this long for the swarm to stop [s]"
+    )
+
+    p = sub.add_parser(
         "compose",
         help="write a docker-compose file for the router profile (one service per process)",
         description="Write into a new folder docker-compose.yml (router profile, lockstep: the "
@@ -276,6 +310,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             "compose": _compose,
             "keys": _keys,
             "collect": _collect,
+            "status": _status,
+            "estop": _estop,
             "agent": _process,
             "planner": _process,
             "world": _process,
@@ -519,8 +555,8 @@ def _plan(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from fcswarm.keys import swarm_name, valid_swarm_name
-    from fcswarm.mesh import command, make_plan
-    from fcswarm.runfolder import new_folder, write_json
+    from fcswarm.mesh import command, make_plan, write_plan
+    from fcswarm.runfolder import new_folder
     from fcswarm.scenario import to_toml
     from fcswarm.topology import analyse
 
@@ -534,28 +570,37 @@ def _plan(args: argparse.Namespace) -> int:
     path.write_text(to_toml(s), encoding="utf-8")
     (folder / "logs").mkdir(exist_ok=True)
     plan = make_plan(s, monitored=False)
-    write_json(
-        folder / "plan.json",
-        {"swarm": swarm, "processes": list(plan.processes), "profile": "mesh", "clock": "lockstep"},
-    )
+    write_plan(folder, plan, swarm, "lockstep")
     for name in plan.processes:
         print(f"{name}\t{shlex.join(command(plan, name, path, swarm, folder, 'lockstep'))}")
     return 0
+
+
+def _status(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from fcswarm.monitor import status
+
+    return status(Path(args.run_dir), args.connect, args.once, args.timeout)
+
+
+def _estop(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from fcswarm.monitor import estop
+
+    return estop(Path(args.run_dir), args.reason, args.connect, args.key_file, args.timeout)
 
 
 def _collect(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from fcswarm.launch import collect
+    from fcswarm.mesh import read_plan
 
     folder = Path(args.run_dir)
-    try:
-        plan = json.loads((folder / "plan.json").read_text(encoding="utf-8"))
-        processes, swarm = tuple(str(p) for p in plan["processes"]), str(plan["swarm"])
-    except (OSError, ValueError, KeyError, TypeError):
-        raise FcswarmError(
-            f"{folder}: not a run folder made by 'fcswarm plan', 'launch' or 'compose' (no usable plan.json)"
-        ) from None
+    plan = read_plan(folder)
+    processes, swarm = plan["processes"], plan["swarm"]
     s = load(str(folder / "scenario.toml"))
     codes: dict[str, int | None] = {p: None for p in processes if p not in ("launcher", "router")}
     extra = {"profile": plan.get("profile", "mesh"), "clock": plan.get("clock", "lockstep")}

@@ -15,8 +15,8 @@ from pathlib import Path
 from typing import Any
 
 from fcswarm.keys import swarm_name
-from fcswarm.mesh import ROUTER, command, make_plan
-from fcswarm.runfolder import new_folder, write_json
+from fcswarm.mesh import ROUTER, command, make_plan, write_plan
+from fcswarm.runfolder import new_folder
 from fcswarm.scenario import Scenario, to_toml
 from fcswarm.topology import analyse
 from fcswarm.wire import load_key, new_key, write_key
@@ -35,10 +35,7 @@ def compose(s: Scenario, out: str | None, repo: Path) -> Path:
     (folder / "scenario.toml").write_text(to_toml(s), encoding="utf-8")
     (folder / "logs").mkdir(exist_ok=True)
     plan = make_plan(s, monitored=False, profile="router")
-    write_json(
-        folder / "plan.json",
-        {"swarm": swarm, "processes": list(plan.processes), "profile": "router", "clock": "lockstep"},
-    )
+    write_plan(folder, plan, swarm, "lockstep")
     (folder / "secrets").mkdir(mode=0o700, exist_ok=True)
     write_key(folder / "secrets" / "swarm.key", load_key() or new_key())  # signing: on for the router profile
     local_router = plan.endpoint(ROUTER)

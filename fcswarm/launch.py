@@ -16,6 +16,7 @@ import secrets
 import shutil
 import signal
 import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -28,14 +29,14 @@ from fcswarm import bus, metrics
 from fcswarm.errors import FcswarmError
 from fcswarm.faults import load_faults
 from fcswarm.keys import AGENT, PLANNER, WORLD, Keys, swarm_name
-from fcswarm.mesh import LAUNCHER, ROUTER, command, make_plan
+from fcswarm.mesh import LAUNCHER, ROUTER, command, make_plan, write_plan
 from fcswarm.node import read_records
 from fcswarm.progress import Progress
 from fcswarm.runfolder import new_folder, write_json, write_run
 from fcswarm.scenario import Scenario, to_toml
 from fcswarm.topology import analyse
 from fcswarm.trajectory import Trajectory
-from fcswarm.wire import Decoder, load_key, new_key, write_key
+from fcswarm.wire import ESTOP_REASONS, Decoder, load_key, new_key, write_key
 
 START_TIMEOUT = 60.0
 STOP_GRACE = 10.0
@@ -79,10 +80,7 @@ def launch(
         key_path = folder / "secrets" / "swarm.key"
         write_key(key_path, secret)
     (folder / "logs").mkdir()
-    write_json(
-        folder / "plan.json",
-        {"swarm": swarm, "processes": list(plan.processes), "profile": profile, "clock": clock},
-    )
+    write_plan(folder, plan, swarm, clock)
     usage = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu_before = usage.ru_utime + usage.ru_stime
     children: dict[str, subprocess.Popen[bytes]] = {}
@@ -104,6 +102,13 @@ def launch(
                 alive.discard(name)
                 gone_at.setdefault(name, time.monotonic())  # the first departure (a fault clears it)
             cond.notify_all()
+
+    stopped: list[Any] = []
+
+    def on_estop(sample: zenoh.Sample) -> None:
+        stop = decoder.decode(keys.estop, "estop", sample.payload.to_bytes())
+        if stop is not None and not stopped:
+            stopped.append({"t": max(last_tick[0], 0) * s.bodies.dt, "reason": ESTOP_REASONS[stop.reason]})
 
     def on_tick(sample: zenoh.Sample) -> None:
         tick = decoder.decode(keys.tick, "tick", sample.payload.to_bytes())
@@ -139,6 +144,7 @@ def launch(
     with session:
         session.liveliness().declare_subscriber(keys.alive_all, on_token, history=True)
         session.declare_subscriber(keys.tick, on_tick)
+        session.declare_subscriber(keys.estop, on_estop)
         try:
             for name in plan.processes:
                 if name not in (LAUNCHER, *children):
@@ -180,6 +186,7 @@ def launch(
         "clock": clock,
         "signed": secret is not None,
         "cpu_seconds_children": cpu.ru_utime + cpu.ru_stime - cpu_before,
+        "estop": stopped[0] if stopped else None,
     }
     killed = {n for n, e in injected.items() if e["kind"] == "kill" and "restarted_t" not in e}
     code = collect(s, folder, plan.processes, swarm, codes, interrupted, extra, ignore=killed)
@@ -232,7 +239,10 @@ def collect(
         mission_failed = not m["goal_reached"] or m["collisions"] > 0
     else:
         mission_failed = m["reached_T"] and not m["followers_inside_hull_T"]
-    return 1 if child_failed or mission_failed else 0
+    stop = (extra or {}).get("estop")
+    if stop:
+        print(f"emergency stop ({stop['reason']}) at t = {stop['t']:.2f} s", file=sys.stderr)
+    return 1 if child_failed or mission_failed or stop else 0
 
 
 def check_distributable(s: Scenario) -> None:

@@ -10,9 +10,11 @@ container); the same processes talk to each other, but the links all go through 
 
 from __future__ import annotations
 
+import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from fcswarm import bus
 from fcswarm.errors import FcswarmError
@@ -55,6 +57,35 @@ class Plan:
 
     def endpoint(self, name: str) -> str:
         return bus.endpoint(self.ports[name])
+
+
+def write_plan(folder: Path, plan: Plan, swarm: str, clock: str) -> None:
+    """The run folder's ``plan.json``: what ``fcswarm collect``, ``status`` and ``estop`` need to find the
+    run's processes again."""
+    record = {
+        "swarm": swarm,
+        "processes": list(plan.processes),
+        "profile": plan.profile,
+        "clock": clock,
+        "endpoints": {p: plan.endpoint(p) for p in plan.ports},
+    }
+    (folder / "plan.json").write_text(json.dumps(record, indent=2) + "\n", encoding="utf-8")
+
+
+def read_plan(folder: Path) -> dict[str, Any]:
+    """A run folder's ``plan.json``, checked; a one-line error if there is none."""
+    try:
+        plan = json.loads((folder / "plan.json").read_text(encoding="utf-8"))
+        plan["processes"] = tuple(str(p) for p in plan["processes"])
+        plan["swarm"] = str(plan["swarm"])
+        plan.setdefault("profile", "mesh")
+        plan.setdefault("clock", "lockstep")
+        plan.setdefault("endpoints", {})
+    except (OSError, ValueError, KeyError, TypeError):
+        raise FcswarmError(
+            f"{folder}: not a run folder made by 'fcswarm plan', 'launch' or 'compose' (no usable plan.json)"
+        ) from None
+    return dict(plan)
 
 
 def make_plan(s: Scenario, monitored: bool = True, profile: str = "mesh") -> Plan:
