@@ -20,7 +20,8 @@ For t ≥ T the fixed-time laws switch to constant gains (kp_after, kv_after) (t
 can be re-armed at a later time t0 (a formation-scale change): the law then restarts at t − t0, and
 while re-armed the gains never fall below the constant ones. Gains are clipped at (k1_max, k2_max) so a
 loop sampled every dt stays stable; ``paper`` and ``paper-printed`` keep k1 = k2 and clip their one
-gain at min(k1_max, k2_max).
+gain at min(k1_max, k2_max). On the wall clock an agent also clips by the measured age of its
+neighbours' samples (:func:`delay_clip`).
 """
 
 from __future__ import annotations
@@ -39,6 +40,17 @@ def default_clips(dt: float) -> tuple[float, float]:
     (theory.md §2.7; a zero-order-hold loop goes unstable near k·dt ≈ 2)."""
     k2_max = 0.5 / dt
     return k2_max**2 / 4.0, k2_max
+
+
+def delay_clip(k1: float, k2: float, dt: float, latency: float) -> tuple[float, float]:
+    """The clip of :func:`default_clips` for a loop whose neighbour information is also ``latency``
+    seconds old (measured by the agent: the age of the samples it used): k2·(dt + latency) ≤ 0.5 and
+    k1 ≤ k2²/4. With 50 ms of link delay the prescribed law's gains near T otherwise destabilise the
+    coupled loop (fault matrix, README)."""
+    if latency <= 0:
+        return k1, k2
+    k2_cap = 0.5 / (dt + latency)
+    return min(k1, k2_cap**2 / 4.0), min(k2, k2_cap)
 
 
 @dataclass(frozen=True)

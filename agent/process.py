@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from agent.gains import GainSchedule
+from agent.gains import GainSchedule, delay_clip
 from agent.protocol import fence_command, limit_command, local_command, local_errors
 from fcswarm import health
 from fcswarm.keys import AGENT, PLANNER
@@ -33,6 +33,8 @@ from planner.virtual_leader import UNKNOWN_ERROR
 
 TIMEOUT = 30.0
 """How long a lockstep tick may wait for its inputs [s] before the agent gives up."""
+LATENCY_TAU = 1.0
+"""Time constant [s] of the agent's running mean of its neighbours' sample age (for the gain clip)."""
 LATE_JOIN = 1.0
 """An agent whose first full set of inputs comes after this mission time [s] has joined late."""
 
@@ -99,6 +101,7 @@ def run(node: Node, name: str) -> int:
     k = -1
     started = False  # every input heard at least once (wall clock)
     hold: np.ndarray | None = None  # where the agent hovers while no in-neighbour is live
+    latency = 0.0  # the age of the neighbour samples used, smoothed over LATENCY_TAU
     while k < ticks:
         if wall:  # answer the newest body sample, whatever came before it
             if not _next_body_sample(node, body_key, k, lambda mode, k=k: publish_health(k * dt, mode)):
@@ -153,7 +156,11 @@ def run(node: Node, name: str) -> int:
         # live ones, gamma_i renormalised); the virtual leader is extrapolated for a while first
         live = [j for j, n in enumerate(names) if _fresh(n, states, ref, t, s.links)]
         alarms.check(t, {names[j]: states[names[j]].p for j in live if names[j] != VIRTUAL_LEADER}, body.p)
-        planner_lost = sc is not None and t - sc.t > s.links.planner_timeout + 1e-9
+        # the planner is lost when its scaling vector (every leader hears it) or, for a leader it anchors,
+        # the virtual leader's reference is older than the extrapolation allows: hold, do not drift
+        planner_lost = any(
+            x is not None and t - x.t > s.links.planner_timeout + 1e-9 for x in (sc, ref if hears_v else None)
+        )
         if not live or planner_lost:  # hover where it is (DESIGN: degraded modes)
             why = "planner-lost" if planner_lost else "hold"
             if hold is None:
@@ -185,6 +192,10 @@ def run(node: Node, name: str) -> int:
             delta, delta_dot = None, None
         xi, zeta = local_errors(body.p, body.v, p_nb, v_nb, w, delta, delta_dot)
         k1, k2 = schedule.gains(t, t0, rearmed)
+        if wall:  # the neighbours' information is this old on top of the tick: clip for it
+            age = float(np.mean([t - x.t for x in used]))
+            latency += min(1.0, dt / LATENCY_TAU) * (age - latency)
+            k1, k2 = delay_clip(k1, k2, dt, latency)
         mode = "normal" if len(live) == len(names) else "degraded"
         u, mode = fenced(local_command(xi, zeta, w, a_nb, k1, k2), body, mode)
         cmd_key = keys.agent_command(name)

@@ -141,12 +141,14 @@ class Mailbox:
             with self.cond:
                 self.heard.add(str(sample.key_expr))
                 self.bytes += len(frame)
+                seq = self.decoder.last_seq(key)
                 decoded = self.decoder.decode(key, kind, frame)
                 if decoded is None:
                     return
                 verdict = injector.verdict(source, decoded.t) if injector and source else 0.0
-            if verdict is None:
-                return
+                if verdict is None:  # an injected loss: as if the frame never arrived
+                    self.decoder.forget(key, seq)
+                    return
             if verdict > 0:
                 timer = threading.Timer(verdict, store, (decoded,))
                 timer.daemon = True

@@ -100,24 +100,13 @@ def compute(s: Scenario, tr: Trajectory) -> dict[str, Any]:
 
 def mission(s: Scenario, tr: Trajectory) -> dict[str, Any]:
     """The mission fields of metrics.json (see the module docstring)."""
-    r = s.bodies.radius
     out: dict[str, Any] = {"goal_reached": None, "time_to_goal": None}
     if s.goal is not None:
         to_goal = np.linalg.norm(tr.p - np.array(s.goal.position), axis=2).max(axis=1)
         out["goal_reached"] = bool(to_goal[-1] <= s.goal.radius)
         out["time_to_goal"] = settling_time(tr.t, to_goal, s.goal.radius) if out["goal_reached"] else None
-    if s.obstacles:
-        lo = np.array([o.min for o in s.obstacles])
-        hi = np.array([o.max for o in s.obstacles])
-        clearance = box_distances(tr.p, lo, hi)  # (K, N, B)
-        obstacle_contacts = contact_events(clearance < r)
-        out["min_obstacle_clearance"] = float(clearance.min())
-    else:
-        obstacle_contacts = 0
-        out["min_obstacle_clearance"] = None
-    n = tr.p.shape[1]
-    i, j = np.triu_indices(n, 1)
-    agent_contacts = contact_events(np.linalg.norm(tr.p[:, i] - tr.p[:, j], axis=-1) < 2 * r)
+    obstacle_contacts, agent_contacts, clearance = contacts(s, tr.p)
+    out["min_obstacle_clearance"] = clearance
     out["agent_obstacle_contacts"] = obstacle_contacts
     out["agent_agent_contacts"] = agent_contacts
     out["collisions"] = obstacle_contacts + agent_contacts
@@ -125,6 +114,22 @@ def mission(s: Scenario, tr: Trajectory) -> dict[str, Any]:
     out["min_scale"] = tr.scale.min(axis=0).tolist()
     out["modes"] = tr.events
     return out
+
+
+def contacts(s: Scenario, p: np.ndarray) -> tuple[int, int, float | None]:
+    """Contacts starting in positions p (K, N, 3): (agent-obstacle, agent-agent, min obstacle clearance
+    or ``None`` without obstacles)."""
+    r = s.bodies.radius
+    obstacle_contacts, clearance = 0, None
+    if s.obstacles:
+        lo = np.array([o.min for o in s.obstacles])
+        hi = np.array([o.max for o in s.obstacles])
+        distances = box_distances(p, lo, hi)  # (K, N, B)
+        obstacle_contacts = contact_events(distances < r)
+        clearance = float(distances.min())
+    i, j = np.triu_indices(p.shape[1], 1)
+    agent_contacts = contact_events(np.linalg.norm(p[:, i] - p[:, j], axis=-1) < 2 * r)
+    return obstacle_contacts, agent_contacts, clearance
 
 
 def _hull_fraction(s: Scenario, tr: Trajectory) -> float | None:

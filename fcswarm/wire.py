@@ -391,6 +391,15 @@ class Decoder:
         self.received[key] += 1
         return sample
 
+    def forget(self, key: str, seq: int | None) -> None:
+        """Undo the count of the frame just decoded on ``key`` (fault injection dropped it), back to the
+        previous sequence number ``seq``: the next frame shows the gap, as a frame lost on the wire."""
+        self.received[key] -= 1
+        if seq is None:
+            self._last_seq.pop(key, None)
+        else:
+            self._last_seq[key] = seq
+
     def last_seq(self, key: str) -> int | None:
         """The sequence number of the newest frame decoded on ``key``."""
         return self._last_seq.get(key)

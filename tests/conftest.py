@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from typing import Any
 
 import pytest
 
@@ -36,3 +37,13 @@ def fcswarm(capsys: pytest.CaptureFixture[str]) -> Callable[..., CommandResult]:
 @pytest.fixture(scope="session")
 def paper_sim() -> Scenario:
     return load("paper-sim")
+
+
+def pytest_terminal_summary(terminalreporter: Any) -> None:
+    """The fault matrix rows of this session, as one table (tests/faults/test_matrix.py)."""
+    from tests.faults.test_matrix import MATRIX
+
+    if MATRIX:
+        terminalreporter.section("fault matrix")
+        for line in MATRIX:
+            terminalreporter.write_line(line)

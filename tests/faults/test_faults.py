@@ -32,6 +32,19 @@ BAD_FAULTS = {
         "faults[0].probability: unknown key",
     ),
     "not TOML": ("[[faults]\n", "not valid TOML"),
+    "empty partition": ('[[faults]]\nkind = "partition"\ngroup = []\n', "a group of some, not all"),
+    "group on a loss": (
+        '[[faults]]\nkind = "loss"\nfraction = 0.1\ngroup = ["L1"]\n',
+        "only a partition takes a group",
+    ),
+    "restart before the kill": (
+        '[[faults]]\nkind = "kill"\nprocess = "F1"\nstart = 5.0\nrestart = 3.0\n',
+        "restart needs kind 'kill' and restart > start",
+    ),
+    "partition of an unknown agent": (
+        '[[faults]]\nkind = "partition"\ngroup = ["L1", "Q7"]\n',
+        "unknown agent 'Q7'",
+    ),
 }
 
 

@@ -115,3 +115,12 @@ def test_sampled_prescribed_loop_with_default_clips_reaches_T_with_tiny_error():
         k1, k2 = g.gains(k * dt)
         p, v, a = hold_step(p, v, a, -k1 * p - k2 * v, dt)
     assert abs(float(p[0])) < 1e-6
+
+
+def test_delay_clip_tightens_the_sampled_loop_clip_by_the_measured_latency():
+    from agent.gains import delay_clip
+
+    assert delay_clip(100.0, 20.0, 0.02, 0.0) == (100.0, 20.0)  # no latency: unchanged
+    k1, k2 = delay_clip(100.0, 20.0, 0.02, 0.05)
+    assert k2 == pytest.approx(0.5 / 0.07) and k1 == pytest.approx(k2**2 / 4)
+    assert delay_clip(1.0, 2.0, 0.02, 0.05) == (1.0, 2.0)  # gains already below the cap are kept

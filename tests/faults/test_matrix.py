@@ -1,0 +1,285 @@
+"""The fault matrix (issue #6): each row one wall-clock run of experiment1 or paper-sim as separate
+processes with one fault injected, and a pass criterion. Every row prints one line
+
+    MATRIX | scenario | fault | goal | collisions | max error after recovery | detection | verdict
+
+and the session's terminal summary collects them into the table the README quotes. Reproduce with
+``./dev.sh test tests/faults/test_matrix.py -s``.
+
+experiment1 runs its whole mission (60 s) unless the row says otherwise; paper-sim is shortened to 14 s
+with T = 2.5 s so that each fault falls after the fixed-time window and the recovery can be seen. Its
+random start brings agents within two body radii of each other in the first second of some runs, with
+no fault at all, so paper-sim counts collisions from T on; experiment1 counts them over the whole run.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from fcswarm.launch import launch
+from fcswarm.metrics import contacts
+from fcswarm.node import read_records
+from fcswarm.scenario import load
+
+pytestmark = pytest.mark.slow
+
+PAPER = ["run.duration=14", "controller.T=2.5", "controller.law=prescribed", "bodies.dt=0.02"]
+MATRIX: list[str] = []
+"""The rows printed so far (the terminal summary of tests/conftest.py shows them)."""
+
+
+@dataclass
+class Outcome:
+    code: int
+    folder: Path
+    metrics: dict[str, Any]
+    faults: list[dict[str, Any]]
+    modes: dict[str, list[tuple[float, str]]]
+    """Per agent: (t, mode) of each tick it answered."""
+    tables: dict[str, list[dict[str, Any]]]
+    """Per agent: its link tables."""
+    xi: np.ndarray
+    t: np.ndarray
+    collisions: int
+    """Contacts (agent-obstacle and agent-agent) from ``count_from`` on."""
+
+    def entered(self, agent: str, modes: tuple[str, ...], after: float) -> float | None:
+        """The first time at or after ``after`` that ``agent`` ran in one of ``modes``."""
+        return next((t for t, m in self.modes[agent] if t >= after - 1e-9 and m in modes), None)
+
+    def error_after(self, t0: float) -> float:
+        """max over agents of |xi| from t0 to the end."""
+        return float(np.linalg.norm(self.xi[self.t >= t0], axis=2).max())
+
+
+@dataclass(frozen=True)
+class Row:
+    scenario: str
+    label: str
+    faults: str
+    check: Callable[[Outcome], str]
+    """Asserts the pass criterion; returns the detection column."""
+    overrides: tuple[str, ...] = ()
+    recovered_from: float = 0.0
+    """Max error after recovery is measured from this time."""
+
+
+def _run(row: Row, tmp_path: Path) -> Outcome:
+    path = tmp_path / "faults.toml"
+    path.write_text(row.faults)
+    base = PAPER if row.scenario == "paper-sim" else []
+    s = load(row.scenario, [*base, *row.overrides])
+    code, folder = launch(s, str(tmp_path / "run"), clock="wall", faults=str(path))
+    dt = s.bodies.dt
+    modes, tables = {}, {}
+    for a in s.agents:
+        records = read_records(folder / "records" / f"agent-{a.name}.msgpack")
+        modes[a.name] = [(r["k"] * dt, r["mode"]) for r in records if "k" in r]
+        tables[a.name] = [r["health"] for r in records if "health" in r]
+    tr = np.load(folder / "trajectory.npz")
+    count_from = s.controller.T if row.scenario == "paper-sim" else 0.0
+    hits = contacts(s, tr["p"][tr["t"] >= count_from - 1e-9])
+    faults_json = folder / "faults.json"
+    return Outcome(
+        code,
+        folder,
+        json.loads((folder / "metrics.json").read_text()),
+        json.loads(faults_json.read_text()) if faults_json.exists() else [],
+        modes,
+        tables,
+        tr["xi"],
+        tr["t"],
+        hits[0] + hits[1],
+    )
+
+
+def _no_collision(o: Outcome) -> None:
+    assert o.collisions == 0, f"{o.collisions} collisions"
+
+
+def _mission(o: Outcome) -> None:
+    assert o.code == 0
+    _no_collision(o)
+    if o.metrics["goal_reached"] is not None:
+        assert o.metrics["goal_reached"]
+
+
+def _cut(dst: str, start: float, modes: tuple[str, ...] = ("degraded",)) -> Callable[[Outcome], float]:
+    def seen(o: Outcome) -> float:
+        t = o.entered(dst, modes, start)
+        assert t is not None, f"{dst} never ran in {modes} after {start} s"
+        return t - start
+
+    return seen
+
+
+def _loss_seen(o: Outcome) -> str:
+    rows = [r for tabs in o.tables.values() if tabs for r in tabs[-1]["links"]]
+    return f"link tables: {100 * np.mean([r['loss'] for r in rows]):.1f} % loss"
+
+
+def _edge_kept(start: float) -> Callable[[Outcome], str]:
+    def check(o: Outcome) -> str:
+        _mission(o)
+        after = _cut("L1", start)(o)
+        assert o.entered("L1", ("hold", "planner-lost"), 0.0) is None  # L1 flies on with its live links
+        return f"L1 degraded after {1e3 * after:.0f} ms"
+
+    return check
+
+
+def _edge_breaks(start: float, anchors: tuple[str, ...], others: tuple[str, ...]) -> Callable[[Outcome], str]:
+    def check(o: Outcome) -> str:
+        _no_collision(o)
+        held = [_cut(a, start, ("planner-lost",))(o) for a in anchors]
+        assert all(o.entered(n, ("hold", "planner-lost"), 0.0) is None for n in others)  # others go on
+        return f"{', '.join(anchors)} hold after {max(held):.2f} s"
+
+    return check
+
+
+def _lossy(mission: bool) -> Callable[[Outcome], str]:
+    def check(o: Outcome) -> str:
+        _no_collision(o)
+        if mission:
+            _mission(o)
+        return _loss_seen(o)
+
+    return check
+
+
+def _delayed(o: Outcome) -> str:
+    _mission(o)
+    age = o.metrics["distributed"]["neighbour_state_age_ms"]
+    assert age["p50"] >= 40  # the delay really was applied
+    return f"neighbour age p50 {age['p50']:.0f} ms, p99 {age['p99']:.0f} ms"
+
+
+def _killed_and_back(o: Outcome) -> str:
+    _mission(o)
+    (event,) = o.faults
+    assert event["detected_after"] < 0.5 and event["rejoined_after"] is not None
+    return (
+        f"lost after {1e3 * event['detected_after']:.0f} ms, rejoined after {event['rejoined_after']:.1f} s"
+    )
+
+
+def _planner_killed(leaders: tuple[str, ...]) -> Callable[[Outcome], str]:
+    def check(o: Outcome) -> str:
+        _no_collision(o)
+        (event,) = o.faults
+        assert event["detected_after"] < 0.5
+        hold = [o.entered(n, ("planner-lost",), event["t"]) for n in leaders]
+        assert all(h is not None for h in hold), hold
+        worst = max(h - event["t"] for h in hold if h is not None)
+        assert worst <= 1.0 + 0.3  # links.planner_timeout, plus a few ticks of a loaded machine
+        return f"lost after {1e3 * event['detected_after']:.0f} ms; leaders hold after {worst:.2f} s"
+
+    return check
+
+
+def _frozen(o: Outcome) -> str:
+    _mission(o)
+    (event,) = o.faults
+    assert event["detected_after"] is not None and event["detected_after"] < 1.0 + 0.5  # the 1 s lease
+    return f"lost after {event['detected_after']:.2f} s (lease 1 s)"
+
+
+def _drop(src: str, dst: str, start: float, end: float) -> str:
+    return f'[[faults]]\nkind = "drop-edge"\nsrc = "{src}"\ndst = "{dst}"\nstart = {start}\nend = {end}\n'
+
+
+def _loss(fraction: float) -> str:
+    return f'[[faults]]\nkind = "loss"\nfraction = {fraction}\nseed = 7\n'
+
+
+DELAY = '[[faults]]\nkind = "delay"\ndelay = 0.05\njitter = 0.01\nseed = 7\n'
+
+
+def _kill(process: str, start: float, restart: float | None = None) -> str:
+    text = f'[[faults]]\nkind = "kill"\nprocess = "{process}"\nstart = {start}\n'
+    return text + (f"restart = {restart}\n" if restart is not None else "")
+
+
+def _freeze(process: str, start: float, end: float) -> str:
+    return f'[[faults]]\nkind = "freeze"\nprocess = "{process}"\nstart = {start}\nend = {end}\n'
+
+
+EXP1_LEADERS = ("L1", "L2", "L3", "L4")
+PAPER_LEADERS = tuple(f"L{k}" for k in range(1, 9))
+ROWS = [
+    Row(
+        "experiment1",
+        "edge L2->L1 dropped 10-20 s (Assumption 1 kept)",
+        _drop("L2", "L1", 10, 20),
+        _edge_kept(10),
+    ),
+    Row(
+        "experiment1",
+        "edge V->L1 dropped 10-14 s (Assumption 1 broken)",
+        _drop("V", "L1", 10, 14),
+        _edge_breaks(10, ("L1",), ("L2", "L3", "L4", "F1", "F2")),
+    ),
+    Row("experiment1", "5 % loss everywhere", _loss(0.05), _lossy(True)),
+    Row("experiment1", "20 % loss everywhere", _loss(0.2), _lossy(True)),
+    Row("experiment1", "50 % loss everywhere", _loss(0.5), _lossy(False)),
+    Row("experiment1", "50 ms delay, 10 ms jitter", DELAY, _delayed),
+    Row("experiment1", "F1 killed at 10 s, restarted at 12 s", _kill("F1", 10, 12), _killed_and_back),
+    Row(
+        "experiment1",
+        "planner killed at 12 s",
+        _kill("planner", 12),
+        _planner_killed(EXP1_LEADERS),
+        overrides=("run.duration=20",),
+    ),
+    Row("experiment1", "L2 frozen 12-14 s", _freeze("L2", 12, 14), _frozen),
+    Row("paper-sim", "edge L2->L1 dropped 5-9 s (Assumption 1 kept)", _drop("L2", "L1", 5, 9), _edge_kept(5)),
+    Row(
+        "paper-sim",
+        "edges V->L1, V->L5 dropped 5-9 s (Assumption 1 broken)",
+        _drop("V", "L1", 5, 9) + "\n" + _drop("V", "L5", 5, 9),
+        _edge_breaks(5, ("L1", "L5"), ("L2", "L3", "F1")),
+    ),
+    Row("paper-sim", "5 % loss everywhere", _loss(0.05), _lossy(True), recovered_from=10),
+    Row("paper-sim", "20 % loss everywhere", _loss(0.2), _lossy(True), recovered_from=10),
+    Row("paper-sim", "50 % loss everywhere", _loss(0.5), _lossy(False), recovered_from=10),
+    Row("paper-sim", "50 ms delay, 10 ms jitter", DELAY, _delayed, recovered_from=10),
+    Row(
+        "paper-sim",
+        "F3 killed at 5 s, restarted at 6 s",
+        _kill("F3", 5, 6),
+        _killed_and_back,
+        recovered_from=12,
+    ),
+    Row("paper-sim", "planner killed at 6 s", _kill("planner", 6), _planner_killed(PAPER_LEADERS)),
+    Row("paper-sim", "L2 frozen 5-7 s", _freeze("L2", 5, 7), _frozen, recovered_from=11),
+]
+
+
+@pytest.mark.parametrize("row", ROWS, ids=[f"{r.scenario}: {r.label}" for r in ROWS])
+def test_fault_matrix_row(row, tmp_path):
+    o = _run(row, tmp_path)
+    detection = "-"
+    try:
+        detection = row.check(o)
+        verdict = "pass"
+    except AssertionError:
+        verdict = "FAIL"
+        raise
+    finally:
+        m = o.metrics
+        goal = "-" if m["goal_reached"] is None else ("yes" if m["goal_reached"] else "no")
+        after = row.recovered_from or o.t[-1] - 2.0
+        line = (
+            f"MATRIX | {row.scenario} | {row.label} | {goal} | {o.collisions} | "
+            f"{o.error_after(after):.3f} m | {detection} | {verdict}"
+        )
+        print(line)
+        MATRIX.append(line)
