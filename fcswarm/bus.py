@@ -106,8 +106,8 @@ def free_port() -> int:
     raise FcswarmError(f"no free TCP port on 127.0.0.1 in {PORTS.start}-{PORTS.stop - 1}")
 
 
-def endpoint(port: int) -> str:
-    return f"tcp/127.0.0.1:{port}"
+def endpoint(port: int, host: str = "127.0.0.1") -> str:
+    return f"tcp/{host}:{port}"
 
 
 class Mailbox:

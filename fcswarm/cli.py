@@ -168,7 +168,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--faults",
         metavar="FILE",
-        help="inject the faults of a TOML file (dropped edges, loss, delay: fcswarm/faults.py); wall clock",
+        help="inject the faults of a TOML file (dropped edges, loss, delay, partitions, link cuts, kill, "
+        "freeze, restart: fcswarm/faults.py); wall clock",
+    )
+    p.add_argument(
+        "--netns",
+        action="store_true",
+        help="run each process in its own network namespace with its own address (mesh profile, root, "
+        "iproute2), so 'cut' faults cut real links",
     )
     p.add_argument("--out", help="run folder to write (must be new or empty; default runs/NAME-launch-TIME)")
 
@@ -491,6 +498,7 @@ def _launch(args: argparse.Namespace) -> int:
         sign=args.sign,
         key_file=args.key_file,
         faults=args.faults,
+        netns=args.netns,
     )
     m = json.loads((folder / "metrics.json").read_text(encoding="utf-8"))
     _summary(m, folder)

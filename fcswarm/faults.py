@@ -28,6 +28,13 @@ A fault file is TOML with one ``[[faults]]`` table per fault (times are mission 
     end = 15.0
 
     [[faults]]
+    kind = "cut"            # cut the real link between two agents' namespaces (needs launch --netns):
+    src = "L1"              # nothing passes either way between start and end; Zenoh's lease closes
+    dst = "L2"              # the connection, which comes back after the end
+    start = 10.0
+    end = 15.0
+
+    [[faults]]
     kind = "kill"           # SIGKILL a process at `start` (or "freeze": SIGSTOP from start to end)
     process = "F1"          # an agent's name, "planner" or "world"
     start = 5.0
@@ -57,7 +64,7 @@ _INF = {"allow_inf": True}
 class Fault:
     """One injected fault (see the module docstring)."""
 
-    kind: Literal["drop-edge", "loss", "delay", "partition", "kill", "freeze"]
+    kind: Literal["drop-edge", "loss", "delay", "partition", "cut", "kill", "freeze"]
     process: str | None = None
     """For kill and freeze: an agent's name, "planner" or "world"."""
     src: str | None = None
@@ -114,8 +121,14 @@ def load_faults(path: str, s: Scenario) -> tuple[Fault, ...]:
             raise ScenarioError(f"{where}: only a partition takes a group")
         if f.restart != math.inf and (f.kind != "kill" or f.restart <= f.start):
             raise ScenarioError(f"{where}: restart needs kind 'kill' and restart > start")
-        if f.kind == "drop-edge" and (f.src is None or f.dst is None):
-            raise ScenarioError(f"{where}: a dropped edge needs both src and dst")
+        if f.kind in ("drop-edge", "cut") and (f.src is None or f.dst is None):
+            raise ScenarioError(f"{where}: a dropped edge or a cut link needs both src and dst")
+        if f.kind == "cut" and (
+            VIRTUAL_LEADER in (f.src, f.dst)
+            or not ({(f.src, f.dst), (f.dst, f.src)} & edges)
+            or math.isinf(f.end)
+        ):
+            raise ScenarioError(f"{where}: a cut needs two agents joined by an edge, and an end")
         if f.kind == "drop-edge" and (f.src, f.dst) not in edges:
             raise ScenarioError(f"{where}: the graph has no edge {f.src} -> {f.dst}")
         if f.end <= f.start or f.start < 0:

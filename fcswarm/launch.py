@@ -9,6 +9,7 @@ to their liveliness tokens and the world's tick; it publishes nothing.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import os
 import resource
@@ -30,6 +31,7 @@ from fcswarm.errors import FcswarmError
 from fcswarm.faults import load_faults
 from fcswarm.keys import AGENT, PLANNER, WORLD, Keys, swarm_name
 from fcswarm.mesh import LAUNCHER, ROUTER, command, make_plan, write_plan
+from fcswarm.netns import Namespaces, available
 from fcswarm.node import read_records
 from fcswarm.progress import Progress
 from fcswarm.runfolder import new_folder, write_json, write_run
@@ -50,8 +52,12 @@ def launch(
     sign: bool | None = None,
     key_file: str | None = None,
     faults: str | None = None,
+    netns: bool = False,
 ) -> tuple[int, Path]:
     """Run the scenario as separate processes; returns (exit code, run folder).
+
+    ``netns``: each process in its own network namespace (mesh profile; :mod:`fcswarm.netns`), so that
+    ``cut`` faults can cut real links.
 
     ``sign``: MAVLink 2 signing with a swarm key (default: on for the router profile). The key comes from
     ``key_file``, else $FCSWARM_SWARM_KEY, else a fresh one written to ``secrets/swarm.key`` (mode 600).
@@ -63,6 +69,13 @@ def launch(
     injected: dict[str, dict[str, Any]] = {}
     if fault_list and clock != "wall":
         raise FcswarmError("--faults needs --clock wall: in lockstep a lost sample would stop the tick")
+    cuts = [f for f in fault_list if f.kind == "cut"]
+    if cuts and not netns:
+        raise FcswarmError("--faults: a 'cut' fault cuts a real link and needs --netns")
+    if netns and profile != "mesh":
+        raise FcswarmError("--netns needs the mesh profile (each process its own namespace and address)")
+    if netns and (why := available()) is not None:
+        raise FcswarmError(f"--netns: {why}")
     folder = new_folder(out, f"{s.name}-launch")
     fault_path = None
     if faults:
@@ -73,6 +86,9 @@ def launch(
     swarm = swarm_name(s.name, f"-{os.getpid()}-{secrets.token_hex(3)}")
     keys = Keys(swarm)
     plan = make_plan(s, profile=profile)
+    spaces = Namespaces(plan.processes, LAUNCHER) if netns else None
+    if spaces is not None:
+        plan = dataclasses.replace(plan, hosts=spaces.hosts)
     secret, key_path = None, None
     if sign if sign is not None else profile == "router":
         secret = load_key(key_file) or new_key()
@@ -120,8 +136,9 @@ def launch(
         scenario the running swarm serves."""
         scenario_arg = "swarm:" if again else str(scenario_path)
         with (folder / "logs" / f"{name}.log").open("ab" if again else "wb") as log:  # the child keeps it
+            prefix = spaces.prefix(name) if spaces is not None else []
             children[name] = subprocess.Popen(
-                command(plan, name, scenario_arg, swarm, folder, clock, key_path, fault_path),
+                prefix + command(plan, name, scenario_arg, swarm, folder, clock, key_path, fault_path),
                 stdout=log,
                 stderr=subprocess.STDOUT,
                 stdin=subprocess.DEVNULL,
@@ -135,11 +152,15 @@ def launch(
     bar = Progress(f"{s.name} ({len(plan.processes) - 1} processes)", s.run.duration)
     interrupted = False
     try:
+        if spaces is not None:
+            spaces.open()
         if profile == "router":
             spawn(ROUTER)
         session = bus.open_session(conf)
     except BaseException:
         _stop_all(children)
+        if spaces is not None:
+            spaces.close()
         raise
     with session:
         session.liveliness().declare_subscriber(keys.alive_all, on_token, history=True)
@@ -162,10 +183,13 @@ def launch(
                         raise FcswarmError(f"no sign of {missing} within {START_TIMEOUT:g} s")
                     cond.wait(0.1)
             pending = [f for f in fault_list if f.kind in ("kill", "freeze")]
+            cut_events: list[dict[str, Any]] = []
             while children[WORLD].poll() is None:
                 now = max(last_tick[0], 0) * s.bodies.dt
                 bar(now, f"{len(alive & expected)}/{len(expected)} processes alive")
                 pending = _inject(pending, now, children, injected, gone_at, spawn)
+                if spaces is not None:
+                    cuts = _cut_links(cuts, now, spaces, cut_events)
                 if any(c.poll() not in (None, 0) for n, c in children.items() if n not in injected):
                     break
                 time.sleep(0.02)
@@ -175,10 +199,14 @@ def launch(
         finally:
             bar.close()
             _stop_all(children)
+            if spaces is not None:
+                spaces.close()
     codes = {n: c.returncode for n, c in children.items() if n != ROUTER}
     if fault_list:
         write_json(
-            folder / "faults.json", [_fault_record(event, gone_at, back_at) for event in injected.values()]
+            folder / "faults.json",
+            [_fault_record(event, gone_at, back_at) for event in injected.values()]
+            + [{k: v for k, v in e.items() if k != "fault"} for e in cut_events],
         )
     cpu = resource.getrusage(resource.RUSAGE_CHILDREN)
     extra = {
@@ -302,6 +330,25 @@ def _inject(
             event["restarted_t"] = now
             event["restarted_wall"] = time.monotonic()
             spawn(name, again=True)
+        else:
+            left.append(f)
+    return left
+
+
+def _cut_links(pending: list[Any], now: float, spaces: Namespaces, events: list[dict[str, Any]]) -> list[Any]:
+    """Cut the real links whose ``cut`` fault is due at mission time ``now``; restore those whose fault
+    ended. Returns the faults still pending."""
+    left = []
+    for f in pending:
+        a, b = AGENT.format(f.src), AGENT.format(f.dst)
+        event = next((e for e in events if e["fault"] is f), None)
+        if event is None and now >= f.start:
+            spaces.cut(a, b)
+            events.append({"fault": f, "kind": "cut", "between": [a, b], "t": now})
+            left.append(f)
+        elif event is not None and now >= f.end:
+            spaces.restore(a, b)
+            event["restored_t"] = now
         else:
             left.append(f)
     return left

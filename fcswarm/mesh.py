@@ -37,6 +37,8 @@ class Plan:
     links: frozenset[frozenset[str]]
     """Pairs of processes that exchange data (and, in the mesh profile, hold a link)."""
     profile: str = "mesh"
+    hosts: dict[str, str] | None = None
+    """Each process's address (default 127.0.0.1; ``fcswarm launch --netns`` gives each its own)."""
 
     def peers(self, name: str) -> list[str]:
         """The processes ``name`` exchanges data with (sorted by rank)."""
@@ -56,7 +58,7 @@ class Plan:
         return [p for p in self.peers(name) if self.processes.index(p) > rank]
 
     def endpoint(self, name: str) -> str:
-        return bus.endpoint(self.ports[name])
+        return bus.endpoint(self.ports[name], (self.hosts or {}).get(name, "127.0.0.1"))
 
 
 def write_plan(folder: Path, plan: Plan, swarm: str, clock: str) -> None:
