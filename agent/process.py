@@ -36,7 +36,8 @@ TIMEOUT = 30.0
 LATENCY_TAU = 1.0
 """Time constant [s] of the agent's running mean of its neighbours' sample age (for the gain clip)."""
 LATE_JOIN = 1.0
-"""An agent whose first full set of inputs comes after this mission time [s] has joined late."""
+"""An agent whose first full set of inputs comes after this mission time [s] has joined late; one whose
+body samples resume after a gap this long (a frozen process) is back: either re-arms its own window."""
 
 
 def run(node: Node, name: str) -> int:
@@ -106,8 +107,14 @@ def run(node: Node, name: str) -> int:
         if wall:  # answer the newest body sample, whatever came before it
             if not _next_body_sample(node, body_key, k, lambda mode, k=k: publish_health(k * dt, mode)):
                 return _stopped(node, k)
+            previous = k
             with node.mail.cond:
                 k = node.mail.tick_of(latest[body_key].t)
+            if started and (k - previous) * dt > LATE_JOIN:  # back after a freeze: re-arm its own window
+                t0, rearmed = k * dt, True
+                node.log.warning(
+                    "t = %.2f s: back after %.2f s; the fixed-time window re-arms", t0, (k - previous) * dt
+                )
         else:
             k += 1
         t = k * dt

@@ -141,13 +141,13 @@ class Mailbox:
             with self.cond:
                 self.heard.add(str(sample.key_expr))
                 self.bytes += len(frame)
-                seq = self.decoder.last_seq(key)
+                mark = self.decoder.mark(key)
                 decoded = self.decoder.decode(key, kind, frame)
                 if decoded is None:
                     return
                 verdict = injector.verdict(source, decoded.t) if injector and source else 0.0
                 if verdict is None:  # an injected loss: as if the frame never arrived
-                    self.decoder.forget(key, seq)
+                    self.decoder.forget(key, mark)
                     return
             if verdict > 0:
                 timer = threading.Timer(verdict, store, (decoded,))

@@ -391,10 +391,14 @@ class Decoder:
         self.received[key] += 1
         return sample
 
-    def forget(self, key: str, seq: int | None) -> None:
-        """Undo the count of the frame just decoded on ``key`` (fault injection dropped it), back to the
-        previous sequence number ``seq``: the next frame shows the gap, as a frame lost on the wire."""
-        self.received[key] -= 1
+    def mark(self, key: str) -> tuple[int | None, int, int]:
+        """The counters of ``key`` (last sequence number, received, lost), for :meth:`forget`."""
+        return self._last_seq.get(key), self.received[key], self.lost[key]
+
+    def forget(self, key: str, mark: tuple[int | None, int, int]) -> None:
+        """Undo the frame just decoded on ``key`` (fault injection dropped it), back to ``mark``: the
+        next frame shows the gap, as after a frame lost on the wire."""
+        seq, self.received[key], self.lost[key] = mark
         if seq is None:
             self._last_seq.pop(key, None)
         else:

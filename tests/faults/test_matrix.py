@@ -259,7 +259,7 @@ ROWS = [
         recovered_from=12,
     ),
     Row("paper-sim", "planner killed at 6 s", _kill("planner", 6), _planner_killed(PAPER_LEADERS)),
-    Row("paper-sim", "L2 frozen 5-7 s", _freeze("L2", 5, 7), _frozen, recovered_from=11),
+    Row("paper-sim", "L2 frozen 5-7 s", _freeze("L2", 5, 7), _frozen, recovered_from=12),
 ]
 
 

@@ -76,6 +76,9 @@ def test_a_lost_body_is_noticed_and_the_agents_stop_commanding(tmp_path):
     faults.write_text('[[faults]]\nkind = "kill"\nprocess = "world"\nstart = 3.0\n')
     s = load("paper-sim", ["run.duration=8", *SHORT])
     _, folder = launch(s, str(tmp_path / "run"), clock="wall", faults=str(faults))
+    world = [r for r in _records(folder, "world") if "k" in r]
+    assert world and world[-1]["k"] >= round(3.0 / 0.02) - 50  # kept up to its last flush (every 50)
+    assert (folder / "metrics.json").exists() and (folder / "trajectory.npz").exists()
     for a in s.agents:
         records = _records(folder, f"agent-{a.name}")
         lost = [r for r in records if r.get("event") == "body-lost"]

@@ -71,15 +71,15 @@ def test_sequence_numbers_are_per_key_and_reveal_loss():
     assert dec.lost["a"] == 30 and dec.lost["b"] == 0  # a's gaps, b's counter is its own
 
 
-def test_a_frame_forgotten_after_decoding_shows_as_lost_like_one_lost_on_the_wire():
+def test_frames_forgotten_after_decoding_show_as_lost_like_frames_lost_on_the_wire():
     enc, dec = Encoder(1), Decoder()
-    frames = [enc.state("a", k * 0.01, [0, 0, 0], [0, 0, 0], [0, 0, 0]) for k in range(4)]
-    dec.decode("a", "agent_state", frames[0])
-    before = dec.last_seq("a")
-    dec.decode("a", "agent_state", frames[1])
-    dec.forget("a", before)  # fault injection dropped it after decoding
-    dec.decode("a", "agent_state", frames[2])
-    assert (dec.received["a"], dec.lost["a"], dec.last_seq("a")) == (2, 1, 2)
+    frames = [enc.state("a", k * 0.01, [0, 0, 0], [0, 0, 0], [0, 0, 0]) for k in range(10)]
+    for k, frame in enumerate(frames):
+        mark = dec.mark("a")
+        dec.decode("a", "agent_state", frame)
+        if k in (1, 2, 3, 6):  # fault injection dropped these after decoding; 3 of them in a row
+            dec.forget("a", mark)
+    assert (dec.received["a"], dec.lost["a"], dec.last_seq("a")) == (6, 4, 9)
 
 
 def test_wrong_type_and_non_finite_values_are_dropped_and_counted():
