@@ -22,7 +22,7 @@ import socket
 import threading
 import time
 from collections import defaultdict
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from typing import Any
 
 import zenoh
@@ -93,10 +93,13 @@ on (the OS's own pick, port 0, comes from the ephemeral range and can)."""
 _PICK = random.SystemRandom()  # not the seeded global generator: parallel runs must not pick alike
 
 
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that is free right now, picked at random from :data:`PORTS`."""
+def free_port(taken: Collection[int] = ()) -> int:
+    """A TCP port on 127.0.0.1 that is free right now and not in ``taken``, picked at random from
+    :data:`PORTS`."""
     for _ in range(200):
         port = _PICK.choice(PORTS)
+        if port in taken:
+            continue
         with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
             try:
                 s.bind(("127.0.0.1", port))
@@ -104,6 +107,14 @@ def free_port() -> int:
                 continue
             return port
     raise FcswarmError(f"no free TCP port on 127.0.0.1 in {PORTS.start}-{PORTS.stop - 1}")
+
+
+def free_ports(n: int) -> list[int]:
+    """``n`` distinct free ports (:func:`free_port`): the listening ports of one run's processes."""
+    ports: list[int] = []
+    for _ in range(n):
+        ports.append(free_port(ports))
+    return ports
 
 
 def endpoint(port: int, host: str = "127.0.0.1") -> str:

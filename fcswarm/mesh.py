@@ -113,7 +113,8 @@ def make_plan(s: Scenario, monitored: bool = True, profile: str = "mesh") -> Pla
             links.add(frozenset((AGENT.format(a.name), PLANNER)))
     if monitored:
         links |= {frozenset((LAUNCHER, p)) for p in processes if p != LAUNCHER}
-    ports = {p: bus.free_port() for p in processes if profile == "mesh" or p == ROUTER}
+    listening = [p for p in processes if profile == "mesh" or p == ROUTER]
+    ports = dict(zip(listening, bus.free_ports(len(listening)), strict=True))
     return Plan(tuple(processes), ports, frozenset(links), profile)
 
 

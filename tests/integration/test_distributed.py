@@ -261,9 +261,11 @@ def test_wall_clock_run_has_the_same_mission_outcome(tmp_path):
     )
 
 
-def test_rogue_frames_are_rejected_by_signature_and_never_change_a_command(tmp_path):
-    """A process without the swarm key joins the router, and publishes forged, unsigned and replayed
-    frames on an agent's command key and a body's state key during a signed run."""
+@pytest.mark.parametrize("profile", ["router", "mesh"])
+def test_rogue_frames_are_rejected_by_signature_and_never_change_a_command(tmp_path, profile):
+    """A process without the swarm key joins a signed run (a client of the router; in the mesh profile a
+    peer that dials the world, L1 and F1 directly), and publishes forged, unsigned and replayed frames
+    on an agent's command key and a body's state key."""
     import re
     import threading
     import time
@@ -279,22 +281,30 @@ def test_rogue_frames_are_rejected_by_signature_and_never_change_a_command(tmp_p
         target=lambda: result.update(
             zip(
                 ("code", "folder"),
-                launch(load("paper-sim", ["run.duration=4"]), str(out), profile="router"),
+                launch(load("paper-sim", ["run.duration=4"]), str(out), profile=profile, sign=True),
                 strict=True,
             )
         ),
     )
     run.start()
-    log = out / "logs" / "router.log"
     deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and not (log.exists() and "listening" in log.read_text()):
-        time.sleep(0.05)
-    endpoint, swarm = re.search(r"listening on (\S+) for swarm (\S+)", log.read_text()).groups()
+    if profile == "router":
+        log = out / "logs" / "router.log"
+        while time.monotonic() < deadline and not (log.exists() and "listening" in log.read_text()):
+            time.sleep(0.05)
+        endpoint, swarm = re.search(r"listening on (\S+) for swarm (\S+)", log.read_text()).groups()
+        conf = bus.config([], [endpoint], mode="client")
+    else:
+        while time.monotonic() < deadline and not (out / "plan.json").exists():
+            time.sleep(0.05)
+        plan = json.loads((out / "plan.json").read_text())
+        swarm = plan["swarm"]
+        conf = bus.config([], [plan["endpoints"][p] for p in ("world", "agent-L1", "agent-F1")])
     keys = Keys(swarm)
     captured = []
     forger, plain = Encoder(9, new_key()), Encoder(9)
     ticking = threading.Event()
-    with zenoh.open(bus.config([], [endpoint], mode="client")) as rogue:
+    with zenoh.open(conf) as rogue:
         rogue.declare_subscriber(keys.agent_command("L1"), lambda s: captured.append(s.payload.to_bytes()))
         rogue.declare_subscriber(keys.tick, lambda s: ticking.set())
         assert ticking.wait(60)  # attack while the mission runs

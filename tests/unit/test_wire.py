@@ -299,3 +299,11 @@ def test_swarm_keys_load_from_file_or_environment_with_clear_errors(tmp_path, mo
         load_key(str(short))
     with pytest.raises(FcswarmError, match="cannot read the swarm key"):
         load_key(str(tmp_path / "missing.key"))
+
+
+def test_listening_ports_are_distinct_and_below_the_ephemeral_range():
+    from fcswarm.bus import PORTS, free_ports
+
+    ports = free_ports(64)
+    assert len(set(ports)) == 64 and all(p in PORTS for p in ports)
+    assert PORTS.stop <= 32768  # Linux hands out outgoing ports from 32768 up
