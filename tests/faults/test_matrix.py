@@ -6,8 +6,8 @@ processes with one fault injected, and a pass criterion. Every row prints one li
 and the session's terminal summary collects them into the table the README quotes. Reproduce with
 ``./dev.sh test tests/faults/test_matrix.py -s``.
 
-experiment1 runs its whole mission (60 s) unless the row says otherwise; paper-sim is shortened to 14 s
-with T = 2.5 s so that each fault falls after the fixed-time window and the recovery can be seen. Its
+experiment1 runs its whole mission (60 s) unless the row says otherwise; paper-sim is shortened to 16 s
+with T = 2.5 s and ticks at 25 Hz, so that each fault falls after the fixed-time window and the recovery can be seen. Its
 random start brings agents within two body radii of each other in the first second of some runs, with
 no fault at all, so paper-sim counts collisions from T on; experiment1 counts them over the whole run.
 """
@@ -30,7 +30,9 @@ from fcswarm.scenario import load
 
 pytestmark = pytest.mark.slow
 
-PAPER = ["run.duration=14", "controller.T=2.5", "controller.law=prescribed", "bodies.dt=0.02"]
+PAPER = ["run.duration=16", "controller.T=2.5", "controller.law=prescribed", "bodies.dt=0.04"]
+"""paper-sim's 18 processes at 25 Hz: at 50 Hz they need about all of a 2-core machine (README,
+Performance), and a row must not fail because the machine is busy."""
 MATRIX: list[str] = []
 """The rows printed so far (the terminal summary of tests/conftest.py shows them)."""
 
@@ -247,10 +249,10 @@ ROWS = [
         _drop("V", "L1", 5, 9) + "\n" + _drop("V", "L5", 5, 9),
         _edge_breaks(5, ("L1", "L5"), ("L2", "L3", "F1")),
     ),
-    Row("paper-sim", "5 % loss everywhere", _loss(0.05), _lossy(True), recovered_from=10),
-    Row("paper-sim", "20 % loss everywhere", _loss(0.2), _lossy(True), recovered_from=10),
-    Row("paper-sim", "50 % loss everywhere", _loss(0.5), _lossy(False), recovered_from=10),
-    Row("paper-sim", "50 ms delay, 10 ms jitter", DELAY, _delayed, recovered_from=10),
+    Row("paper-sim", "5 % loss everywhere", _loss(0.05), _lossy(True), recovered_from=12),
+    Row("paper-sim", "20 % loss everywhere", _loss(0.2), _lossy(True), recovered_from=12),
+    Row("paper-sim", "50 % loss everywhere", _loss(0.5), _lossy(False), recovered_from=12),
+    Row("paper-sim", "50 ms delay, 10 ms jitter", DELAY, _delayed, recovered_from=12),
     Row(
         "paper-sim",
         "F3 killed at 5 s, restarted at 6 s",
@@ -259,7 +261,7 @@ ROWS = [
         recovered_from=12,
     ),
     Row("paper-sim", "planner killed at 6 s", _kill("planner", 6), _planner_killed(PAPER_LEADERS)),
-    Row("paper-sim", "L2 frozen 5-7 s", _freeze("L2", 5, 7), _frozen, recovered_from=12),
+    Row("paper-sim", "L2 frozen 5-7 s", _freeze("L2", 5, 7), _frozen, recovered_from=13),
 ]
 
 
