@@ -44,8 +44,8 @@ def config(
     """A session config with explicit endpoints only: no multicast, no gossip, fast reconnects. The
     launcher and the tests use loopback endpoints only; deployments name their hosts."""
     for endpoint in [*listen, *connect]:
-        if not re.fullmatch(r"tcp/[A-Za-z0-9_.\-\[\]:]+:\d+", endpoint):
-            raise FcswarmError(f"endpoint {endpoint!r}: expected tcp/HOST:PORT")
+        if not re.fullmatch(r"(tcp|tls)/[A-Za-z0-9_.\-\[\]:]+:\d+", endpoint):
+            raise FcswarmError(f"endpoint {endpoint!r}: expected tcp/HOST:PORT or tls/HOST:PORT")
     try:
         c = zenoh.Config.from_file(base) if base else zenoh.Config()
     except Exception as exc:  # zenoh raises its own error types for unreadable or invalid files
@@ -54,6 +54,8 @@ def config(
     if mode != "client":
         c.insert_json5("listen/endpoints", json.dumps(listen))
     c.insert_json5("connect/endpoints", json.dumps(connect))
+    if listen + connect and all(e.startswith("tls/") for e in listen + connect):
+        c.insert_json5("transport/link/protocols", json.dumps(["tls"]))  # no plain-TCP link at all
     # peers retry in the background; a client waits at most connect_timeout (default: 60 s) in open()
     timeout_ms = -1 if mode != "client" else round(1000 * (connect_timeout or 60.0))
     c.insert_json5("connect/timeout_ms", json.dumps(timeout_ms))
@@ -91,8 +93,8 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def endpoint(port: int) -> str:
-    return f"tcp/127.0.0.1:{port}"
+def endpoint(port: int, scheme: str = "tcp") -> str:
+    return f"{scheme}/127.0.0.1:{port}"
 
 
 class Mailbox:

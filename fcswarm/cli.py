@@ -170,6 +170,19 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FILE",
         help="inject the faults of a TOML file (dropped edges, loss, delay: fcswarm/faults.py); wall clock",
     )
+    p.add_argument(
+        "--no-acl",
+        dest="access",
+        action="store_false",
+        help="router profile: no per-process credentials and no access control at the router",
+    )
+    p.add_argument(
+        "--secrets",
+        metavar="DIR",
+        help="router profile: take the credentials from DIR (fcswarm keys --scenario); default: new ones "
+        "in the run folder's secrets/",
+    )
+    p.add_argument("--tls", action="store_true", help="router profile: mutual-TLS links (tls/127.0.0.1:PORT)")
     p.add_argument("--out", help="run folder to write (must be new or empty; default runs/NAME-launch-TIME)")
 
     p = sub.add_parser(
@@ -220,6 +233,11 @@ def build_parser() -> argparse.ArgumentParser:
         )
         p.add_argument("--faults", metavar="FILE", help="a fault file to apply to what this process receives")
         p.add_argument(
+            "--credentials",
+            metavar="FILE",
+            help="this process's credentials file (user/password, TLS certificates) for the router's ACL",
+        )
+        p.add_argument(
             "--cfg",
             action="append",
             default=[],
@@ -254,6 +272,21 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("-l", "--listen", action="append", default=[], help="endpoint, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--swarm", help="declare the liveliness token alive/router under this swarm's prefix")
+    p.add_argument(
+        "--scenario",
+        help="the run's scenario: admit only its processes, each with the rights the graph gives it (ACL)",
+    )
+    p.add_argument(
+        "--secrets",
+        metavar="DIR",
+        help="credentials (fcswarm keys --scenario): passwords.txt; with --tls ca.pem, router.pem/.key",
+    )
+    p.add_argument("--tls", action="store_true", help="mutual TLS: a client needs a swarm CA certificate")
+    p.add_argument(
+        "--no-acl",
+        action="store_true",
+        help="no authentication and no access control: any client may publish and subscribe to anything",
+    )
     return parser
 
 
@@ -455,6 +488,9 @@ def _launch(args: argparse.Namespace) -> int:
         sign=args.sign,
         key_file=args.key_file,
         faults=args.faults,
+        access=args.access,
+        secrets_dir=args.secrets,
+        tls=args.tls,
     )
     m = json.loads((folder / "metrics.json").read_text(encoding="utf-8"))
     _summary(m, folder)
@@ -500,13 +536,26 @@ def _router(args: argparse.Namespace) -> int:
     listen = [e for item in args.listen for e in item.split(",") if e] or ["tcp/127.0.0.1:7447"]
     if args.swarm is not None and not valid_swarm_name(args.swarm):
         raise FcswarmError(f"--swarm {args.swarm!r}: use 1-64 letters, digits, '-' or '_'")
+    entries: list[str] = []
+    if not args.no_acl:
+        from fcswarm.acl import access_control
+        from fcswarm.credentials import router_entries
+
+        if not (args.scenario and args.secrets and args.swarm):
+            raise FcswarmError(
+                "router: access control needs --scenario, --swarm and --secrets DIR (or --no-acl to run open)"
+            )
+        acl = access_control(load(args.scenario), args.swarm, cert_names=args.tls)
+        entries = [*router_entries(args.secrets, tls=args.tls), f"access_control:{json.dumps(acl)}"]
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    with bus.open_session(bus.config(listen, [], mode="router")) as session:
+    with bus.open_session(bus.config(listen, [], mode="router", entries=entries)) as session:
         token = session.liveliness().declare_token(Keys(args.swarm).alive("router")) if args.swarm else None
+        access = "open, no ACL" if args.no_acl else f"ACL of {args.scenario}" + (", mTLS" if args.tls else "")
         print(
-            f"fcswarm router listening on {', '.join(listen)} for swarm {args.swarm or '(any)'}", flush=True
+            f"fcswarm router listening on {', '.join(listen)} for swarm {args.swarm or '(any)'} ({access})",
+            flush=True,
         )
         stop.wait()
         if token is not None:
@@ -589,6 +638,7 @@ def _process(args: argparse.Namespace) -> int:
         zenoh_cfg=tuple(args.cfg),
         key_file=args.key_file,
         faults=args.faults,
+        credentials=args.credentials,
     )
     if args.scenario == "swarm:":  # a late joiner: take the resolved scenario from the running swarm
         from fcswarm.node import fetch_scenario

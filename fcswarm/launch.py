@@ -23,7 +23,10 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from fcswarm import bus, metrics
+from fcswarm import acl, bus, metrics
+from fcswarm.credentials import load as load_credentials
+from fcswarm.credentials import router_entries
+from fcswarm.credentials import write_folder as write_credentials
 from fcswarm.errors import FcswarmError
 from fcswarm.faults import load_faults
 from fcswarm.keys import AGENT, PLANNER, WORLD, Keys, swarm_name
@@ -48,11 +51,17 @@ def launch(
     sign: bool | None = None,
     key_file: str | None = None,
     faults: str | None = None,
+    access: bool = True,
+    secrets_dir: str | None = None,
+    tls: bool = False,
 ) -> tuple[int, Path]:
     """Run the scenario as separate processes; returns (exit code, run folder).
 
     ``sign``: MAVLink 2 signing with a swarm key (default: on for the router profile). The key comes from
     ``key_file``, else $FCSWARM_SWARM_KEY, else a fresh one written to ``secrets/swarm.key`` (mode 600).
+    ``access`` (router profile): every process logs in with its own credentials and the router enforces
+    the graph's ACL (:mod:`fcswarm.acl`); credentials come from ``secrets_dir`` (``fcswarm keys
+    --scenario``), else fresh ones are written to ``secrets/``. ``tls``: mutual TLS links (with access).
     """
     analyse(s)
     check_distributable(s)
@@ -70,13 +79,16 @@ def launch(
     scenario_path.write_text(to_toml(s), encoding="utf-8")
     swarm = swarm_name(s.name, f"-{os.getpid()}-{secrets.token_hex(3)}")
     keys = Keys(swarm)
-    plan = make_plan(s, profile=profile)
+    if tls and not (profile == "router" and access):
+        raise FcswarmError("--tls needs the router profile with access control")
+    plan = make_plan(s, profile=profile, tls=tls)
     secret, key_path = None, None
     if sign if sign is not None else profile == "router":
         secret = load_key(key_file) or new_key()
         (folder / "secrets").mkdir(mode=0o700)
         key_path = folder / "secrets" / "swarm.key"
         write_key(key_path, secret)
+    creds_dir = _credentials(s, folder, secrets_dir, tls) if profile == "router" and access else None
     (folder / "logs").mkdir()
     write_json(
         folder / "plan.json",
@@ -110,7 +122,7 @@ def launch(
     def spawn(name: str) -> None:
         with (folder / "logs" / f"{name}.log").open("wb") as log:  # the child keeps its own descriptor
             children[name] = subprocess.Popen(
-                command(plan, name, scenario_path, swarm, folder, clock, key_path, fault_path),
+                command(plan, name, scenario_path, swarm, folder, clock, key_path, fault_path, creds_dir),
                 stdout=log,
                 stderr=subprocess.STDOUT,
                 stdin=subprocess.DEVNULL,
@@ -118,7 +130,10 @@ def launch(
             )
 
     if profile == "router":  # the launcher is a client too: its open() returns once the router is up
-        conf = bus.config([], [plan.endpoint(ROUTER)], mode="client", connect_timeout=START_TIMEOUT)
+        login = load_credentials(creds_dir / f"{LAUNCHER}.json").entries() if creds_dir else []
+        conf = bus.config(
+            [], [plan.endpoint(ROUTER)], mode="client", connect_timeout=START_TIMEOUT, entries=login
+        )
     else:
         conf = bus.config([plan.endpoint(LAUNCHER)], [plan.endpoint(p) for p in plan.dials(LAUNCHER)])
     bar = Progress(f"{s.name} ({len(plan.processes) - 1} processes)", s.run.duration)
@@ -171,6 +186,8 @@ def launch(
         "profile": profile,
         "clock": clock,
         "signed": secret is not None,
+        "access_control": creds_dir is not None,
+        "tls": tls,
         "cpu_seconds_children": cpu.ru_utime + cpu.ru_stime - cpu_before,
     }
     killed = {n for n, e in injected.items() if e["kind"] == "kill"}
@@ -225,6 +242,21 @@ def collect(
     else:
         mission_failed = m["reached_T"] and not m["followers_inside_hull_T"]
     return 1 if child_failed or mission_failed else 0
+
+
+def _credentials(s: Scenario, folder: Path, secrets_dir: str | None, tls: bool) -> Path:
+    """The credentials folder of a router-profile run: ``secrets_dir`` if given (each process's file
+    checked now), else fresh credentials in the run's ``secrets/``."""
+    names = acl.processes(s)
+    if secrets_dir is None:
+        write_credentials(folder / "secrets", names, tls=tls)
+        return folder / "secrets"
+    creds = Path(secrets_dir)
+    for name in names:
+        if load_credentials(creds / f"{name}.json").cert is None and tls:
+            raise FcswarmError(f"{creds / f'{name}.json'}: no TLS certificate (see 'fcswarm keys --tls')")
+    router_entries(creds, tls)  # the router's files are there and readable
+    return creds.resolve()
 
 
 def check_distributable(s: Scenario) -> None:

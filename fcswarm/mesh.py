@@ -35,6 +35,8 @@ class Plan:
     links: frozenset[frozenset[str]]
     """Pairs of processes that exchange data (and, in the mesh profile, hold a link)."""
     profile: str = "mesh"
+    scheme: str = "tcp"
+    """Link protocol of every endpoint: ``tcp`` or ``tls`` (mutual TLS, router profile)."""
 
     def peers(self, name: str) -> list[str]:
         """The processes ``name`` exchanges data with (sorted by rank)."""
@@ -54,10 +56,10 @@ class Plan:
         return [p for p in self.peers(name) if self.processes.index(p) > rank]
 
     def endpoint(self, name: str) -> str:
-        return bus.endpoint(self.ports[name])
+        return bus.endpoint(self.ports[name], self.scheme)
 
 
-def make_plan(s: Scenario, monitored: bool = True, profile: str = "mesh") -> Plan:
+def make_plan(s: Scenario, monitored: bool = True, profile: str = "mesh", tls: bool = False) -> Plan:
     """The processes and links for scenario ``s``; ports are picked free now on 127.0.0.1."""
     for a in s.agents:
         if a.id > 250:
@@ -81,7 +83,7 @@ def make_plan(s: Scenario, monitored: bool = True, profile: str = "mesh") -> Pla
     if monitored:
         links |= {frozenset((LAUNCHER, p)) for p in processes if p != LAUNCHER}
     ports = {p: bus.free_port() for p in processes if profile == "mesh" or p == ROUTER}
-    return Plan(tuple(processes), ports, frozenset(links), profile)
+    return Plan(tuple(processes), ports, frozenset(links), profile, "tls" if tls else "tcp")
 
 
 def command(
@@ -93,10 +95,18 @@ def command(
     clock: str,
     key_file: Path | None = None,
     faults: Path | None = None,
+    secrets: Path | None = None,
 ) -> list[str]:
-    """The command line that starts process ``name`` of the plan (``key_file``: sign with this swarm key)."""
+    """The command line that starts process ``name`` of the plan (``key_file``: sign with this swarm key;
+    ``secrets``: a credentials folder, :mod:`fcswarm.credentials`, whose ``NAME.json`` the process uses
+    and from which the router takes its password dictionary and enforces the graph's ACL)."""
     if name == ROUTER:
-        return [sys.executable, "-m", "fcswarm", "router", "-l", plan.endpoint(ROUTER), "--swarm", swarm]
+        args = [sys.executable, "-m", "fcswarm", "router", "-l", plan.endpoint(ROUTER), "--swarm", swarm]
+        if secrets is None:
+            return [*args, "--no-acl"]
+        return [*args, "--scenario", str(scenario_path), "--secrets", str(secrets)] + (
+            ["--tls"] if plan.scheme == "tls" else []
+        )
     if name == WORLD:
         role = ["world"]
     elif name == PLANNER:
@@ -119,4 +129,6 @@ def command(
         args += ["--key-file", str(key_file)]
     if faults is not None and role[0] == "agent":
         args += ["--faults", str(faults)]
+    if secrets is not None:
+        args += ["--credentials", str(secrets / f"{name}.json")]
     return args

@@ -23,6 +23,7 @@ import msgpack
 import zenoh
 
 from fcswarm import bus
+from fcswarm.credentials import load as load_credentials
 from fcswarm.errors import FcswarmError
 from fcswarm.faults import Injector, load_faults
 from fcswarm.keys import Keys
@@ -53,6 +54,15 @@ class NodeOptions:
     """The swarm key for MAVLink 2 signing (else $FCSWARM_SWARM_KEY, else unsigned)."""
     faults: str | None = None
     """A fault file (:mod:`fcswarm.faults`) to apply to what this process receives."""
+    credentials: str | None = None
+    """This process's credentials file (:mod:`fcswarm.credentials`): user/password, TLS certificates."""
+
+    def session_config(self) -> zenoh.Config:
+        """The session config: endpoints, then credentials, then ``--cfg`` entries."""
+        auth = load_credentials(self.credentials).entries(bool(self.listen)) if self.credentials else []
+        return bus.config(
+            list(self.listen), list(self.connect), self.mode, self.zenoh_config, [*auth, *self.zenoh_cfg]
+        )
 
 
 class Records:
@@ -139,9 +149,7 @@ class Node:
         signal.signal(signal.SIGTERM, on_signal)
 
     def open(self) -> zenoh.Session:
-        o = self.options
-        conf = bus.config(list(o.listen), list(o.connect), o.mode, o.zenoh_config, list(o.zenoh_cfg))
-        self.session = bus.open_session(conf)
+        self.session = bus.open_session(self.options.session_config())
         self._subscribers.append(
             self.session.liveliness().declare_subscriber(self.keys.alive_all, self._on_token, history=True)
         )
@@ -246,13 +254,7 @@ def fetch_scenario(options: NodeOptions, timeout: float = 30.0) -> str:
     """The resolved scenario that the processes of ``options.swarm`` serve (msgpack on the ``scenario``
     key), for a process that joins late; returns its TOML text."""
     keys = Keys(options.swarm)
-    conf = bus.config(
-        list(options.listen),
-        list(options.connect),
-        options.mode,
-        options.zenoh_config,
-        list(options.zenoh_cfg),
-    )
+    conf = options.session_config()
     deadline = time.monotonic() + timeout
     with bus.open_session(conf) as session:
         while time.monotonic() < deadline:

@@ -263,7 +263,9 @@ def test_wall_clock_run_has_the_same_mission_outcome(tmp_path):
 
 def test_rogue_frames_are_rejected_by_signature_and_never_change_a_command(tmp_path):
     """A process without the swarm key joins the router, and publishes forged, unsigned and replayed
-    frames on an agent's command key and a body's state key during a signed run."""
+    frames on an agent's command key and a body's state key during a signed run. The router's ACL is
+    off here so that the rogue gets in: this checks the signing layer on its own (tests/faults/
+    test_security.py checks that the ACL keeps such a process out)."""
     import re
     import threading
     import time
@@ -279,7 +281,7 @@ def test_rogue_frames_are_rejected_by_signature_and_never_change_a_command(tmp_p
         target=lambda: result.update(
             zip(
                 ("code", "folder"),
-                launch(load("paper-sim", ["run.duration=4"]), str(out), profile="router"),
+                launch(load("paper-sim", ["run.duration=4"]), str(out), profile="router", access=False),
                 strict=True,
             )
         ),

@@ -1,0 +1,181 @@
+"""The router's access-control list, generated from the graph (DESIGN §4, router profile).
+
+Each process of a run is a Zenoh client of one router and authenticates as itself: user name (or TLS
+certificate common name) = process name (``agent-L1``, ``planner``, ``world``, ``launcher``). The
+router enforces, with ``default_permission: deny``, what the process may do:
+
+=================  =========================================================================================
+process            may publish (put)                       may subscribe to
+=================  =========================================================================================
+``agent-<i>``      ``agent/<i>/{state,cmd,report,health}``  ``agent/<j>/state`` for each in-neighbour j,
+                   ``agent-<i>/heartbeat``                   ``body/<i>/{state,range,health}``, ``estop``,
+                                                            ``planner/reference`` if V is an in-neighbour,
+                                                            ``planner/scale`` if a leader
+``planner``        ``planner/{reference,scale}``, heartbeat ``agent/<l>/report`` of each leader, ``estop``
+``world``          ``body/<i>/{state,range,health}``,       ``agent/<i>/cmd`` of every agent, ``estop``
+                   ``world/tick``, heartbeat
+``launcher``       ``estop`` (the operator)                 ``world/tick``, every heartbeat
+=================  =========================================================================================
+
+Liveliness: each process declares only its own ``alive/<process>`` token and sees only the tokens of
+the processes it shares a link with (the launcher sees all). Everyone may serve and fetch the resolved
+scenario (``scenario`` queryable). Anything else, including every key of another swarm, is denied.
+
+Zenoh evaluates a rule on the router, per link and direction: ``ingress`` is what a client sends (its
+puts, its subscriber declarations), ``egress`` what the router forwards to it. A subscription is only
+forwarded to the publisher if the publisher may receive that declaration (rule ``owner``), otherwise
+the publisher's write-side filtering drops its own samples (research/zenoh.md §3.3, verified here too).
+A message matches a rule only if its key is included in one of the rule's keys. Pure functions, no I/O.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from fcswarm.keys import AGENT, PLANNER, WORLD, Keys
+from fcswarm.scenario import VIRTUAL_LEADER, Scenario
+
+LAUNCHER = "launcher"
+"""The operator/monitor process (``fcswarm launch`` itself)."""
+ROUTER = "router"
+
+
+@dataclass(frozen=True)
+class Grant:
+    """What one process may do on the bus (exact keys unless a key ends in a wildcard)."""
+
+    publishes: tuple[str, ...]
+    subscribes: tuple[str, ...]
+    tokens: tuple[str, ...]
+    """Liveliness tokens it may declare."""
+    watches: tuple[str, ...]
+    """Liveliness tokens it may see."""
+
+
+def processes(s: Scenario, monitored: bool = True) -> list[str]:
+    """The client processes of a router-profile run of ``s`` (the names they authenticate as)."""
+    return ([LAUNCHER] if monitored else []) + [WORLD, PLANNER, *(AGENT.format(a.name) for a in s.agents)]
+
+
+def grants(s: Scenario, swarm: str, monitored: bool = True) -> dict[str, Grant]:
+    """Per process, the keys it may publish and subscribe to, from the graph of ``s``."""
+    k = Keys(swarm)
+    heard_by: dict[str, list[str]] = {a.name: [] for a in s.agents}  # in-neighbours of each agent
+    for src, dst, _ in s.directed_edges():
+        heard_by[dst].append(src)
+    linked: dict[str, set[str]] = {a.name: set() for a in s.agents}  # a link either way (mesh.make_plan)
+    for src, dst, _ in s.directed_edges():
+        if src != VIRTUAL_LEADER:
+            linked[src].add(AGENT.format(dst))
+            linked[dst].add(AGENT.format(src))
+    monitor = [LAUNCHER] if monitored else []
+    out: dict[str, Grant] = {}
+    for a in s.agents:
+        me = AGENT.format(a.name)
+        leader = a.role == "leader"
+        sources = heard_by[a.name]
+        subscribes = [
+            k.body_state(a.name),
+            k.body_range(a.name),
+            k.body_health(a.name),
+            *(k.agent_state(j) for j in sources if j != VIRTUAL_LEADER),
+            *([k.reference] if VIRTUAL_LEADER in sources else []),
+            *([k.scale] if leader else []),
+            k.estop,
+        ]
+        peers = sorted(linked[a.name]) + [WORLD] + ([PLANNER] if leader else []) + monitor
+        out[me] = Grant(
+            publishes=(
+                k.agent_state(a.name),
+                k.agent_command(a.name),
+                k.leader_report(a.name),
+                k.agent_health(a.name),
+                k.heartbeat(me),
+            ),
+            subscribes=tuple(subscribes),
+            tokens=(k.alive(me),),
+            watches=tuple(k.alive(p) for p in peers),
+        )
+    agents = [AGENT.format(a.name) for a in s.agents]
+    out[PLANNER] = Grant(
+        publishes=(k.reference, k.scale, k.heartbeat(PLANNER)),
+        subscribes=(*(k.leader_report(a.name) for a in s.leaders), k.estop),
+        tokens=(k.alive(PLANNER),),
+        watches=tuple(k.alive(p) for p in [*(AGENT.format(a.name) for a in s.leaders), *monitor]),
+    )
+    bodies = [key for a in s.agents for key in (k.body_state(a.name), k.body_range(a.name))]
+    out[WORLD] = Grant(
+        publishes=(*bodies, *(k.body_health(a.name) for a in s.agents), k.tick, k.heartbeat(WORLD)),
+        subscribes=(*(k.agent_command(a.name) for a in s.agents), k.estop),
+        tokens=(k.alive(WORLD),),
+        watches=tuple(k.alive(p) for p in [*agents, *monitor]),
+    )
+    if monitored:
+        out[LAUNCHER] = Grant(
+            publishes=(k.estop,),
+            subscribes=(k.tick, k.heartbeat("*")),
+            tokens=(),
+            watches=(k.alive_all,),
+        )
+    return out
+
+
+def access_control(
+    s: Scenario, swarm: str, monitored: bool = True, usernames: bool = True, cert_names: bool = False
+) -> dict[str, Any]:
+    """The ``access_control`` section of the router's Zenoh config: one policy per process, its subject
+    the process name as a user name (``usernames``) and/or as a certificate common name (``cert_names``)."""
+    if not (usernames or cert_names):
+        raise ValueError("an ACL subject needs user names or certificate common names")
+    k = Keys(swarm)
+    rules: list[dict[str, Any]] = [
+        _rule("watch-in", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], [k.alive_all]),
+        _rule("watch-out", "egress", ["declare_liveliness_subscriber"], [k.alive_all]),
+        _rule("scenario", None, ["declare_queryable", "query", "reply"], [k.scenario]),
+    ]
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    for name, g in grants(s, swarm, monitored).items():
+        own = [
+            _rule(f"{name}-put", "ingress", ["put", "delete"], g.publishes),
+            _rule(f"{name}-owner", "egress", ["declare_subscriber"], g.publishes),
+            _rule(f"{name}-sub", "ingress", ["declare_subscriber"], g.subscribes),
+            _rule(f"{name}-recv", "egress", ["put", "delete"], g.subscribes),
+            _rule(f"{name}-token", "ingress", ["liveliness_token"], g.tokens),
+            _rule(f"{name}-watch", "egress", ["liveliness_token"], g.watches),
+        ]
+        own = [r for r in own if r["key_exprs"]]  # a rule without keys is refused at start-up
+        rules += own
+        ids = []
+        if usernames:
+            subjects.append({"id": f"{name}-user", "usernames": [name]})
+            ids.append(f"{name}-user")
+        if cert_names:
+            subjects.append({"id": f"{name}-cert", "cert_common_names": [name]})
+            ids.append(f"{name}-cert")
+        policies.append(
+            {
+                "id": name,
+                "rules": [r["id"] for r in own] + ["watch-in", "watch-out", "scenario"],
+                "subjects": ids,
+            }
+        )
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
+
+
+def _rule(rid: str, flow: str | None, messages: list[str], keys: Sequence[str]) -> dict[str, Any]:
+    return {
+        "id": rid,
+        "permission": "allow",
+        "flows": [flow] if flow else ["ingress", "egress"],
+        "messages": messages,
+        "key_exprs": list(dict.fromkeys(keys)),
+    }
