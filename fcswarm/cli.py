@@ -257,12 +257,30 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "keys",
-        help="make a swarm key for MAVLink 2 signing",
+        help="make a swarm key for MAVLink 2 signing, and per-process credentials and certificates",
         description="Write a new random swarm key (32 bytes as 64 hex digits, readable by its owner only) to "
         "FOLDER/swarm.key. Give it to every process with --key-file or $FCSWARM_SWARM_KEY; never put it in a "
-        "scenario.",
+        "scenario. With --scenario, also a password per process of a router-profile run (FOLDER/NAME.json, "
+        "and the router's FOLDER/passwords.txt); with --tls, also a swarm CA and a certificate per process "
+        "and for the router (CN = process name). Use the folder with 'fcswarm launch --secrets FOLDER' or "
+        "'fcswarm router --secrets FOLDER'.",
     )
     p.add_argument("--out", required=True, help="folder to write swarm.key into (created if needed)")
+    p.add_argument("--scenario", help="make credentials for the processes of this scenario")
+    p.add_argument(
+        "--set", dest="overrides", metavar="KEY=VALUE", action="append", default=[], help="scenario override"
+    )
+    p.add_argument(
+        "--tls", action="store_true", help="also a CA and a certificate per process (needs --scenario)"
+    )
+    p.add_argument(
+        "--host",
+        action="append",
+        default=[],
+        help="a host name or IP address the certificates are valid for (repeatable; default 127.0.0.1, "
+        "localhost and router, the compose service)",
+    )
+    p.add_argument("--force", action="store_true", help="replace existing keys, credentials and certificates")
 
     p = sub.add_parser(
         "router",
@@ -509,20 +527,34 @@ def _compose(args: argparse.Namespace) -> int:
 
 
 def _keys(args: argparse.Namespace) -> int:
+    import re
     from pathlib import Path
 
     from fcswarm.wire import new_key, write_key
 
     folder = Path(args.out)
     path = folder / "swarm.key"
-    if path.exists():
-        raise FcswarmError(f"{path}: already exists; refusing to overwrite a swarm key")
+    if args.tls and not args.scenario:
+        raise FcswarmError("--tls: certificates are made per process; name the run's --scenario")
+    scenario = load(args.scenario, args.overrides) if args.scenario else None  # before writing anything
+    if path.exists() and not args.force:
+        raise FcswarmError(f"{path}: already exists; refusing to overwrite a swarm key (use --force)")
+    written = [path]
+    if scenario is not None:
+        from fcswarm.acl import processes
+        from fcswarm.credentials import DEFAULT_HOSTS, write_folder
+
+        hosts = tuple(args.host) or DEFAULT_HOSTS
+        bad = [h for h in hosts if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9.\-:]*", h)]
+        if bad:
+            raise FcswarmError(f"--host {bad[0]!r}: expected a host name or an IP address")
+        written += write_folder(folder, processes(scenario), args.tls, hosts, args.force)
     try:
         folder.mkdir(parents=True, exist_ok=True, mode=0o700)
         write_key(path, new_key())
     except OSError as exc:
         raise FcswarmError(f"{path}: cannot write the key: {exc.strerror or exc}") from None
-    print(f"wrote {path}")
+    print(f"wrote {path}" if len(written) == 1 else f"wrote {len(written)} files into {folder}")
     return 0
 
 
