@@ -254,6 +254,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _scenario_args(p)
     p.add_argument("--out", help="folder to write (must be new or empty; default runs/NAME-compose-TIME)")
+    p.add_argument(
+        "--no-acl",
+        dest="access",
+        action="store_false",
+        help="no per-service credentials and no access control at the router",
+    )
+    p.add_argument("--tls", action="store_true", help="mutual TLS between the services and the router")
 
     p = sub.add_parser(
         "keys",
@@ -520,7 +527,9 @@ def _compose(args: argparse.Namespace) -> int:
 
     from fcswarm.compose import compose
 
-    folder = compose(_load(args), args.out, Path.cwd())
+    if args.tls and not args.access:
+        raise FcswarmError("--tls needs access control (drop --no-acl)")
+    folder = compose(_load(args), args.out, Path.cwd(), access=args.access, tls=args.tls)
     compose_file = folder / "docker-compose.yml"
     print(f"wrote {compose_file}; run 'docker compose up' there, then 'fcswarm collect {folder}'")
     return 0

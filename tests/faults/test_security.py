@@ -428,3 +428,23 @@ def test_a_router_run_with_acl_and_credentials_equals_the_reference(tmp_path, de
         } <= heard
     if not tls:
         assert (folder / "secrets" / "passwords.txt").stat().st_mode & 0o777 == 0o600
+
+
+def test_compose_gives_each_service_only_its_own_secrets(tmp_path, fcswarm):
+    out = tmp_path / "compose"
+    r = fcswarm("compose", SCENARIO, "--tls", "--out", str(out))
+    assert r.code == 0, r.err
+    doc = json.loads((out / "docker-compose.yml").read_text())
+    for name, svc in doc["services"].items():
+        files = {entry["target"] for entry in svc["secrets"]}
+        others = {f for f in files if f.split(".")[0] not in (name, "ca", "swarm", "passwords")}
+        assert not others, (name, others)
+        if name != "router":
+            assert f"{name}.json" in files and f"{name}.key" in files and "passwords.txt" not in files
+            assert {"type": "tmpfs", "target": "/run/secrets"} in svc["volumes"]  # hides the others' files
+            assert "tls/router:7447" in svc["command"]
+    config = zenoh.Config.from_json5((out / "router.json5").read_text())  # what zenohd will parse
+    assert json.loads(config.get_json("access_control/default_permission")) == "deny"
+    assert json.loads(config.get_json("transport/link/tls/enable_mtls")) is True
+    r = fcswarm("compose", SCENARIO, "--tls", "--no-acl", "--out", str(tmp_path / "x"))
+    assert r.code == 2 and "--tls needs access control" in r.err

@@ -201,7 +201,9 @@ def test_router_profile_gives_the_same_run_with_one_link_each(tmp_path):
 
 def test_every_command_of_the_generated_compose_file_runs_as_a_local_process(tmp_path, fcswarm):
     """Containers cannot start here, so run each service's command as a process, with the service
-    name 'router' mapped to a loopback port and fcswarm's Python router in place of the zenohd image."""
+    name 'router' mapped to a loopback port and, in place of the zenohd image, a Python router session
+    opened from the compose folder's router.json5 (the same Zenoh config parser, with the ACL and the
+    password dictionary the services log in against)."""
     import importlib.metadata
 
     from fcswarm import bus
@@ -222,8 +224,14 @@ def test_every_command_of_the_generated_compose_file_runs_as_a_local_process(tmp
         ]
         return [sys.executable, "-m", "fcswarm", *cmd[1:]] if cmd[0] == "fcswarm" else cmd
 
-    router = subprocess.Popen(
-        [sys.executable, "-m", "fcswarm", "router", "-l", f"tcp/127.0.0.1:{port}"], env=env
+    import zenoh
+
+    router_json5 = (out / "router.json5").read_text()
+    assert '"default_permission": "deny"' in router_json5
+    router = zenoh.open(
+        zenoh.Config.from_json5(
+            router_json5.replace("tcp/0.0.0.0:7447", f"tcp/127.0.0.1:{port}").replace('"/run/', f'"{out}/')
+        )
     )
     try:
         commands = [svc["command"] for name, svc in doc["services"].items() if name != "router"]
@@ -238,8 +246,7 @@ def test_every_command_of_the_generated_compose_file_runs_as_a_local_process(tmp
         assert len(procs) == 2 + 16
         assert all(p.wait(timeout=240) == 0 for p in procs)
     finally:
-        router.terminate()
-        router.wait(timeout=30)
+        router.close()
     r = fcswarm("collect", str(out))
     assert r.code == 0, r.err
     s = load(str(out / "scenario.toml"))
