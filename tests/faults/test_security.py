@@ -448,3 +448,42 @@ def test_compose_gives_each_service_only_its_own_secrets(tmp_path, fcswarm):
     assert json.loads(config.get_json("transport/link/tls/enable_mtls")) is True
     r = fcswarm("compose", SCENARIO, "--tls", "--no-acl", "--out", str(tmp_path / "x"))
     assert r.code == 2 and "--tls needs access control" in r.err
+
+
+def test_mutual_tls_between_peers_links_only_swarm_ca_certificates(deployment, tmp_path):
+    """Mesh-style peers (listen + dial, no router): a peer with a swarm-CA certificate links and its
+    samples arrive; peers without a certificate or with another CA's never get a link."""
+    from fcswarm import cli
+
+    other = tmp_path / "other"
+    assert cli.main(["keys", "--out", str(other), "--scenario", SCENARIO, "--tls"]) == 0
+
+    def peer(folder: Path | None, name: str, listen: list[str], connect: list[str]) -> zenoh.Session:
+        entries = [f"transport/link/tls/root_ca_certificate:{json.dumps(str(deployment / 'ca.pem'))}"]
+        if folder is not None:
+            c = credentials.load(folder / f"{name}.json")
+            assert c.ca is not None and c.cert is not None and c.key is not None
+            entries = credentials.tls_entries(c.ca, c.cert, c.key, connect=True, listen=bool(listen))
+        return bus.open_session(bus.config(listen, connect, mode="peer", entries=entries))
+
+    ep = bus.endpoint(bus.free_port(), "tls")
+    key = Keys(new_swarm()).agent_state("L1")
+    with peer(deployment, "agent-F1", [ep], []) as f1:
+        inbox = Inbox()
+        f1.declare_subscriber(key, inbox)
+        linked = {}
+        for label, folder in (("no certificate", None), ("another CA", other)):
+            with peer(folder, "agent-L1", [], [ep]) as rogue:
+                time.sleep(1.5)  # peers retry forever: give the handshake time to fail, repeatedly
+                rogue.put(key, b"rogue")
+                linked[label] = len(list(rogue.info.peers_zid()))
+        with peer(deployment, "agent-L1", [], [ep]) as l1:
+            assert wait_for(lambda: len(list(l1.info.peers_zid())) == 1)
+
+            def heard() -> bool:
+                l1.put(key, b"genuine")
+                return inbox.count(b"genuine") > 0
+
+            assert wait_for(heard)
+    print(f"peer mTLS: links of refused peers {linked}; swarm-CA peer delivered {inbox.count(b'genuine')}")
+    assert linked == {"no certificate": 0, "another CA": 0} and inbox.count(b"rogue") == 0
