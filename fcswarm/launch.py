@@ -83,6 +83,8 @@ def launch(
         raise FcswarmError("--tls needs the router profile with access control")
     plan = make_plan(s, profile=profile, tls=tls)
     secret, key_path = None, None
+    if secrets_dir and not key_file and (Path(secrets_dir) / "swarm.key").is_file():
+        key_file = str(Path(secrets_dir) / "swarm.key")  # a deployment folder's key (fcswarm keys)
     if sign if sign is not None else profile == "router":
         secret = load_key(key_file) or new_key()
         (folder / "secrets").mkdir(mode=0o700)

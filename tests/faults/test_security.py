@@ -487,3 +487,31 @@ def test_mutual_tls_between_peers_links_only_swarm_ca_certificates(deployment, t
             assert wait_for(heard)
     print(f"peer mTLS: links of refused peers {linked}; swarm-CA peer delivered {inbox.count(b'genuine')}")
     assert linked == {"no certificate": 0, "another CA": 0} and inbox.count(b"rogue") == 0
+
+
+@pytest.mark.parametrize("acl_on", [True, False], ids=["acl", "open-router"])
+def test_an_agent_cannot_declare_another_process_alive(deployment, acl_on):
+    """Start-up waits on liveliness tokens: L1's credentials may declare alive/agent-L1 only, so a rogue
+    with them cannot make the swarm believe that L3 (or the world) is up."""
+    swarm = new_swarm()
+    k = Keys(swarm)
+    seen: set[str] = set()
+
+    def on_token(sample: zenoh.Sample) -> None:
+        seen.add(str(sample.key_expr).rsplit("/", 1)[-1])
+
+    login = deployment if acl_on else None
+    with (
+        router(deployment, swarm, open_=not acl_on) as ep,
+        client(ep, login and login / "launcher.json") as watcher,
+        client(ep, login and login / "agent-L1.json") as l1,
+    ):
+        watcher.liveliness().declare_subscriber(k.alive_all, on_token, history=True)
+        tokens = [l1.liveliness().declare_token(k.alive(p)) for p in ("agent-L1", "agent-L3", "world")]
+        assert wait_for(lambda: "agent-L1" in seen)  # positive control: its own token is seen
+        time.sleep(0.5)
+        for token in tokens:
+            token.undeclare()
+    print(f"{'ACL' if acl_on else 'open'}: tokens seen {sorted(seen)}")
+    seen.discard("router")  # the router's own token
+    assert seen == ({"agent-L1"} if acl_on else {"agent-L1", "agent-L3", "world"})
