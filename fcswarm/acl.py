@@ -24,7 +24,9 @@ scenario (``scenario`` queryable). Anything else, including every key of another
 Zenoh evaluates a rule on the router, per link and direction: ``ingress`` is what a client sends (its
 puts, its subscriber declarations), ``egress`` what the router forwards to it. A subscription is only
 forwarded to the publisher if the publisher may receive that declaration (rule ``owner``), otherwise
-the publisher's write-side filtering drops its own samples (research/zenoh.md §3.3, verified here too).
+the publisher's write-side filtering drops its own samples (research/zenoh.md §3.3, verified here too):
+``owner`` is needed for delivery, while ``put``, ``sub`` and ``recv`` are what keep others out
+(tests/faults/test_security.py removes each kind in turn).
 A message matches a rule only if its key is included in one of the rule's keys. Pure functions, no I/O.
 """
 

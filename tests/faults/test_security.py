@@ -515,3 +515,40 @@ def test_an_agent_cannot_declare_another_process_alive(deployment, acl_on):
     print(f"{'ACL' if acl_on else 'open'}: tokens seen {sorted(seen)}")
     seen.discard("router")  # the router's own token
     assert seen == ({"agent-L1"} if acl_on else {"agent-L1", "agent-L3", "world"})
+
+
+@pytest.mark.parametrize("drop", [None, "owner", "sub", "recv", "put"])
+def test_each_kind_of_rule_is_needed_for_one_edge(deployment, drop):
+    """The ACL is minimal for a graph edge L1 -> F1: without the publisher's put (ingress) or its
+    right to learn of subscribers (egress declare_subscriber), or without the subscriber's declaration
+    (ingress) or delivery (egress put), nothing (or, for the first, next to nothing) arrives. An
+    in-process router with a trimmed ACL."""
+    swarm = new_swarm()
+    k = Keys(swarm)
+    doc = acl.access_control(load(SCENARIO), swarm)
+    for policy in doc["policies"]:
+        policy["rules"] = [r for r in policy["rules"] if not (drop and r.endswith(f"-{drop}"))]
+    ep = bus.endpoint(bus.free_port())
+    entries = [*credentials.router_entries(deployment), f"access_control:{json.dumps(doc)}"]
+    got = Inbox()
+    with (
+        bus.open_session(bus.config([ep], [], mode="router", entries=entries)),
+        client(ep, deployment / "agent-L1.json") as l1,
+        client(ep, deployment / "agent-F1.json") as f1,
+    ):
+        f1.declare_subscriber(k.agent_state("L1"), got)
+        publisher = l1.declare_publisher(k.agent_state("L1"))
+        for _ in range(SENT):
+            publisher.put(b"x")
+            time.sleep(0.005)
+        time.sleep(0.3)
+    print(f"without the '{drop}' rules: F1 received {got.count(b'x')}/{SENT}")
+    if drop is None:
+        assert got.count(b"x") >= SENT // 2
+    elif drop == "owner":
+        # not a security rule: before the router's declarations reach it a client sends its puts up
+        # anyway (seen: 1 of 100), and the put/recv rules allow them; after that, write-side
+        # filtering drops every sample at the source, since L1 never learns of F1's subscription
+        assert got.count(b"x") <= 3
+    else:
+        assert got.count(b"x") == 0
