@@ -10,9 +10,11 @@ container); the same processes talk to each other, but the links all go through 
 
 from __future__ import annotations
 
+import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from fcswarm import bus
 from fcswarm.errors import FcswarmError
@@ -59,6 +61,35 @@ class Plan:
         return bus.endpoint(self.ports[name], self.scheme)
 
 
+def write_plan(folder: Path, plan: Plan, swarm: str, clock: str) -> None:
+    """The run folder's ``plan.json``: what ``fcswarm collect``, ``status`` and ``estop`` need to find the
+    run's processes again."""
+    record = {
+        "swarm": swarm,
+        "processes": list(plan.processes),
+        "profile": plan.profile,
+        "clock": clock,
+        "endpoints": {p: plan.endpoint(p) for p in plan.ports},
+    }
+    (folder / "plan.json").write_text(json.dumps(record, indent=2) + "\n", encoding="utf-8")
+
+
+def read_plan(folder: Path) -> dict[str, Any]:
+    """A run folder's ``plan.json``, checked; a one-line error if there is none."""
+    try:
+        plan = json.loads((folder / "plan.json").read_text(encoding="utf-8"))
+        plan["processes"] = tuple(str(p) for p in plan["processes"])
+        plan["swarm"] = str(plan["swarm"])
+        plan.setdefault("profile", "mesh")
+        plan.setdefault("clock", "lockstep")
+        plan.setdefault("endpoints", {})
+    except (OSError, ValueError, KeyError, TypeError):
+        raise FcswarmError(
+            f"{folder}: not a run folder made by 'fcswarm plan', 'launch' or 'compose' (no usable plan.json)"
+        ) from None
+    return dict(plan)
+
+
 def make_plan(s: Scenario, monitored: bool = True, profile: str = "mesh", tls: bool = False) -> Plan:
     """The processes and links for scenario ``s``; ports are picked free now on 127.0.0.1."""
     for a in s.agents:
@@ -89,7 +120,7 @@ def make_plan(s: Scenario, monitored: bool = True, profile: str = "mesh", tls: b
 def command(
     plan: Plan,
     name: str,
-    scenario_path: Path,
+    scenario: str | Path,
     swarm: str,
     run_dir: Path,
     clock: str,
@@ -97,14 +128,15 @@ def command(
     faults: Path | None = None,
     secrets: Path | None = None,
 ) -> list[str]:
-    """The command line that starts process ``name`` of the plan (``key_file``: sign with this swarm key;
-    ``secrets``: a credentials folder, :mod:`fcswarm.credentials`, whose ``NAME.json`` the process uses
-    and from which the router takes its password dictionary and enforces the graph's ACL)."""
+    """The command line that starts process ``name`` of the plan (``scenario``: a file, or "swarm:" to
+    fetch the one the running swarm serves; ``key_file``: sign with this swarm key; ``secrets``: a
+    credentials folder, :mod:`fcswarm.credentials`, whose ``NAME.json`` the process uses and from which
+    the router takes its password dictionary and enforces the graph's ACL)."""
     if name == ROUTER:
         args = [sys.executable, "-m", "fcswarm", "router", "-l", plan.endpoint(ROUTER), "--swarm", swarm]
         if secrets is None:
             return [*args, "--no-acl"]
-        return [*args, "--scenario", str(scenario_path), "--secrets", str(secrets)] + (
+        return [*args, "--scenario", str(scenario), "--secrets", str(secrets)] + (
             ["--tls"] if plan.scheme == "tls" else []
         )
     if name == WORLD:
@@ -113,7 +145,7 @@ def command(
         role = ["planner"]
     else:
         role = ["agent", "--name", name.removeprefix("agent-")]
-    args = [sys.executable, "-m", "fcswarm", *role, str(scenario_path), "--swarm", swarm]
+    args = [sys.executable, "-m", "fcswarm", *role, str(scenario), "--swarm", swarm]
     if plan.profile == "router":
         args += ["-m", "client"]
     else:
