@@ -7,14 +7,16 @@ router enforces, with ``default_permission: deny``, what the process may do:
 =================  =========================================================================================
 process            may publish (put)                       may subscribe to
 =================  =========================================================================================
-``agent-<i>``      ``agent/<i>/{state,cmd,report,health}``  ``agent/<j>/state`` for each in-neighbour j,
-                   ``agent-<i>/heartbeat``                   ``body/<i>/{state,range,health}``, ``estop``,
-                                                            ``planner/reference`` if V is an in-neighbour,
-                                                            ``planner/scale`` if a leader
+``agent-<i>``      ``agent/<i>/{state,cmd,report,health}``  ``agent/<j>/state`` and ``agent-<j>/heartbeat``
+                   ``agent-<i>/heartbeat``                   for each in-neighbour j, ``body/<i>/{state,
+                                                            range,health}``, ``estop``, ``planner/
+                                                            reference`` and its heartbeat if V is an
+                                                            in-neighbour, ``planner/scale`` if a leader
 ``planner``        ``planner/{reference,scale}``, heartbeat ``agent/<l>/report`` of each leader, ``estop``
 ``world``          ``body/<i>/{state,range,health}``,       ``agent/<i>/cmd`` of every agent, ``estop``
                    ``world/tick``, heartbeat
-``launcher``       ``estop`` (the operator)                 ``world/tick``, every heartbeat
+``launcher``       ``estop`` (the operator)                 ``world/tick``, ``estop``, every heartbeat and
+                                                            agent health table (``fcswarm status``)
 =================  =========================================================================================
 
 Liveliness: each process declares only its own ``alive/<process>`` token and sees only the tokens of
@@ -86,6 +88,9 @@ def grants(s: Scenario, swarm: str, monitored: bool = True) -> dict[str, Grant]:
             *([k.reference] if VIRTUAL_LEADER in sources else []),
             *([k.scale] if leader else []),
             k.estop,
+            # the link table: heartbeats of the processes it hears (node.watch_heartbeats)
+            *(k.heartbeat(AGENT.format(j)) for j in sources if j != VIRTUAL_LEADER),
+            *([k.heartbeat(PLANNER)] if VIRTUAL_LEADER in sources else []),
         ]
         peers = sorted(linked[a.name]) + [WORLD] + ([PLANNER] if leader else []) + monitor
         out[me] = Grant(
@@ -115,9 +120,9 @@ def grants(s: Scenario, swarm: str, monitored: bool = True) -> dict[str, Grant]:
         watches=tuple(k.alive(p) for p in [*agents, *monitor]),
     )
     if monitored:
-        out[LAUNCHER] = Grant(
+        out[LAUNCHER] = Grant(  # also 'fcswarm status' and 'fcswarm estop', which log in as the launcher
             publishes=(k.estop,),
-            subscribes=(k.tick, k.heartbeat("*")),
+            subscribes=(k.tick, k.estop, k.heartbeat("*"), k.agent_health("*")),
             tokens=(),
             watches=(k.alive_all,),
         )

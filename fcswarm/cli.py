@@ -257,6 +257,11 @@ def build_parser() -> argparse.ArgumentParser:
         "-e", "--connect", action="append", default=[], help="endpoints to use instead of the plan's"
     )
     p.add_argument("--once", action="store_true", help="print one table once every agent's has arrived")
+    p.add_argument(
+        "--credentials",
+        metavar="FILE",
+        help="router profile with ACL: log in with this file (default: the run's secrets/launcher.json)",
+    )
     p.add_argument("--timeout", type=float, default=10.0, help="--once: wait at most this long [s]")
 
     p = sub.add_parser(
@@ -274,6 +279,11 @@ def build_parser() -> argparse.ArgumentParser:
         "-e", "--connect", action="append", default=[], help="endpoints to use instead of the plan's"
     )
     p.add_argument("--key-file", help="the swarm key (default $FCSWARM_SWARM_KEY, else the run folder's)")
+    p.add_argument(
+        "--credentials",
+        metavar="FILE",
+        help="router profile with ACL: log in with this file (default: the run's secrets/launcher.json)",
+    )
     p.add_argument(
         "--timeout", type=float, default=5.0, help="wait at most this long for the swarm to stop [s]"
     )
@@ -671,7 +681,7 @@ def _status(args: argparse.Namespace) -> int:
 
     from fcswarm.monitor import status
 
-    return status(Path(args.run_dir), args.connect, args.once, args.timeout)
+    return status(Path(args.run_dir), args.connect, args.once, args.timeout, login=args.credentials)
 
 
 def _estop(args: argparse.Namespace) -> int:
@@ -679,7 +689,9 @@ def _estop(args: argparse.Namespace) -> int:
 
     from fcswarm.monitor import estop
 
-    return estop(Path(args.run_dir), args.reason, args.connect, args.key_file, args.timeout)
+    return estop(
+        Path(args.run_dir), args.reason, args.connect, args.key_file, args.timeout, login=args.credentials
+    )
 
 
 def _collect(args: argparse.Namespace) -> int:

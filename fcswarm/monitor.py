@@ -21,6 +21,7 @@ import msgpack
 import zenoh
 
 from fcswarm import bus
+from fcswarm.credentials import load as load_credentials
 from fcswarm.errors import FcswarmError
 from fcswarm.health import format_tables
 from fcswarm.keys import Keys
@@ -31,7 +32,7 @@ from fcswarm.wire import ESTOP_REASONS, Encoder, load_key
 class Watch:
     """A session on a run's swarm: who is alive, and the newest health table of each agent."""
 
-    def __init__(self, folder: Path, endpoints: list[str] | None = None) -> None:
+    def __init__(self, folder: Path, endpoints: list[str] | None = None, login: str | None = None) -> None:
         self.plan = read_plan(folder)
         self.keys = Keys(self.plan["swarm"])
         self.folder = folder
@@ -44,7 +45,10 @@ class Watch:
         if not connect:
             raise FcswarmError(f"{folder}: plan.json names no endpoints; give them with -e")
         mode = "client" if self.plan["profile"] == "router" and not endpoints else "peer"
-        self.conf = bus.config([], connect, mode=mode, connect_timeout=5.0)
+        # the router profile's ACL admits the operator as the launcher (fcswarm.acl)
+        creds = Path(login) if login else folder / "secrets" / f"{LAUNCHER}.json"
+        entries = load_credentials(creds).entries() if mode == "client" and (login or creds.exists()) else []
+        self.conf = bus.config([], connect, mode=mode, connect_timeout=5.0, entries=entries)
         self.alive: set[str] = set()
         self.tables: dict[str, dict[str, Any]] = {}
         self.cond = threading.Condition()
@@ -88,10 +92,11 @@ def status(
     once: bool = False,
     timeout: float = 10.0,
     out: TextIO = sys.stdout,
+    login: str | None = None,
 ) -> int:
     """Print the swarm's link tables: live (redrawn every second) until Ctrl-C or the swarm is gone, or
     ``once`` when every agent's table has arrived (at most ``timeout`` s). 0 if every link is live."""
-    with Watch(folder, endpoints) as w:
+    with Watch(folder, endpoints, login) as w:
         agents = [p.removeprefix("agent-") for p in w.plan["processes"] if p.startswith("agent-")]
         if once:
             w.wait(lambda: set(agents) <= set(w.tables), timeout)
@@ -126,6 +131,7 @@ def estop(
     key_file: str | None = None,
     timeout: float = 5.0,
     out: TextIO = sys.stdout,
+    login: str | None = None,
 ) -> int:
     """Send the emergency stop and wait until the swarm's processes have gone (at most ``timeout`` s).
     Signed with ``key_file``, else $FCSWARM_SWARM_KEY, else the run folder's ``secrets/swarm.key``."""
@@ -134,7 +140,7 @@ def estop(
     secret = load_key(key_file)
     if secret is None and (folder / "secrets" / "swarm.key").exists():
         secret = load_key(str(folder / "secrets" / "swarm.key"))
-    with Watch(folder, endpoints) as w:
+    with Watch(folder, endpoints, login) as w:
         expected = set(w.plan["processes"]) - {LAUNCHER, ROUTER}
         w.wait(lambda: expected <= w.alive, 3.0)  # the tokens of every linked process
         with w.cond:

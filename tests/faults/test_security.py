@@ -426,6 +426,16 @@ def test_a_router_run_with_acl_and_credentials_equals_the_reference(tmp_path, de
         assert {
             k.agent_state(src) for src, dst, _ in run.directed_edges() if dst == a.name and src != "V"
         } <= heard
+        # the link table's inputs (heartbeats, liveliness) pass too: every link of the last table is live
+        from fcswarm.node import read_records
+
+        tables = [
+            e["health"] for e in read_records(folder / "records" / f"agent-{a.name}.msgpack") if "health" in e
+        ]
+        assert tables and all(
+            row["state"] == "live" and row["heartbeat_age"] is not None and row["alive"]
+            for row in tables[-1]["links"]
+        ), tables[-1]
     if not tls:
         assert (folder / "secrets" / "passwords.txt").stat().st_mode & 0o777 == 0o600
 
@@ -552,3 +562,46 @@ def test_each_kind_of_rule_is_needed_for_one_edge(deployment, drop):
         assert got.count(b"x") <= 3
     else:
         assert got.count(b"x") == 0
+
+
+@pytest.mark.slow
+def test_only_the_operator_can_stop_a_router_run_under_the_acl(tmp_path, fcswarm):
+    """'fcswarm status' and 'fcswarm estop' log in as the launcher (the run's secrets/launcher.json):
+    status shows every agent's table, and an estop sent with an agent's credentials is dropped by the
+    router (the swarm keeps flying) while the operator's stops every process."""
+    import re
+
+    from fcswarm.launch import launch
+
+    out = tmp_path / "run"
+    result: dict[str, object] = {}
+    run = threading.Thread(
+        target=lambda: result.update(
+            code_folder=launch(load(SCENARIO, ["run.duration=60"]), str(out), profile="router", clock="wall")
+        )
+    )
+    run.start()
+    try:
+        assert wait_for(
+            lambda: (out / "plan.json").exists() and (out / "secrets" / "launcher.json").exists(), 60
+        )
+        r = fcswarm("status", str(out), "--once", "--timeout", "60")
+        assert re.search(r"agent|L1", r.out), (r.code, r.out, r.err)
+        assert all(name in r.out for name in ("L1", "F2")), r.out
+        t0 = time.monotonic()
+        r = fcswarm(
+            "estop", str(out), "--credentials", str(out / "secrets" / "agent-L1.json"), "--timeout", "3"
+        )
+        assert r.code == 1 and "still alive" in r.out, (r.code, r.out, r.err)  # the put was denied
+        assert run.is_alive()
+        r = fcswarm("estop", str(out), "--timeout", "20")
+        assert r.code == 0, (r.out, r.err)
+        print(
+            f"agent's estop ignored for 3 s; operator's: {r.out.strip()} ({time.monotonic() - t0:.1f} s in all)"
+        )
+    finally:
+        run.join(120)
+    code, folder = result["code_folder"]  # type: ignore[misc]
+    assert code == 1  # an emergency stop fails the run
+    m = json.loads((folder / "metrics.json").read_text())
+    assert m["distributed"]["estop"] is not None and m["distributed"]["access_control"]
