@@ -108,8 +108,8 @@ def free_port() -> int:
     raise FcswarmError(f"no free TCP port on 127.0.0.1 in {PORTS.start}-{PORTS.stop - 1}")
 
 
-def endpoint(port: int, scheme: str = "tcp") -> str:
-    return f"{scheme}/127.0.0.1:{port}"
+def endpoint(port: int, host: str = "127.0.0.1", scheme: str = "tcp") -> str:
+    return f"{scheme}/{host}:{port}"
 
 
 class Mailbox:

@@ -39,6 +39,8 @@ class Plan:
     profile: str = "mesh"
     scheme: str = "tcp"
     """Link protocol of every endpoint: ``tcp`` or ``tls`` (mutual TLS, router profile)."""
+    hosts: dict[str, str] | None = None
+    """Each process's address (default 127.0.0.1; ``fcswarm launch --netns`` gives each its own)."""
 
     def peers(self, name: str) -> list[str]:
         """The processes ``name`` exchanges data with (sorted by rank)."""
@@ -58,7 +60,7 @@ class Plan:
         return [p for p in self.peers(name) if self.processes.index(p) > rank]
 
     def endpoint(self, name: str) -> str:
-        return bus.endpoint(self.ports[name], self.scheme)
+        return bus.endpoint(self.ports[name], (self.hosts or {}).get(name, "127.0.0.1"), self.scheme)
 
 
 def write_plan(folder: Path, plan: Plan, swarm: str, clock: str) -> None:
@@ -114,7 +116,7 @@ def make_plan(s: Scenario, monitored: bool = True, profile: str = "mesh", tls: b
     if monitored:
         links |= {frozenset((LAUNCHER, p)) for p in processes if p != LAUNCHER}
     ports = {p: bus.free_port() for p in processes if profile == "mesh" or p == ROUTER}
-    return Plan(tuple(processes), ports, frozenset(links), profile, "tls" if tls else "tcp")
+    return Plan(tuple(processes), ports, frozenset(links), profile, scheme="tls" if tls else "tcp")
 
 
 def command(

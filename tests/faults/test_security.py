@@ -48,7 +48,7 @@ def deployment(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @contextlib.contextmanager
 def router(secrets_dir: Path, swarm: str, tls: bool = False, open_: bool = False) -> Iterator[str]:
     """Run 'fcswarm router' as a process; yields its endpoint once it listens."""
-    ep = bus.endpoint(bus.free_port(), "tls" if tls else "tcp")
+    ep = bus.endpoint(bus.free_port(), scheme="tls" if tls else "tcp")
     cmd = [sys.executable, "-m", "fcswarm", "router", "-l", ep, "--swarm", swarm]
     cmd += ["--no-acl"] if open_ else ["--scenario", SCENARIO, "--secrets", str(secrets_dir)]
     cmd += ["--tls"] if tls else []
@@ -476,7 +476,7 @@ def test_mutual_tls_between_peers_links_only_swarm_ca_certificates(deployment, t
             entries = credentials.tls_entries(c.ca, c.cert, c.key, connect=True, listen=bool(listen))
         return bus.open_session(bus.config(listen, connect, mode="peer", entries=entries))
 
-    ep = bus.endpoint(bus.free_port(), "tls")
+    ep = bus.endpoint(bus.free_port(), scheme="tls")
     key = Keys(new_swarm()).agent_state("L1")
     with peer(deployment, "agent-F1", [ep], []) as f1:
         inbox = Inbox()
