@@ -133,7 +133,8 @@ def access_control(
     s: Scenario, swarm: str, monitored: bool = True, usernames: bool = True, cert_names: bool = False
 ) -> dict[str, Any]:
     """The ``access_control`` section of the router's Zenoh config: one policy per process, its subject
-    the process name as a user name (``usernames``) and/or as a certificate common name (``cert_names``)."""
+    the process name as a user name (``usernames``) and/or as a certificate common name (``cert_names``;
+    with both, a link must carry both)."""
     if not (usernames or cert_names):
         raise ValueError("an ACL subject needs user names or certificate common names")
     k = Keys(swarm)
@@ -155,18 +156,19 @@ def access_control(
         ]
         own = [r for r in own if r["key_exprs"]]  # a rule without keys is refused at start-up
         rules += own
-        ids = []
+        # one subject per process; with both lists Zenoh requires both to match (user name AND
+        # certificate CN), so a stolen password is no use without that process's certificate
+        subject: dict[str, Any] = {"id": name}
         if usernames:
-            subjects.append({"id": f"{name}-user", "usernames": [name]})
-            ids.append(f"{name}-user")
+            subject["usernames"] = [name]
         if cert_names:
-            subjects.append({"id": f"{name}-cert", "cert_common_names": [name]})
-            ids.append(f"{name}-cert")
+            subject["cert_common_names"] = [name]
+        subjects.append(subject)
         policies.append(
             {
                 "id": name,
                 "rules": [r["id"] for r in own] + ["watch-in", "watch-out", "scenario"],
-                "subjects": ids,
+                "subjects": [name],
             }
         )
     return {

@@ -605,3 +605,43 @@ def test_only_the_operator_can_stop_a_router_run_under_the_acl(tmp_path, fcswarm
     assert code == 1  # an emergency stop fails the run
     m = json.loads((folder / "metrics.json").read_text())
     assert m["distributed"]["estop"] is not None and m["distributed"]["access_control"]
+
+
+@pytest.mark.parametrize("subjects", ["and", "or"])
+def test_under_mtls_a_password_is_no_use_without_the_same_processs_certificate(deployment, subjects):
+    """A link that presents agent-F1's password with agent-L1's certificate authenticates (both are
+    valid) but matches no ACL subject, so it may do nothing: its put on L1's key never reaches F1.
+    Control ("or"): with one subject per list (user name OR CN), the same link gets L1's rights.
+    An in-process router, so that the control can rewrite the subjects."""
+    swarm = new_swarm()
+    k = Keys(swarm)
+    doc = acl.access_control(load(SCENARIO), swarm, cert_names=True)
+    if subjects == "or":
+        doc["subjects"] = [
+            {"id": f"{sub['id']}-{kind}", field: sub[field]}
+            for sub in doc["subjects"]
+            for kind, field in (("u", "usernames"), ("c", "cert_common_names"))
+        ]
+        for policy in doc["policies"]:
+            policy["subjects"] = [f"{policy['subjects'][0]}-u", f"{policy['subjects'][0]}-c"]
+    ep = bus.endpoint(bus.free_port(), scheme="tls")
+    entries = [*credentials.router_entries(deployment, tls=True), f"access_control:{json.dumps(doc)}"]
+    f1_doc = json.loads((deployment / "agent-F1.json").read_text())
+    d = deployment
+    mixed = credentials.Credentials(
+        "agent-F1", f1_doc["password"], d / "ca.pem", d / "agent-L1.pem", d / "agent-L1.key"
+    )
+    inbox = Inbox()
+    with (
+        bus.open_session(bus.config([ep], [], mode="router", entries=entries)),
+        client(ep, deployment / "agent-F1.json") as f1,
+        bus.open_session(bus.config([], [ep], mode="client", entries=mixed.entries())) as thief,
+    ):
+        f1.declare_subscriber(k.agent_state("L1"), inbox)
+        time.sleep(0.3)
+        for _ in range(SENT):
+            thief.put(k.agent_state("L1"), b"mixed")
+            time.sleep(0.005)
+        time.sleep(0.3)
+    print(f"subjects {subjects}: {inbox.count(b'mixed')}/{SENT} frames of the mixed credentials delivered")
+    assert (inbox.count(b"mixed") == 0) if subjects == "and" else (inbox.count(b"mixed") >= SENT // 2)
