@@ -1,8 +1,8 @@
 """The router's access-control list, generated from the graph (DESIGN §4, router profile).
 
-Each process of a run is a Zenoh client of one router and authenticates as itself: user name (or TLS
-certificate common name) = process name (``agent-L1``, ``planner``, ``world``, ``launcher``). The
-router enforces, with ``default_permission: deny``, what the process may do:
+Each process of a run is a Zenoh client of one router and authenticates as itself: user name (and,
+with mutual TLS, certificate common name) = process name (``agent-L1``, ``planner``, ``world``,
+``launcher``). The router enforces, with ``default_permission: deny``, what the process may do:
 
 =================  =========================================================================================
 process            may publish (put)                       may subscribe to
@@ -42,8 +42,7 @@ from fcswarm.keys import AGENT, PLANNER, WORLD, Keys
 from fcswarm.scenario import VIRTUAL_LEADER, Scenario
 
 LAUNCHER = "launcher"
-"""The operator/monitor process (``fcswarm launch`` itself)."""
-ROUTER = "router"
+"""The operator/monitor process (``fcswarm launch`` itself; :data:`fcswarm.mesh.LAUNCHER`)."""
 
 
 @dataclass(frozen=True)

@@ -645,3 +645,12 @@ def test_under_mtls_a_password_is_no_use_without_the_same_processs_certificate(d
         time.sleep(0.3)
     print(f"subjects {subjects}: {inbox.count(b'mixed')}/{SENT} frames of the mixed credentials delivered")
     assert (inbox.count(b"mixed") == 0) if subjects == "and" else (inbox.count(b"mixed") >= SENT // 2)
+
+
+def test_acl_names_the_processes_as_the_plan_does():
+    from fcswarm import mesh
+
+    s = load(SCENARIO)
+    plan = mesh.make_plan(s, profile="router")
+    assert acl.LAUNCHER == mesh.LAUNCHER
+    assert set(acl.processes(s)) == set(plan.processes) - {mesh.ROUTER}
