@@ -73,6 +73,8 @@ def launch(
     """
     analyse(s)
     check_distributable(s)
+    if tls and not (profile == "router" and access):
+        raise FcswarmError("--tls needs the router profile with access control")
     s = s.with_controller(acceleration_feedback="delayed")  # what separate processes can do (Remark 2)
     fault_list = load_faults(faults, s) if faults else ()
     injected: dict[str, dict[str, Any]] = {}
@@ -94,8 +96,6 @@ def launch(
     scenario_path.write_text(to_toml(s), encoding="utf-8")
     swarm = swarm_name(s.name, f"-{os.getpid()}-{secrets.token_hex(3)}")
     keys = Keys(swarm)
-    if tls and not (profile == "router" and access):
-        raise FcswarmError("--tls needs the router profile with access control")
     plan = make_plan(s, profile=profile, tls=tls)
     spaces = Namespaces(plan.processes, LAUNCHER) if netns else None
     if spaces is not None:

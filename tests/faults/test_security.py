@@ -368,6 +368,13 @@ def test_bad_credentials_and_missing_certificates_give_one_line_errors(deploymen
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "cannot read the credentials" in r.stderr, (
         r.stderr
     )
+    for args in (["--tls"], ["--profile", "router", "--tls", "--no-acl"]):
+        r = _process_error(["launch", SCENARIO, *args, "--out", str(tmp_path / "tls")])
+        assert (
+            r.returncode == 2
+            and "--tls needs the router profile" in r.stderr
+            and not (tmp_path / "tls").exists()
+        )
 
 
 def test_keys_refuses_bad_input_in_one_line(tmp_path, fcswarm):
