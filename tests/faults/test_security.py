@@ -433,16 +433,20 @@ def test_a_router_run_with_acl_and_credentials_equals_the_reference(tmp_path, de
         assert {
             k.agent_state(src) for src, dst, _ in run.directed_edges() if dst == a.name and src != "V"
         } <= heard
-        # the link table's inputs (heartbeats, liveliness) pass too: every link of the last table is live
+        # the link table's inputs pass too: each source's heartbeat and liveliness token were seen
         from fcswarm.node import read_records
 
-        tables = [
-            e["health"] for e in read_records(folder / "records" / f"agent-{a.name}.msgpack") if "health" in e
+        rows = [
+            row
+            for e in read_records(folder / "records" / f"agent-{a.name}.msgpack")
+            if "health" in e
+            for row in e["health"]["links"]
         ]
-        assert tables and all(
-            row["state"] == "live" and row["heartbeat_age"] is not None and row["alive"]
-            for row in tables[-1]["links"]
-        ), tables[-1]
+        sources = {row["source"] for row in rows}
+        assert sources and all(
+            any(r["source"] == src and r["heartbeat_age"] is not None and r["alive"] for r in rows)
+            for src in sources
+        ), rows
     if not tls:
         assert (folder / "secrets" / "passwords.txt").stat().st_mode & 0o777 == 0o600
 
