@@ -177,6 +177,19 @@ def build_parser() -> argparse.ArgumentParser:
         help="run each process in its own network namespace with its own address (mesh profile, root, "
         "iproute2), so 'cut' faults cut real links",
     )
+    p.add_argument(
+        "--no-acl",
+        dest="access",
+        action="store_false",
+        help="router profile: no per-process credentials and no access control at the router",
+    )
+    p.add_argument(
+        "--secrets",
+        metavar="DIR",
+        help="router profile: take the credentials from DIR (fcswarm keys --scenario); default: new ones "
+        "in the run folder's secrets/",
+    )
+    p.add_argument("--tls", action="store_true", help="router profile: mutual-TLS links (tls/127.0.0.1:PORT)")
     p.add_argument("--out", help="run folder to write (must be new or empty; default runs/NAME-launch-TIME)")
 
     p = sub.add_parser(
@@ -227,6 +240,11 @@ def build_parser() -> argparse.ArgumentParser:
         )
         p.add_argument("--faults", metavar="FILE", help="a fault file to apply to what this process receives")
         p.add_argument(
+            "--credentials",
+            metavar="FILE",
+            help="this process's credentials file (user/password, TLS certificates) for the router's ACL",
+        )
+        p.add_argument(
             "--cfg",
             action="append",
             default=[],
@@ -246,6 +264,11 @@ def build_parser() -> argparse.ArgumentParser:
         "-e", "--connect", action="append", default=[], help="endpoints to use instead of the plan's"
     )
     p.add_argument("--once", action="store_true", help="print one table once every agent's has arrived")
+    p.add_argument(
+        "--credentials",
+        metavar="FILE",
+        help="router profile with ACL: log in with this file (default: the run's secrets/launcher.json)",
+    )
     p.add_argument("--timeout", type=float, default=10.0, help="--once: wait at most this long [s]")
 
     p = sub.add_parser(
@@ -264,6 +287,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--key-file", help="the swarm key (default $FCSWARM_SWARM_KEY, else the run folder's)")
     p.add_argument(
+        "--credentials",
+        metavar="FILE",
+        help="router profile with ACL: log in with this file (default: the run's secrets/launcher.json)",
+    )
+    p.add_argument(
         "--timeout", type=float, default=5.0, help="wait at most this long for the swarm to stop [s]"
     )
 
@@ -277,15 +305,40 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _scenario_args(p)
     p.add_argument("--out", help="folder to write (must be new or empty; default runs/NAME-compose-TIME)")
+    p.add_argument(
+        "--no-acl",
+        dest="access",
+        action="store_false",
+        help="no per-service credentials and no access control at the router",
+    )
+    p.add_argument("--tls", action="store_true", help="mutual TLS between the services and the router")
 
     p = sub.add_parser(
         "keys",
-        help="make a swarm key for MAVLink 2 signing",
+        help="make a swarm key for MAVLink 2 signing, and per-process credentials and certificates",
         description="Write a new random swarm key (32 bytes as 64 hex digits, readable by its owner only) to "
         "FOLDER/swarm.key. Give it to every process with --key-file or $FCSWARM_SWARM_KEY; never put it in a "
-        "scenario.",
+        "scenario. With --scenario, also a password per process of a router-profile run (FOLDER/NAME.json, "
+        "and the router's FOLDER/passwords.txt); with --tls, also a swarm CA and a certificate per process "
+        "and for the router (CN = process name). Use the folder with 'fcswarm launch --secrets FOLDER' or "
+        "'fcswarm router --secrets FOLDER'.",
     )
     p.add_argument("--out", required=True, help="folder to write swarm.key into (created if needed)")
+    p.add_argument("--scenario", help="make credentials for the processes of this scenario")
+    p.add_argument(
+        "--set", dest="overrides", metavar="KEY=VALUE", action="append", default=[], help="scenario override"
+    )
+    p.add_argument(
+        "--tls", action="store_true", help="also a CA and a certificate per process (needs --scenario)"
+    )
+    p.add_argument(
+        "--host",
+        action="append",
+        default=[],
+        help="a host name or IP address the certificates are valid for (repeatable; default 127.0.0.1, "
+        "localhost and router, the compose service)",
+    )
+    p.add_argument("--force", action="store_true", help="replace existing keys, credentials and certificates")
 
     p = sub.add_parser(
         "router",
@@ -295,6 +348,21 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("-l", "--listen", action="append", default=[], help="endpoint, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--swarm", help="declare the liveliness token alive/router under this swarm's prefix")
+    p.add_argument(
+        "--scenario",
+        help="the run's scenario: admit only its processes, each with the rights the graph gives it (ACL)",
+    )
+    p.add_argument(
+        "--secrets",
+        metavar="DIR",
+        help="credentials (fcswarm keys --scenario): passwords.txt; with --tls ca.pem, router.pem/.key",
+    )
+    p.add_argument("--tls", action="store_true", help="mutual TLS: a client needs a swarm CA certificate")
+    p.add_argument(
+        "--no-acl",
+        action="store_true",
+        help="no authentication and no access control: any client may publish and subscribe to anything",
+    )
     return parser
 
 
@@ -499,6 +567,9 @@ def _launch(args: argparse.Namespace) -> int:
         key_file=args.key_file,
         faults=args.faults,
         netns=args.netns,
+        access=args.access,
+        secrets_dir=args.secrets,
+        tls=args.tls,
     )
     m = json.loads((folder / "metrics.json").read_text(encoding="utf-8"))
     _summary(m, folder)
@@ -510,27 +581,43 @@ def _compose(args: argparse.Namespace) -> int:
 
     from fcswarm.compose import compose
 
-    folder = compose(_load(args), args.out, Path.cwd())
+    if args.tls and not args.access:
+        raise FcswarmError("--tls needs access control (drop --no-acl)")
+    folder = compose(_load(args), args.out, Path.cwd(), access=args.access, tls=args.tls)
     compose_file = folder / "docker-compose.yml"
     print(f"wrote {compose_file}; run 'docker compose up' there, then 'fcswarm collect {folder}'")
     return 0
 
 
 def _keys(args: argparse.Namespace) -> int:
+    import re
     from pathlib import Path
 
     from fcswarm.wire import new_key, write_key
 
     folder = Path(args.out)
     path = folder / "swarm.key"
-    if path.exists():
-        raise FcswarmError(f"{path}: already exists; refusing to overwrite a swarm key")
+    if args.tls and not args.scenario:
+        raise FcswarmError("--tls: certificates are made per process; name the run's --scenario")
+    scenario = load(args.scenario, args.overrides) if args.scenario else None  # before writing anything
+    if path.exists() and not args.force:
+        raise FcswarmError(f"{path}: already exists; refusing to overwrite a swarm key (use --force)")
+    written = [path]
+    if scenario is not None:
+        from fcswarm.acl import processes
+        from fcswarm.credentials import DEFAULT_HOSTS, write_folder
+
+        hosts = tuple(args.host) or DEFAULT_HOSTS
+        bad = [h for h in hosts if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9.\-:]*", h)]
+        if bad:
+            raise FcswarmError(f"--host {bad[0]!r}: expected a host name or an IP address")
+        written += write_folder(folder, processes(scenario), args.tls, hosts, args.force)
     try:
         folder.mkdir(parents=True, exist_ok=True, mode=0o700)
         write_key(path, new_key())
     except OSError as exc:
         raise FcswarmError(f"{path}: cannot write the key: {exc.strerror or exc}") from None
-    print(f"wrote {path}")
+    print(f"wrote {path}" if len(written) == 1 else f"wrote {len(written)} files into {folder}")
     return 0
 
 
@@ -544,13 +631,26 @@ def _router(args: argparse.Namespace) -> int:
     listen = [e for item in args.listen for e in item.split(",") if e] or ["tcp/127.0.0.1:7447"]
     if args.swarm is not None and not valid_swarm_name(args.swarm):
         raise FcswarmError(f"--swarm {args.swarm!r}: use 1-64 letters, digits, '-' or '_'")
+    entries: list[str] = []
+    if not args.no_acl:
+        from fcswarm.acl import access_control
+        from fcswarm.credentials import router_entries
+
+        if not (args.scenario and args.secrets and args.swarm):
+            raise FcswarmError(
+                "router: access control needs --scenario, --swarm and --secrets DIR (or --no-acl to run open)"
+            )
+        acl = access_control(load(args.scenario), args.swarm, cert_names=args.tls)
+        entries = [*router_entries(args.secrets, tls=args.tls), f"access_control:{json.dumps(acl)}"]
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    with bus.open_session(bus.config(listen, [], mode="router")) as session:
+    with bus.open_session(bus.config(listen, [], mode="router", entries=entries)) as session:
         token = session.liveliness().declare_token(Keys(args.swarm).alive("router")) if args.swarm else None
+        access = "open, no ACL" if args.no_acl else f"ACL of {args.scenario}" + (", mTLS" if args.tls else "")
         print(
-            f"fcswarm router listening on {', '.join(listen)} for swarm {args.swarm or '(any)'}", flush=True
+            f"fcswarm router listening on {', '.join(listen)} for swarm {args.swarm or '(any)'} ({access})",
+            flush=True,
         )
         stop.wait()
         if token is not None:
@@ -589,7 +689,7 @@ def _status(args: argparse.Namespace) -> int:
 
     from fcswarm.monitor import status
 
-    return status(Path(args.run_dir), args.connect, args.once, args.timeout)
+    return status(Path(args.run_dir), args.connect, args.once, args.timeout, login=args.credentials)
 
 
 def _estop(args: argparse.Namespace) -> int:
@@ -597,7 +697,9 @@ def _estop(args: argparse.Namespace) -> int:
 
     from fcswarm.monitor import estop
 
-    return estop(Path(args.run_dir), args.reason, args.connect, args.key_file, args.timeout)
+    return estop(
+        Path(args.run_dir), args.reason, args.connect, args.key_file, args.timeout, login=args.credentials
+    )
 
 
 def _collect(args: argparse.Namespace) -> int:
@@ -642,6 +744,7 @@ def _process(args: argparse.Namespace) -> int:
         zenoh_cfg=tuple(args.cfg),
         key_file=args.key_file,
         faults=args.faults,
+        credentials=args.credentials,
     )
     if args.scenario == "swarm:":  # a late joiner: take the resolved scenario from the running swarm
         from fcswarm.node import fetch_scenario

@@ -37,6 +37,8 @@ class Plan:
     links: frozenset[frozenset[str]]
     """Pairs of processes that exchange data (and, in the mesh profile, hold a link)."""
     profile: str = "mesh"
+    scheme: str = "tcp"
+    """Link protocol of every endpoint: ``tcp`` or ``tls`` (mutual TLS, router profile)."""
     hosts: dict[str, str] | None = None
     """Each process's address (default 127.0.0.1; ``fcswarm launch --netns`` gives each its own)."""
 
@@ -58,7 +60,7 @@ class Plan:
         return [p for p in self.peers(name) if self.processes.index(p) > rank]
 
     def endpoint(self, name: str) -> str:
-        return bus.endpoint(self.ports[name], (self.hosts or {}).get(name, "127.0.0.1"))
+        return bus.endpoint(self.ports[name], (self.hosts or {}).get(name, "127.0.0.1"), self.scheme)
 
 
 def write_plan(folder: Path, plan: Plan, swarm: str, clock: str) -> None:
@@ -90,7 +92,7 @@ def read_plan(folder: Path) -> dict[str, Any]:
     return dict(plan)
 
 
-def make_plan(s: Scenario, monitored: bool = True, profile: str = "mesh") -> Plan:
+def make_plan(s: Scenario, monitored: bool = True, profile: str = "mesh", tls: bool = False) -> Plan:
     """The processes and links for scenario ``s``; ports are picked free now on 127.0.0.1."""
     for a in s.agents:
         if a.id > 250:
@@ -115,7 +117,7 @@ def make_plan(s: Scenario, monitored: bool = True, profile: str = "mesh") -> Pla
         links |= {frozenset((LAUNCHER, p)) for p in processes if p != LAUNCHER}
     listening = [p for p in processes if profile == "mesh" or p == ROUTER]
     ports = dict(zip(listening, bus.free_ports(len(listening)), strict=True))
-    return Plan(tuple(processes), ports, frozenset(links), profile)
+    return Plan(tuple(processes), ports, frozenset(links), profile, scheme="tls" if tls else "tcp")
 
 
 def command(
@@ -127,11 +129,19 @@ def command(
     clock: str,
     key_file: Path | None = None,
     faults: Path | None = None,
+    secrets: Path | None = None,
 ) -> list[str]:
     """The command line that starts process ``name`` of the plan (``scenario``: a file, or "swarm:" to
-    fetch the one the running swarm serves; ``key_file``: sign with this swarm key)."""
+    fetch the one the running swarm serves; ``key_file``: sign with this swarm key; ``secrets``: a
+    credentials folder, :mod:`fcswarm.credentials`, whose ``NAME.json`` the process uses and from which
+    the router takes its password dictionary and enforces the graph's ACL)."""
     if name == ROUTER:
-        return [sys.executable, "-m", "fcswarm", "router", "-l", plan.endpoint(ROUTER), "--swarm", swarm]
+        args = [sys.executable, "-m", "fcswarm", "router", "-l", plan.endpoint(ROUTER), "--swarm", swarm]
+        if secrets is None:
+            return [*args, "--no-acl"]
+        return [*args, "--scenario", str(scenario), "--secrets", str(secrets)] + (
+            ["--tls"] if plan.scheme == "tls" else []
+        )
     if name == WORLD:
         role = ["world"]
     elif name == PLANNER:
@@ -154,4 +164,6 @@ def command(
         args += ["--key-file", str(key_file)]
     if faults is not None and role[0] == "agent":
         args += ["--faults", str(faults)]
+    if secrets is not None:
+        args += ["--credentials", str(secrets / f"{name}.json")]
     return args
