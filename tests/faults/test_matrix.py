@@ -23,10 +23,12 @@ from typing import Any
 import numpy as np
 import pytest
 
+from agent.protocol import SwarmOperator, scaled_offsets
 from fcswarm.launch import launch
 from fcswarm.metrics import contacts
 from fcswarm.node import read_records
 from fcswarm.scenario import load
+from fcswarm.topology import Topology
 
 pytestmark = pytest.mark.slow
 
@@ -57,7 +59,9 @@ class Outcome:
         return next((t for t, m in self.modes[agent] if t >= after - 1e-9 and m in modes), None)
 
     def error_after(self, t0: float) -> float:
-        """max over agents of |xi| from t0 to the end."""
+        """max over agents of |xi| from t0 to the end: the true errors of eqs. (3)-(4), over every
+        in-neighbour, from the recorded positions (an agent's own xi in a degraded mode covers only the
+        neighbours it still hears)."""
         return float(np.linalg.norm(self.xi[self.t >= t0], axis=2).max())
 
 
@@ -86,6 +90,7 @@ def _run(row: Row, tmp_path: Path) -> Outcome:
         modes[a.name] = [(r["k"] * dt, r["mode"]) for r in records if "k" in r]
         tables[a.name] = [r["health"] for r in records if "health" in r]
     tr = np.load(folder / "trajectory.npz")
+    xi = _true_errors(s, tr)
     count_from = s.controller.T if row.scenario == "paper-sim" else 0.0
     hits = contacts(s, tr["p"][tr["t"] >= count_from - 1e-9])
     faults_json = folder / "faults.json"
@@ -96,10 +101,27 @@ def _run(row: Row, tmp_path: Path) -> Outcome:
         json.loads(faults_json.read_text()) if faults_json.exists() else [],
         modes,
         tables,
-        tr["xi"],
+        xi,
         tr["t"],
         hits[0] + hits[1],
     )
+
+
+def _true_errors(s: Any, tr: Any) -> np.ndarray:
+    """xi (K, N, 3) of eqs. (3)-(4) over the whole graph, from the positions the world recorded."""
+    topo = Topology.from_scenario(s)
+    assert list(topo.names) == [str(n) for n in tr["names"]]
+    op = SwarmOperator(topo)
+    offsets = np.zeros((len(topo.names) + 1, 3))
+    for a in s.agents:
+        if a.offset is not None:
+            offsets[topo.names.index(a.name)] = a.offset
+    zero = np.zeros((len(topo.names) + 1, 3))
+    out = np.empty_like(tr["p"])
+    for k in range(len(tr["t"])):
+        p = np.vstack([tr["p"][k], tr["p_v"][k]])
+        out[k] = op.errors(p, zero, scaled_offsets(offsets, tr["scale"][k]))[0]
+    return out
 
 
 def _no_collision(o: Outcome) -> None:
