@@ -11,7 +11,10 @@ Each tick k of the lockstep clock:
    u_i to its body.
 
 The window of the fixed-time law re-arms, for a leader, whenever s changes (its offsets jump). A follower
-has no offsets and never re-arms. The agent cannot tell a simulated body from a Crazyflie.
+has no offsets and does not re-arm for s. Any agent re-arms its own window when it joins late (a restart)
+or its body samples resume after a gap of more than LATE_JOIN (a freeze, or a stalled machine): it has
+then fallen behind and converges again within the window. The agent cannot tell a simulated body from a
+Crazyflie.
 """
 
 from __future__ import annotations
@@ -187,7 +190,9 @@ def run(node: Node, name: str) -> int:
             continue
         hold = None
         use = [names[j] for j in live]
-        used = [_extrapolated(ref, t) if n == VIRTUAL_LEADER else states[n] for n in use]
+        received = [ref if n == VIRTUAL_LEADER else states[n] for n in use]
+        age_s = [t - x.t for x in received]  # of what arrived, before the reference is extrapolated
+        used = [_extrapolated(x, t) if n == VIRTUAL_LEADER else x for n, x in zip(use, received, strict=True)]
         p_nb = np.array([x.p for x in used])
         v_nb = np.array([x.v for x in used])
         a_nb = np.array([x.a for x in used])
@@ -200,7 +205,7 @@ def run(node: Node, name: str) -> int:
         xi, zeta = local_errors(body.p, body.v, p_nb, v_nb, w, delta, delta_dot)
         k1, k2 = schedule.gains(t, t0, rearmed)
         if wall:  # the neighbours' information is this old on top of the tick: clip for it
-            age = float(np.mean([t - x.t for x in used]))
+            age = float(np.mean(age_s))
             latency += min(1.0, dt / LATENCY_TAU) * (age - latency)
             k1, k2 = delay_clip(k1, k2, dt, latency)
         mode = "normal" if len(live) == len(names) else "degraded"
@@ -208,7 +213,7 @@ def run(node: Node, name: str) -> int:
         cmd_key = keys.agent_command(name)
         node.publish(cmd_key, node.encoder.command(cmd_key, t, u, node.encoder.sysid))
         last_error = float(np.linalg.norm(xi))
-        ages = [round((t - x.t) / dt) for x in used]
+        ages = [round(a / dt) for a in age_s]
         node.records.write(
             {"k": k, "xi": xi.tolist(), "zeta": zeta.tolist(), "u": u.tolist(), "age": ages, "mode": mode}
         )
@@ -257,7 +262,9 @@ def _next_body_sample(node: Node, body_key: str, previous: int, report: Any) -> 
     ):
         if node.stop.is_set() or time.monotonic() - start > TIMEOUT:
             return False
-        if not said and previous >= 0:
+        if previous < 0:
+            continue  # start-up: no body sample yet
+        if not said:
             node.log.warning("the body has been silent for %.1f s: lost; not commanding", lost)
             node.records.write({"event": "body-lost", "after_tick": previous})
             said = True

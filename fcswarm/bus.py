@@ -143,7 +143,13 @@ class Mailbox:
         return round(t / self.dt)
 
     def handler(
-        self, key: str, kind: str, multi: bool = False, source: str | None = None, injector: Any = None
+        self,
+        key: str,
+        kind: str,
+        multi: bool = False,
+        source: str | None = None,
+        injector: Any = None,
+        sender: int | None = None,
     ) -> Callable[[zenoh.Sample], None]:
         """A callback for ``key``: decode, then store by tick (``multi``: several frames per tick, e.g.
         one per beam, kept as a list). With an ``injector`` (fault injection), samples from ``source`` may
@@ -157,6 +163,10 @@ class Mailbox:
                 mark = self.decoder.mark(key)
                 decoded = self.decoder.decode(key, kind, frame)
                 if decoded is None:
+                    return
+                if sender is not None and decoded.sysid != sender:  # not from this key's process
+                    self.decoder.forget(key, mark)
+                    self.decoder.dropped["wrong sender"] += 1
                     return
                 verdict = injector.verdict(source, decoded.t) if injector and source else 0.0
                 if verdict is None:  # an injected loss: as if the frame never arrived

@@ -257,7 +257,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Connect to the processes of a running swarm (from its run folder's plan.json) and show "
         "each agent's link table: per in-neighbour its state (live, stale, lost), sample age, rate, loss "
         "from sequence gaps, last sequence number and heartbeat age, plus the agent's mode and alarms. "
-        "Redrawn every second until Ctrl-C or the swarm has gone. Exit 0 if every link is live.",
+        "Redrawn every second until Ctrl-C or the swarm has gone; with --once, exit 0 if every link is live.",
     )
     p.add_argument("run_dir", help="the run folder of a running 'fcswarm launch' or 'fcswarm plan' run")
     p.add_argument(

@@ -181,9 +181,9 @@ def _valid_secret(text: str) -> bool:
 
 def _write(path: Path, text: str) -> None:
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    os.fchmod(fd, 0o600)  # before a byte is written, also when the file existed (--force)
     with os.fdopen(fd, "w", encoding="utf-8") as f:
         f.write(text)
-    os.chmod(path, 0o600)  # also when the file existed (--force)
 
 
 # -- certificates (cryptography is imported lazily: only 'fcswarm keys --tls' needs it) -------------

@@ -110,6 +110,7 @@ def load_faults(path: str, s: Scenario) -> tuple[Fault, ...]:
         raise ScenarioError(f"{path}: {exc}") from None
     names = {a.name for a in s.agents} | {VIRTUAL_LEADER}
     edges = {(src, dst) for src, dst, _ in s.directed_edges()}
+    faulted: set[str] = set()
     for k, f in enumerate(faults):
         where = f"{path}: faults[{k}] ({f.kind})"
         for end in (f.src, f.dst, *f.group):
@@ -121,6 +122,15 @@ def load_faults(path: str, s: Scenario) -> tuple[Fault, ...]:
             raise ScenarioError(f"{where}: only a partition takes a group")
         if f.restart != math.inf and (f.kind != "kill" or f.restart <= f.start):
             raise ScenarioError(f"{where}: restart needs kind 'kill' and restart > start")
+        if f.restart != math.inf and f.process in ("planner", "world"):
+            raise ScenarioError(
+                f"{where}: only an agent can be restarted (a new planner or world would start from the "
+                "scenario's initial state, not the swarm's)"
+            )
+        if f.kind in ("kill", "freeze") and f.process in faulted:
+            raise ScenarioError(f"{where}: {f.process} already has a kill or freeze fault; one per process")
+        if f.kind in ("kill", "freeze"):
+            faulted.add(str(f.process))
         if f.kind in ("drop-edge", "cut") and (f.src is None or f.dst is None):
             raise ScenarioError(f"{where}: a dropped edge or a cut link needs both src and dst")
         if f.kind == "cut" and (

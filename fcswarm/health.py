@@ -72,6 +72,37 @@ def table(name: str, t: float, mode: str, rows: list[LinkRow], alarms: list[str]
     }
 
 
+_NUMBER = (int, float)
+_ROW = {
+    "source": (str,),
+    "seq": (int, type(None)),
+    "received": (int,),
+    "lost": (int,),
+    "age": (*_NUMBER, type(None)),
+    "rate": _NUMBER,
+    "heartbeat_age": (*_NUMBER, type(None)),
+    "alive": (bool,),
+    "state": (str,),
+    "loss": _NUMBER,
+}
+
+
+def valid_table(table: Any) -> bool:
+    """Whether a received record has the shape :func:`table` gives (tables travel unsigned: a malformed
+    or hostile one is dropped, never shown)."""
+    if not isinstance(table, dict):
+        return False
+    head = {"agent": (str,), "t": _NUMBER, "mode": (str,), "alarms": (list,), "links": (list,)}
+    if any(not isinstance(table.get(k), types) for k, types in head.items()):
+        return False
+    if not all(isinstance(a, str) for a in table["alarms"]):
+        return False
+    return all(
+        isinstance(r, dict) and all(isinstance(r.get(k), types) for k, types in _ROW.items())
+        for r in table["links"]
+    )
+
+
 def format_tables(tables: dict[str, dict[str, Any]], now: float | None = None) -> str:
     """A terminal table of every agent's links: one line per (receiver, source) link."""
     head = f"{'agent':<8} {'mode':<12} {'from':<6} {'state':<6} {'age ms':>7} {'rate Hz':>8} "

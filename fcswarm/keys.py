@@ -16,7 +16,7 @@ key                                    payload                                  
 ``world/tick``                         FCSWARM_TICK (lockstep clock)               world
 ``<process>/heartbeat``                HEARTBEAT at 1 Hz                           every process
 ``alive/<process>``                    liveliness token                            every process
-``estop``                              COMMAND_LONG DO_FLIGHTTERMINATION           operator / any
+``estop``                              COMMAND_LONG DO_FLIGHTTERMINATION           operator (launcher)
 ``scenario``                           msgpack: the resolved scenario (queryable)  launcher / planner
 =====================================  ==========================================  =================
 """

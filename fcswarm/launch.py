@@ -41,7 +41,7 @@ from fcswarm.runfolder import new_folder, write_json, write_run
 from fcswarm.scenario import Scenario, to_toml
 from fcswarm.topology import analyse
 from fcswarm.trajectory import Trajectory
-from fcswarm.wire import ESTOP_REASONS, Decoder, load_key, new_key, write_key
+from fcswarm.wire import ESTOP_REASONS, Decoder, load_key, new_key, swarm_tag, write_key
 
 START_TIMEOUT = 60.0
 STOP_GRACE = 10.0
@@ -136,12 +136,14 @@ def launch(
     stopped: list[Any] = []
 
     def on_estop(sample: zenoh.Sample) -> None:
-        stop = decoder.decode(keys.estop, "estop", sample.payload.to_bytes())
-        if stop is not None and not stopped:
+        with cond:  # one decoder, two callback threads
+            stop = decoder.decode(keys.estop, "estop", sample.payload.to_bytes())
+        if stop is not None and stop.swarm == swarm_tag(keys.estop) and not stopped:
             stopped.append({"t": max(last_tick[0], 0) * s.bodies.dt, "reason": ESTOP_REASONS[stop.reason]})
 
     def on_tick(sample: zenoh.Sample) -> None:
-        tick = decoder.decode(keys.tick, "tick", sample.payload.to_bytes())
+        with cond:
+            tick = decoder.decode(keys.tick, "tick", sample.payload.to_bytes())
         if tick is not None:
             last_tick[0] = tick.tick
 
@@ -181,10 +183,10 @@ def launch(
             spaces.close()
         raise
     with session:
-        session.liveliness().declare_subscriber(keys.alive_all, on_token, history=True)
-        session.declare_subscriber(keys.tick, on_tick)
-        session.declare_subscriber(keys.estop, on_estop)
         try:
+            session.liveliness().declare_subscriber(keys.alive_all, on_token, history=True)
+            session.declare_subscriber(keys.tick, on_tick)
+            session.declare_subscriber(keys.estop, on_estop)
             for name in plan.processes:
                 if name not in (LAUNCHER, *children):
                     spawn(name)

@@ -162,7 +162,7 @@ def command(
     args += ["--run-dir", str(run_dir), "--clock", clock]
     if key_file is not None:
         args += ["--key-file", str(key_file)]
-    if faults is not None and role[0] == "agent":
+    if faults is not None and role[0] in ("agent", "planner"):
         args += ["--faults", str(faults)]
     if secrets is not None:
         args += ["--credentials", str(secrets / f"{name}.json")]

@@ -23,7 +23,7 @@ import zenoh
 from fcswarm import bus
 from fcswarm.credentials import load as load_credentials
 from fcswarm.errors import FcswarmError
-from fcswarm.health import format_tables
+from fcswarm.health import format_tables, valid_table
 from fcswarm.keys import Keys
 from fcswarm.mesh import LAUNCHER, LAUNCHER_SYSID, ROUTER, read_plan
 from fcswarm.wire import ESTOP_REASONS, Encoder, load_key
@@ -74,9 +74,11 @@ class Watch:
     def _on_table(self, sample: zenoh.Sample) -> None:
         try:
             table = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
-            name = str(table["agent"])
-        except (ValueError, KeyError, TypeError, msgpack.UnpackException):
+        except (ValueError, TypeError, msgpack.UnpackException):
+            return  # not msgpack
+        if not valid_table(table):
             return  # not a health table
+        name = table["agent"]
         with self.cond:
             self.tables[name] = table
             self.cond.notify_all()

@@ -41,6 +41,19 @@ def available() -> str | None:
     return None
 
 
+def _free_tag() -> int:
+    """A run tag (20..219) whose hub namespace does not exist yet, starting from one drawn from the pid
+    (another run's, or one a killed launcher left, is never reused)."""
+    listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+    taken = {line.split()[0] for line in listed.splitlines() if line.strip()}
+    start = os.getpid() % 200
+    for k in range(200):
+        tag = (start + k) % 200 + 20
+        if f"fcs{tag}-hub" not in taken:
+            return tag
+    raise FcswarmError("--netns: every namespace tag fcs20..fcs219 is in use (ip netns list)")
+
+
 def _ip(*args: str, ns: str | None = None) -> None:
     cmd = ["ip", *(["-n", ns] if ns else []), *args]
     r = subprocess.run(cmd, capture_output=True, text=True)
@@ -54,7 +67,7 @@ class Namespaces:
     def __init__(self, processes: Sequence[str], outside: str, tag: int | None = None) -> None:
         """The layout for ``processes`` (each gets a namespace; ``outside``, the launcher, stays in the
         current one); :meth:`open` makes it."""
-        self.tag = (os.getpid() % 200) + 20 if tag is None else tag
+        self.tag = _free_tag() if tag is None else tag
         self.hub = f"fcs{self.tag}-hub"
         self.names = {p: f"fcs{self.tag}-{k}" for k, p in enumerate(p for p in processes if p != outside)}
         self.hosts = {p: f"10.213.{self.tag}.{k + 1}" for k, p in enumerate(self.names)}
@@ -62,6 +75,7 @@ class Namespaces:
         self._cuts: set[frozenset[str]] = set()
         self._made: list[str] = []
         self._outer = f"fcs{self.tag}o"
+        self._outer_made = False
 
     def open(self) -> None:
         """Make the namespaces, the bridge and the veth pairs; on any failure remove what was made."""
@@ -89,6 +103,7 @@ class Namespaces:
             _ip("link", "set", f"p{k}", "master", "br0", ns=self.hub)
             _ip("link", "set", f"p{k}", "up", ns=self.hub)
         _ip("link", "add", self._outer, "type", "veth", "peer", "name", "up0", "netns", self.hub)
+        self._outer_made = True
         outside = next(p for p in self.hosts if p not in self.names)
         _ip("addr", "add", f"{self.hosts[outside]}/24", "dev", self._outer)
         _ip("link", "set", self._outer, "up")
@@ -114,7 +129,9 @@ class Namespaces:
 
     def close(self) -> None:
         """Delete every namespace made (and with them their interfaces and routes)."""
-        subprocess.run(["ip", "link", "del", self._outer], capture_output=True)
+        if self._outer_made:  # only our own: another run may use the same name
+            subprocess.run(["ip", "link", "del", self._outer], capture_output=True)
+            self._outer_made = False
         for ns in reversed(self._made):
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
         self._made.clear()

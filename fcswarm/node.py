@@ -10,6 +10,7 @@ every path.
 
 from __future__ import annotations
 
+import hmac
 import logging
 import signal
 import threading
@@ -27,9 +28,10 @@ from fcswarm.credentials import load as load_credentials
 from fcswarm.errors import FcswarmError
 from fcswarm.faults import Injector, load_faults
 from fcswarm.health import LinkRow, link_state
-from fcswarm.keys import Keys
-from fcswarm.scenario import Scenario, load, to_toml
-from fcswarm.wire import ESTOP_REASONS, Decoder, Encoder, Estop, load_key
+from fcswarm.keys import PLANNER, WORLD, Keys
+from fcswarm.mesh import PLANNER_SYSID, WORLD_SYSID
+from fcswarm.scenario import VIRTUAL_LEADER, Scenario, load, to_toml
+from fcswarm.wire import ESTOP_REASONS, Decoder, Encoder, Estop, load_key, seal, swarm_tag
 
 
 @dataclass(frozen=True)
@@ -121,6 +123,7 @@ class Node:
         self.stop = threading.Event()
         self.session: zenoh.Session | None = None
         self._alive: set[str] = set()
+        self._gone: set[str] = set()
         self._alive_cond = threading.Condition()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscribers: list[Any] = []
@@ -137,7 +140,7 @@ class Node:
             self.records = Records(options.run_dir / "records" / f"{name}.msgpack")
         except OSError as exc:
             raise FcswarmError(f"{options.run_dir}: cannot write records: {exc.strerror or exc}") from None
-        receiver = name.removeprefix("agent-")
+        receiver = VIRTUAL_LEADER if name == PLANNER else name.removeprefix("agent-")
         self.injector = Injector(
             load_faults(options.faults, self.scenario) if options.faults else (), receiver
         )
@@ -161,15 +164,10 @@ class Node:
     def _on_estop(self, sample: zenoh.Sample) -> None:
         with self.mail.cond:
             stop = self.decoder.decode(self.keys.estop, "estop", sample.payload.to_bytes())
-        if stop is None or self.estop is not None:
-            return  # unsigned, forged or replayed frames are dropped (and counted) by the decoder
+        if stop is None or self.estop is not None or stop.swarm != swarm_tag(self.keys.estop):
+            return  # unsigned, forged, replayed or another run's frames are dropped
         self.estop = stop
-        self.log.warning(
-            "emergency stop (%s) from system %d at t = %.2f s",
-            ESTOP_REASONS[stop.reason],
-            stop.sysid,
-            stop.t,
-        )
+        self.log.warning("emergency stop (%s) from system %d", ESTOP_REASONS[stop.reason], stop.sysid)
         self.records.write({"estop": {"t": stop.t, "reason": ESTOP_REASONS[stop.reason], "by": stop.sysid}})
         self.halt()
 
@@ -178,8 +176,10 @@ class Node:
         self._subscribers.append(
             self.session.liveliness().declare_subscriber(self.keys.alive_all, self._on_token, history=True)
         )
+        toml = to_toml(self.scenario)
         served = msgpack.packb(
-            {"name": self.scenario.name, "toml": to_toml(self.scenario)}, use_bin_type=True
+            {"name": self.scenario.name, "toml": toml, "mac": seal(self.encoder.secret, toml)},
+            use_bin_type=True,
         )
         self._subscribers.append(
             self.session.declare_queryable(
@@ -191,22 +191,39 @@ class Node:
 
     def close(self) -> None:
         try:
-            self.records.close()
-        finally:
-            if self.session is not None:
+            if self.session is not None:  # first: no callback can write records after this
                 self.session.close()  # type: ignore[no-untyped-call]
                 self.session = None
+        finally:
+            self.records.close()
 
     def _on_token(self, sample: zenoh.Sample) -> None:
         name = str(sample.key_expr).rsplit("/", 1)[-1]
+        back = False
         with self._alive_cond:
             if sample.kind == zenoh.SampleKind.PUT:
+                back = name in self._gone
                 self._alive.add(name)
+                self._gone.discard(name)
             else:
                 self._alive.discard(name)
+                self._gone.add(name)
             self._alive_cond.notify_all()
         with self.mail.cond:
+            sysid = self._sysid_of(name) if back else None
+            if sysid is not None:  # restarted (or reconnected): its sequence numbers start afresh
+                self.decoder.restart(sysid)
             self.mail.cond.notify_all()
+
+    def _sysid_of(self, process: str) -> int | None:
+        if process == PLANNER:
+            return PLANNER_SYSID
+        if process == WORLD:
+            return WORLD_SYSID
+        try:
+            return self.scenario.agent(process.removeprefix("agent-")).id
+        except KeyError:
+            return None
 
     def is_alive(self, name: str) -> bool:
         with self._alive_cond:
@@ -238,9 +255,16 @@ class Node:
     # -- pub/sub -----------------------------------------------------------------------------------
 
     def subscribe(self, key: str, kind: str, multi: bool = False, source: str | None = None) -> None:
-        """Subscribe to ``key``; ``source`` names the graph node it comes from, for fault injection."""
+        """Subscribe to ``key``; ``source`` names the graph node it comes from (for fault injection, and
+        a frame on it must carry that node's system id: a signed frame replayed onto another agent's key
+        is dropped)."""
         assert self.session is not None
-        handler = self.mail.handler(key, kind, multi, source, self.injector)
+        sender = None
+        if source == VIRTUAL_LEADER:
+            sender = PLANNER_SYSID
+        elif source is not None:
+            sender = self.scenario.agent(source).id
+        handler = self.mail.handler(key, kind, multi, source, self.injector, sender)
         self._subscribers.append(self.session.declare_subscriber(key, handler))
 
     def publish(self, key: str, frame: bytes) -> None:
@@ -337,6 +361,7 @@ def fetch_scenario(options: NodeOptions, timeout: float = 30.0) -> str:
     """The resolved scenario that the processes of ``options.swarm`` serve (msgpack on the ``scenario``
     key), for a process that joins late; returns its TOML text."""
     keys = Keys(options.swarm)
+    secret = load_key(options.key_file)
     conf = options.session_config()
     deadline = time.monotonic() + timeout
     with bus.open_session(conf) as session:
@@ -345,9 +370,12 @@ def fetch_scenario(options: NodeOptions, timeout: float = 30.0) -> str:
                 if reply.ok is None:
                     continue
                 try:
-                    return str(msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)["toml"])
-                except (ValueError, KeyError, TypeError, msgpack.UnpackException):
+                    record = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
+                    toml, mac = str(record["toml"]), str(record.get("mac", ""))
+                except (ValueError, KeyError, TypeError, AttributeError, msgpack.UnpackException):
                     continue  # not a scenario record: ask again
+                if secret is None or hmac.compare_digest(mac, seal(secret, toml)):
+                    return toml  # signed runs take only a scenario sealed with the swarm key
             time.sleep(0.1)
     raise FcswarmError(f"no process of swarm {options.swarm!r} served its scenario within {timeout:g} s")
 

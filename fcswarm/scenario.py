@@ -293,8 +293,7 @@ class Safety:
     """Limits every agent applies in every mode (normal, degraded, hold), on top of ``controller.u_max``
     and ``controller.v_max``: outside the ``geofence`` box (corners ``geofence_min``/``geofence_max``, ENU
     [m]; none by default) an agent brakes back towards the nearest point inside; closer than
-    ``min_separation`` [m] to a neighbour it hears (or, in the world, to any body) raises a separation
-    alarm (0: off)."""
+    ``min_separation`` [m] to a neighbour it hears raises a separation alarm (0: off)."""
 
     geofence_min: Vec3 | None = None
     geofence_max: Vec3 | None = None

@@ -21,10 +21,12 @@ with a far-future timestamp would lock a stream out (research/mavlink.md §2.4).
 from __future__ import annotations
 
 import hashlib
+import hmac
 import math
 import os
 import secrets
 import time
+import zlib
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
@@ -47,8 +49,17 @@ def new_key() -> bytes:
 def write_key(path: Any, key: bytes) -> None:
     """Write a key file (64 hex digits) readable by its owner only."""
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    os.fchmod(fd, 0o600)  # also when the file existed
     with os.fdopen(fd, "w") as f:
         f.write(key.hex() + "\n")
+
+
+def seal(secret: bytes | None, text: str) -> str:
+    """An HMAC-SHA256 of ``text`` with the swarm key ("" without a key): what a process serving the
+    scenario attaches, so a late joiner can tell the swarm's scenario from a forged one."""
+    if secret is None:
+        return ""
+    return hmac.new(secret, text.encode("utf-8"), hashlib.sha256).hexdigest()
 
 
 def load_key(path: str | None = None) -> bytes | None:
@@ -184,6 +195,13 @@ class Estop:
     t: float
     reason: int
     sysid: int
+    swarm: int = 0
+    """:func:`swarm_tag` of the estop key it was sent on (a stop captured in one run stops no other)."""
+
+
+def swarm_tag(key: str) -> int:
+    """A 24-bit tag of a key (exact in a MAVLink float parameter)."""
+    return zlib.crc32(key.encode("utf-8")) & 0xFFFFFF
 
 
 ESTOP_REASONS = ("operator", "geofence", "separation", "watchdog")
@@ -269,9 +287,20 @@ class Encoder:
 
     def estop(self, key: str, t: float, reason: str = "operator") -> bytes:
         """COMMAND_LONG MAV_CMD_DO_FLIGHTTERMINATION: param1 = 1 (terminate), param2 = reason code,
-        param3 = mission time [s]."""
+        param3 = the sender's mission time [s] (0 when it does not know it, as for ``fcswarm estop``),
+        param4 = :func:`swarm_tag` of the key."""
         msg = mav.MAVLink_command_long_message(
-            0, 0, mav.MAV_CMD_DO_FLIGHTTERMINATION, 0, 1.0, ESTOP_REASONS.index(reason), t, 0, 0, 0, 0
+            0,
+            0,
+            mav.MAV_CMD_DO_FLIGHTTERMINATION,
+            0,
+            1.0,
+            ESTOP_REASONS.index(reason),
+            t,
+            swarm_tag(key),
+            0,
+            0,
+            0,
         )
         return self._pack(key, msg)
 
@@ -347,6 +376,7 @@ class Decoder:
     received: Counter[str] = field(default_factory=Counter)
     lost: Counter[str] = field(default_factory=Counter)
     _last_seq: dict[str, int] = field(default_factory=dict)
+    _sender: dict[str, int] = field(default_factory=dict)
     _mav: Any = None
 
     def __post_init__(self) -> None:
@@ -388,8 +418,15 @@ class Decoder:
         if last is not None:
             self.lost[key] += (seq - last - 1) % 256
         self._last_seq[key] = seq
+        self._sender[key] = msg.get_srcSystem()
         self.received[key] += 1
         return sample
+
+    def restart(self, sysid: int) -> None:
+        """Forget the sequence numbers of every key last heard from ``sysid``: that process has started
+        again, and its counters with it (its first frames are not a gap)."""
+        for key in [k for k, s in self._sender.items() if s == sysid]:
+            self._last_seq.pop(key, None)
 
     def mark(self, key: str) -> tuple[int | None, int, int]:
         """The counters of ``key`` (last sequence number, received, lost), for :meth:`forget`."""
@@ -463,10 +500,14 @@ def _convert(kind: str, m: Any) -> Any:
     if kind == "tick":
         return Tick(m.time_usec / 1e6, m.tick, sysid)
     if kind == "estop":
-        if m.command != mav.MAV_CMD_DO_FLIGHTTERMINATION or m.param1 < 0.5 or not _finite(m.param3):
+        if m.command != mav.MAV_CMD_DO_FLIGHTTERMINATION or not _finite(
+            m.param1, m.param2, m.param3, m.param4
+        ):
+            return None
+        if m.param1 < 0.5:
             return None
         reason = int(m.param2)
-        return Estop(float(m.param3), reason if 0 <= reason < len(ESTOP_REASONS) else 0, sysid)
+        return Estop(float(m.param3), reason if 0 <= reason < len(ESTOP_REASONS) else 0, sysid, int(m.param4))
     if kind == "heartbeat":
         return m
     raise KeyError(kind)

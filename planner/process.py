@@ -27,8 +27,8 @@ def run(node: Node) -> int:
     virtual = Planner(s) if s.goal is not None else ConstantVelocity.from_scenario(s.virtual_leader)
     leaders = [a.name for a in s.leaders]
     report_keys = {n: keys.leader_report(n) for n in leaders}
-    for key in report_keys.values():
-        node.subscribe(key, "leader_report")
+    for n, key in report_keys.items():
+        node.subscribe(key, "leader_report", source=n)
     node.announce()
     box, latest, tick_of = node.mail.by_tick, node.mail.latest, node.mail.tick_of
     ticks = round(s.run.duration / dt)

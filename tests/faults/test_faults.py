@@ -41,6 +41,15 @@ BAD_FAULTS = {
         '[[faults]]\nkind = "kill"\nprocess = "F1"\nstart = 5.0\nrestart = 3.0\n',
         "restart needs kind 'kill' and restart > start",
     ),
+    "restart of the planner": (
+        '[[faults]]\nkind = "kill"\nprocess = "planner"\nstart = 5.0\nrestart = 6.0\n',
+        "only an agent can be restarted",
+    ),
+    "two faults on one process": (
+        '[[faults]]\nkind = "kill"\nprocess = "F1"\nstart = 5.0\n\n'
+        '[[faults]]\nkind = "freeze"\nprocess = "F1"\nstart = 1.0\nend = 2.0\n',
+        "F1 already has a kill or freeze fault",
+    ),
     "partition of an unknown agent": (
         '[[faults]]\nkind = "partition"\ngroup = ["L1", "Q7"]\n',
         "unknown agent 'Q7'",

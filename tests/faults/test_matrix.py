@@ -75,6 +75,9 @@ class Row:
     overrides: tuple[str, ...] = ()
     recovered_from: float = 0.0
     """Max error after recovery is measured from this time."""
+    max_error: float | None = 0.1
+    """The errors re-converge: max error after recovery at most this [m] (``None``: not asked, e.g. when
+    the planner is gone and the team holds wherever it was)."""
 
 
 def _run(row: Row, tmp_path: Path) -> Outcome:
@@ -169,11 +172,13 @@ def _edge_breaks(start: float, anchors: tuple[str, ...], others: tuple[str, ...]
     return check
 
 
-def _lossy(mission: bool) -> Callable[[Outcome], str]:
+def _lossy(fraction: float, mission: bool) -> Callable[[Outcome], str]:
     def check(o: Outcome) -> str:
         _no_collision(o)
         if mission:
             _mission(o)
+        rows = [r for tabs in o.tables.values() if tabs for r in tabs[-1]["links"]]
+        assert abs(np.mean([r["loss"] for r in rows]) - fraction) < 0.05  # the tables see the loss
         return _loss_seen(o)
 
     return check
@@ -251,9 +256,9 @@ ROWS = [
         _drop("V", "L1", 10, 14),
         _edge_breaks(10, ("L1",), ("L2", "L3", "L4", "F1", "F2")),
     ),
-    Row("experiment1", "5 % loss everywhere", _loss(0.05), _lossy(True)),
-    Row("experiment1", "20 % loss everywhere", _loss(0.2), _lossy(True)),
-    Row("experiment1", "50 % loss everywhere", _loss(0.5), _lossy(False)),
+    Row("experiment1", "5 % loss everywhere", _loss(0.05), _lossy(0.05, True)),
+    Row("experiment1", "20 % loss everywhere", _loss(0.2), _lossy(0.2, True)),
+    Row("experiment1", "50 % loss everywhere", _loss(0.5), _lossy(0.5, False)),
     Row("experiment1", "50 ms delay, 10 ms jitter", DELAY, _delayed),
     Row("experiment1", "F1 killed at 10 s, restarted at 12 s", _kill("F1", 10, 12), _killed_and_back),
     Row(
@@ -262,6 +267,7 @@ ROWS = [
         _kill("planner", 12),
         _planner_killed(EXP1_LEADERS),
         overrides=("run.duration=20",),
+        max_error=None,
     ),
     Row("experiment1", "L2 frozen 12-14 s", _freeze("L2", 12, 14), _frozen),
     Row("paper-sim", "edge L2->L1 dropped 5-9 s (Assumption 1 kept)", _drop("L2", "L1", 5, 9), _edge_kept(5)),
@@ -271,10 +277,12 @@ ROWS = [
         _drop("V", "L1", 5, 9) + "\n" + _drop("V", "L5", 5, 9),
         _edge_breaks(5, ("L1", "L5"), ("L2", "L3", "F1")),
     ),
-    Row("paper-sim", "5 % loss everywhere", _loss(0.05), _lossy(True), recovered_from=12),
-    Row("paper-sim", "20 % loss everywhere", _loss(0.2), _lossy(True), recovered_from=12),
-    Row("paper-sim", "50 % loss everywhere", _loss(0.5), _lossy(False), recovered_from=12),
-    Row("paper-sim", "50 ms delay, 10 ms jitter", DELAY, _delayed, recovered_from=12),
+    Row("paper-sim", "5 % loss everywhere", _loss(0.05), _lossy(0.05, True), recovered_from=12),
+    Row("paper-sim", "20 % loss everywhere", _loss(0.2), _lossy(0.2, True), recovered_from=12),
+    Row(
+        "paper-sim", "50 % loss everywhere", _loss(0.5), _lossy(0.5, False), recovered_from=12, max_error=0.3
+    ),
+    Row("paper-sim", "50 ms delay, 10 ms jitter", DELAY, _delayed, recovered_from=12, max_error=0.3),
     Row(
         "paper-sim",
         "F3 killed at 5 s, restarted at 6 s",
@@ -282,7 +290,13 @@ ROWS = [
         _killed_and_back,
         recovered_from=12,
     ),
-    Row("paper-sim", "planner killed at 6 s", _kill("planner", 6), _planner_killed(PAPER_LEADERS)),
+    Row(
+        "paper-sim",
+        "planner killed at 6 s",
+        _kill("planner", 6),
+        _planner_killed(PAPER_LEADERS),
+        max_error=None,
+    ),
     Row("paper-sim", "L2 frozen 5-7 s", _freeze("L2", 5, 7), _frozen, recovered_from=13),
 ]
 
@@ -291,8 +305,13 @@ ROWS = [
 def test_fault_matrix_row(row, tmp_path):
     o = _run(row, tmp_path)
     detection = "-"
+    after = row.recovered_from or o.t[-1] - 2.0
     try:
         detection = row.check(o)
+        if row.max_error is not None:
+            assert o.error_after(after) <= row.max_error, (
+                f"errors did not re-converge below {row.max_error} m"
+            )
         verdict = "pass"
     except AssertionError:
         verdict = "FAIL"
@@ -300,7 +319,6 @@ def test_fault_matrix_row(row, tmp_path):
     finally:
         m = o.metrics
         goal = "-" if m["goal_reached"] is None else ("yes" if m["goal_reached"] else "no")
-        after = row.recovered_from or o.t[-1] - 2.0
         line = (
             f"MATRIX | {row.scenario} | {row.label} | {goal} | {o.collisions} | "
             f"{o.error_after(after):.3f} m | {detection} | {verdict}"

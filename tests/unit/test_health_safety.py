@@ -8,7 +8,7 @@ import pytest
 from agent.protocol import fence_command
 from fcswarm.errors import ScenarioError
 from fcswarm.faults import Fault, Injector
-from fcswarm.health import LinkRow, format_tables, link_state, table
+from fcswarm.health import LinkRow, format_tables, link_state, table, valid_table
 from fcswarm.scenario import Links, load
 
 LINKS = Links(stale_after=0.25, lost_after=1.0)
@@ -90,3 +90,17 @@ def test_fence_command_brakes_back_only_outside():
 def test_bad_safety_and_link_settings_name_the_entry(overrides, message):
     with pytest.raises(ScenarioError, match=message):
         load("experiment1", overrides)
+
+
+def test_only_well_formed_health_tables_are_shown():
+    good = table("L1", 3.0, "normal", [LinkRow("L2", 1, 2, 0, 0.0, 50.0, 0.1, True, "live")], [])
+    assert valid_table(good)
+    broken = [
+        None,
+        {**good, "t": "soon"},
+        {**good, "alarms": [3]},
+        {**good, "links": [{**good["links"][0], "age": "old"}]},
+        {**good, "links": [{k: v for k, v in good["links"][0].items() if k != "state"}]},
+        {k: v for k, v in good.items() if k != "mode"},
+    ]
+    assert not any(valid_table(b) for b in broken)

@@ -101,6 +101,7 @@ def _valid_frames() -> list[tuple[str, bytes]]:
         ("scale", enc.scale("k", 1.0, 10, [1, 1, 1], [0, 0, 0], "seek")),
         ("leader_report", enc.report("k", 1.0, 10, [1, 2, 3], {"front": 1.0}, 0.1)),
         ("tick", enc.tick("k", 1.0, 100)),
+        ("estop", enc.estop("k", 1.0, "geofence")),
     ]
 
 
@@ -113,6 +114,7 @@ KINDS = [
     "leader_report",
     "tick",
     "heartbeat",
+    "estop",
 ]
 
 
@@ -307,3 +309,58 @@ def test_listening_ports_are_distinct_and_below_the_ephemeral_range():
     ports = free_ports(64)
     assert len(set(ports)) == 64 and all(p in PORTS for p in ports)
     assert PORTS.stop <= 32768  # Linux hands out outgoing ports from 32768 up
+
+
+def test_estop_frames_carry_the_key_they_were_sent_on_and_never_raise():
+    from fcswarm.dialect import fcswarm_v20 as dialect
+    from fcswarm.wire import swarm_tag
+
+    enc, dec = Encoder(4), Decoder()
+    stop = dec.decode("fcswarm/a/estop", "estop", enc.estop("fcswarm/a/estop", 0.0))
+    assert stop.swarm == swarm_tag("fcswarm/a/estop") != swarm_tag("fcswarm/b/estop")
+    link = dialect.MAVLink(None, srcSystem=4, srcComponent=1)
+    for bad in (float("inf"), float("-inf"), float("nan")):
+        msg = dialect.MAVLink_command_long_message(
+            0, 0, dialect.MAV_CMD_DO_FLIGHTTERMINATION, 0, 1.0, bad, 0.0, 0.0, 0, 0, 0
+        )
+        assert dec.decode("e", "estop", bytes(msg.pack(link))) is None  # dropped, not raised
+
+
+def test_a_restarted_sender_starts_a_new_stream_not_a_gap():
+    dec = Decoder()
+    old = Encoder(5)
+    for k in range(40):
+        dec.decode("a", "agent_state", old.state("a", k * 0.01, [0, 0, 0], [0, 0, 0], [0, 0, 0]))
+    dec.restart(5)  # its liveliness token came back
+    new = Encoder(5)
+    dec.decode("a", "agent_state", new.state("a", 0.5, [0, 0, 0], [0, 0, 0], [0, 0, 0]))
+    assert dec.lost["a"] == 0
+    dec.restart(6)  # another sender's restart leaves this stream alone
+    dec.decode("a", "agent_state", new.state("a", 0.51, [0, 0, 0], [0, 0, 0], [0, 0, 0]))
+    dec.decode("a", "agent_state", new.state("a", 0.53, [0, 0, 0], [0, 0, 0], [0, 0, 0]))
+    assert dec.lost["a"] == 0
+    new.state("a", 0.52, [0, 0, 0], [0, 0, 0], [0, 0, 0])  # one frame never sent to the decoder
+    dec.decode("a", "agent_state", new.state("a", 0.54, [0, 0, 0], [0, 0, 0], [0, 0, 0]))
+    assert dec.lost["a"] == 1
+
+
+def test_a_sample_on_a_key_from_another_system_id_is_dropped():
+    from types import SimpleNamespace
+
+    from fcswarm.bus import Mailbox
+
+    box = Mailbox(Decoder(), 0.01)
+    handler = box.handler("fcswarm/s/agent/L3/state", "agent_state", source="L3", sender=3)
+
+    def sample(frame: bytes) -> SimpleNamespace:
+        return SimpleNamespace(
+            payload=SimpleNamespace(to_bytes=lambda: frame), key_expr="fcswarm/s/agent/L3/state"
+        )
+
+    l1, l3 = Encoder(1), Encoder(3)
+    handler(sample(l1.state("k", 0.01, [9, 9, 9], [0, 0, 0], [0, 0, 0])))  # L1's frame replayed as L3's
+    assert "fcswarm/s/agent/L3/state" not in box.latest
+    assert box.decoder.dropped["wrong sender"] == 1
+    handler(sample(l3.state("k", 0.02, [1, 2, 3], [0, 0, 0], [0, 0, 0])))
+    assert box.latest["fcswarm/s/agent/L3/state"].p.tolist() == [1, 2, 3]
+    assert box.decoder.lost["fcswarm/s/agent/L3/state"] == 0
