@@ -38,11 +38,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from fcswarm.keys import AGENT, PLANNER, WORLD, Keys
+from fcswarm.keys import AGENT, LAUNCHER, PLANNER, WORLD, Keys
 from fcswarm.scenario import VIRTUAL_LEADER, Scenario
-
-LAUNCHER = "launcher"
-"""The operator/monitor process (``fcswarm launch`` itself; :data:`fcswarm.mesh.LAUNCHER`)."""
 
 
 @dataclass(frozen=True)

@@ -19,10 +19,10 @@ from typing import Any
 from fcswarm import bus
 from fcswarm.errors import FcswarmError
 from fcswarm.keys import AGENT, PLANNER, WORLD
+from fcswarm.keys import LAUNCHER as LAUNCHER  # re-exported: the plan names its processes
+from fcswarm.keys import ROUTER as ROUTER
 from fcswarm.scenario import VIRTUAL_LEADER, Scenario
 
-LAUNCHER = "launcher"
-ROUTER = "router"
 PLANNER_SYSID = 251
 WORLD_SYSID = 252
 LAUNCHER_SYSID = 253

@@ -44,7 +44,7 @@ class Watch:
             connect = list(self.plan["endpoints"].values())
         if not connect:
             raise FcswarmError(f"{folder}: plan.json names no endpoints; give them with -e")
-        mode = "client" if self.plan["profile"] == "router" and not endpoints else "peer"
+        mode = "client" if self.plan["profile"] == "router" else "peer"  # -e names the router's endpoint
         # the router profile's ACL admits the operator as the launcher (fcswarm.acl)
         creds = Path(login) if login else folder / "secrets" / f"{LAUNCHER}.json"
         entries = load_credentials(creds).entries() if mode == "client" and (login or creds.exists()) else []
