@@ -580,7 +580,6 @@ def test_only_the_operator_can_stop_a_router_run_under_the_acl(tmp_path, fcswarm
     """'fcswarm status' and 'fcswarm estop' log in as the launcher (the run's secrets/launcher.json):
     status shows every agent's table, and an estop sent with an agent's credentials is dropped by the
     router (the swarm keeps flying) while the operator's stops every process."""
-    import re
 
     from fcswarm.launch import launch
 
@@ -597,8 +596,8 @@ def test_only_the_operator_can_stop_a_router_run_under_the_acl(tmp_path, fcswarm
             lambda: (out / "plan.json").exists() and (out / "secrets" / "launcher.json").exists(), 60
         )
         r = fcswarm("status", str(out), "--once", "--timeout", "60")
-        assert re.search(r"agent|L1", r.out), (r.code, r.out, r.err)
-        assert all(name in r.out for name in ("L1", "F2")), r.out
+        tables = [line.split()[0] for line in r.out.splitlines()[2:] if line[:1].strip()]
+        assert {"L1", "F2"} <= set(tables), (r.code, r.out, r.err)  # the operator sees every table
         t0 = time.monotonic()
         r = fcswarm(
             "estop", str(out), "--credentials", str(out / "secrets" / "agent-L1.json"), "--timeout", "3"
