@@ -57,7 +57,8 @@ def compose(s: Scenario, out: str | None, repo: Path, access: bool = True, tls: 
         }
     }
     if access:
-        write_folder(folder / "secrets", acl.processes(s, monitored=False), tls=tls)
+        # the operator's login too (secrets/launcher.json, no service gets it): fcswarm status and estop
+        write_folder(folder / "secrets", acl.processes(s, monitored=True), tls=tls)
         config = router_config(s, swarm, tls)
         (folder / "router.json5").write_text(json.dumps(config, indent=2) + "\n", encoding="utf-8")
         os.chmod(folder / "router.json5", 0o600)
@@ -113,7 +114,7 @@ def router_config(s: Scenario, swarm: str, tls: bool = False) -> dict[str, Any]:
         "listen": {"endpoints": [f"{'tls' if tls else 'tcp'}/0.0.0.0:7447"]},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": {"auth": {"usrpwd": {"dictionary_file": f"{RUN}/secrets/{PASSWORDS}"}}},
-        "access_control": acl.access_control(s, swarm, monitored=False, cert_names=tls),
+        "access_control": acl.access_control(s, swarm, monitored=True, cert_names=tls),
     }
     if tls:
         folder = Path(RUN) / "secrets"
