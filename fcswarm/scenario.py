@@ -23,6 +23,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from fcswarm import hardware as hardware_section
 from fcswarm import schema
 from fcswarm.errors import ScenarioError
 from fcswarm.schema import Vec3
@@ -310,6 +311,8 @@ class Scenario:
     sensors: Sensors = Sensors()
     obstacles: tuple[Obstacle, ...] = ()
     links: Links = Links()
+    hardware: hardware_section.Hardware | None = None
+    """The Crazyflies that fly it (:mod:`fcswarm.hardware`); ``None`` in simulation only."""
 
     @property
     def leaders(self) -> tuple[Agent, ...]:
@@ -495,6 +498,8 @@ def validate(s: Scenario) -> None:
             raise ScenarioError(f"start.{region_name}.half_size: must be >= 0")
 
     _validate_world(s)
+    if s.hardware is not None:
+        hardware_section.validate(s.hardware, list(names))
 
     seen: dict[tuple[str, str], int] = {}
     for k, e in enumerate(s.edges):

@@ -1,0 +1,174 @@
+"""The ``[hardware]`` section of a scenario: which Crazyflie flies which agent, and how the bridge drives
+them (rates, take-off and landing, watchdogs, arm checks, what to do when a vehicle is lost).
+
+    [hardware]
+    on_vehicle_lost = "land-all"      # or "continue"
+    vehicles = [
+      { agent = "L1", uri = "radio://0/80/2M/E7E7E7E701", decks = ["multiranger", "lighthouse"] },
+      ...
+    ]
+
+URIs are cflib's: ``radio://DONGLE/CHANNEL/RATE/ADDRESS`` (a Crazyradio), ``udp://HOST:PORT`` (an
+emulated Crazyflie or a SITL firmware), ``usb://N``. The Crazyflies that share a dongle share its
+packet budget (research/crazyflie.md §5: about 500 packets per second each way).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from typing import Literal
+
+from fcswarm.errors import ScenarioError
+
+_RADIO = re.compile(r"^radio://(\d+)/(\d{1,3})/(250K|1M|2M)(?:/([0-9A-Fa-f]{10}))?(?:\?[\w=&]*)?$")
+_UDP = re.compile(r"^udp://([A-Za-z0-9_.\-]+):(\d{1,5})$")
+_USB = re.compile(r"^usb://(\d+)$")
+PING_RATE = 10.0
+"""cflib's latency ping [Hz], one packet each way per Crazyflie."""
+
+
+@dataclass(frozen=True)
+class Crazyflie:
+    """One vehicle: the agent it flies, its cflib URI and its decks (documentation and arm checks)."""
+
+    agent: str
+    uri: str
+    decks: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Hardware:
+    """How the bridge drives the Crazyflies. Rates in Hz, durations and timeouts in s.
+
+    ``controller``: the on-board controller that uses the full-state setpoint's acceleration as
+    feed-forward (Mellinger = 2, Lee = 5). ``setpoint_rate``: full-state setpoints per second (20–50);
+    ``state_rate``/``acc_rate``/``range_rate``: the log blocks (position + velocity, acceleration,
+    multi-ranger on leaders). ``agent_timeout``: an agent whose newest command is older than this makes
+    its vehicle land. ``lost_after``: a vehicle whose log stream has been silent this long is lost;
+    ``on_vehicle_lost`` says whether the others go on or land. ``min_vbat`` [V], ``max_variance`` [m²]
+    (Kalman position variance) are arm checks. ``max_lead`` [m]: how far the integrated reference may run
+    ahead of the measured position before it is pulled back. ``radio_budget``: packets per second one
+    Crazyradio carries each way.
+    """
+
+    vehicles: tuple[Crazyflie, ...] = ()
+    controller: Literal["mellinger", "lee"] = "mellinger"
+    estimator: Literal["kalman"] = "kalman"
+    setpoint_rate: float = 50.0
+    state_rate: float = 50.0
+    acc_rate: float = 25.0
+    range_rate: float = 10.0
+    takeoff_duration: float = 2.5
+    goto_duration: float = 2.5
+    land_duration: float = 2.5
+    connect_timeout: float = 10.0
+    agent_timeout: float = 0.5
+    lost_after: float = 1.0
+    on_vehicle_lost: Literal["continue", "land-all"] = "continue"
+    min_vbat: float = 3.7
+    max_variance: float = 0.001
+    max_lead: float = 0.3
+    radio_budget: float = 500.0
+
+    def vehicle(self, agent: str) -> Crazyflie | None:
+        return next((v for v in self.vehicles if v.agent == agent), None)
+
+
+def radio_of(uri: str) -> str:
+    """The link a URI's packets share: ``radio://N`` for a Crazyradio, else the URI itself."""
+    m = _RADIO.match(uri)
+    return f"radio://{m.group(1)}" if m else uri
+
+
+def check_uri(uri: str, where: str) -> None:
+    """A one-line error unless ``uri`` is a cflib URI this bridge can open."""
+    m = _RADIO.match(uri)
+    if m:
+        if int(m.group(2)) > 125:
+            raise ScenarioError(f"{where}: radio channel {m.group(2)} is not 0..125 in {uri!r}")
+        return
+    m = _UDP.match(uri)
+    if m:
+        if not 1 <= int(m.group(2)) <= 65535:
+            raise ScenarioError(f"{where}: UDP port {m.group(2)} is not 1..65535 in {uri!r}")
+        return
+    if _USB.match(uri):
+        return
+    raise ScenarioError(
+        f"{where}: {uri!r} is not a Crazyflie URI; write radio://0/80/2M/E7E7E7E7E7, udp://127.0.0.1:19850 "
+        "or usb://0"
+    )
+
+
+def validate(hw: Hardware, agents: list[str]) -> None:
+    """Checks of the section against the scenario's agents (called by the scenario loader)."""
+    for name in ("setpoint_rate", "state_rate", "acc_rate", "range_rate", "radio_budget"):
+        if getattr(hw, name) <= 0:
+            raise ScenarioError(f"hardware.{name}: must be > 0, got {getattr(hw, name)}")
+    if hw.setpoint_rate < 5:
+        raise ScenarioError(
+            f"hardware.setpoint_rate: {hw.setpoint_rate} Hz is too slow for the firmware's 0.5 s setpoint "
+            "watchdog; use 20-50"
+        )
+    for name in ("state_rate", "acc_rate", "range_rate"):
+        if not 0.4 <= getattr(hw, name) <= 100:
+            raise ScenarioError(f"hardware.{name}: a log block runs at 0.4..100 Hz, got {getattr(hw, name)}")
+    for name in ("takeoff_duration", "goto_duration", "land_duration", "connect_timeout", "agent_timeout"):
+        if getattr(hw, name) <= 0:
+            raise ScenarioError(f"hardware.{name}: must be > 0, got {getattr(hw, name)}")
+    for name in ("lost_after", "max_lead", "max_variance"):
+        if getattr(hw, name) <= 0:
+            raise ScenarioError(f"hardware.{name}: must be > 0, got {getattr(hw, name)}")
+    agents_seen: dict[str, int] = {}
+    uris: dict[str, int] = {}
+    for k, v in enumerate(hw.vehicles):
+        where = f"hardware.vehicles[{k}] ({v.agent})"
+        if v.agent not in agents:
+            raise ScenarioError(f"{where}: no agent named {v.agent!r} in the scenario")
+        if v.agent in agents_seen:
+            other = agents_seen[v.agent]
+            raise ScenarioError(f"{where}: agent {v.agent} has two Crazyflies (also vehicles[{other}])")
+        agents_seen[v.agent] = k
+        check_uri(v.uri, f"{where}.uri")
+        key = v.uri.lower().split("?")[0]
+        if key in uris:
+            raise ScenarioError(f"{where}.uri: duplicate URI {v.uri!r} (also vehicles[{uris[key]}])")
+        uris[key] = k
+
+
+def require_vehicles(hw: Hardware | None, agents: list[str]) -> None:
+    """Every agent must have a Crazyflie before the bridge flies the scenario."""
+    if hw is None or not hw.vehicles:
+        raise ScenarioError("hardware.vehicles: the scenario lists no Crazyflies (add a [hardware] section)")
+    missing = [a for a in agents if hw.vehicle(a) is None]
+    if missing:
+        raise ScenarioError(f"hardware.vehicles: agent {', '.join(missing)} has no Crazyflie (no uri)")
+
+
+def packet_rates(hw: Hardware, leader: bool) -> tuple[float, float]:
+    """(uplink, downlink) packets per second of one Crazyflie: setpoints + pings up; the log blocks
+    (one packet per block per period) + ping answers down."""
+    up = hw.setpoint_rate + PING_RATE
+    down = hw.state_rate + hw.acc_rate + (hw.range_rate if leader else 0.0) + 2.0 + PING_RATE
+    return up, down
+
+
+def budget_warnings(hw: Hardware, leaders: set[str]) -> list[str]:
+    """One line per Crazyradio whose vehicles need more packets per second than it carries."""
+    load: dict[str, list[float]] = {}
+    for v in hw.vehicles:
+        radio = radio_of(v.uri)
+        if not radio.startswith("radio://"):
+            continue
+        up, down = packet_rates(hw, v.agent in leaders)
+        total = load.setdefault(radio, [0.0, 0.0, 0.0])
+        total[0] += up
+        total[1] += down
+        total[2] += 1
+    return [
+        f"{radio}: {int(n)} Crazyflies need {max(up, down):.0f} packets/s, more than the "
+        f"{hw.radio_budget:.0f} one Crazyradio carries; lower the rates or add a radio"
+        for radio, (up, down, n) in sorted(load.items())
+        if max(up, down) > hw.radio_budget
+    ]
