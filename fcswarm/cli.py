@@ -154,7 +154,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--profile", choices=("mesh", "router"), default="mesh", help="Zenoh topology (default mesh)"
     )
     p.add_argument(
-        "--clock", choices=("lockstep", "wall"), default="lockstep", help="clock (default lockstep)"
+        "--clock",
+        choices=("lockstep", "wall"),
+        help="clock (default lockstep; wall with --bodies cfemu or hardware)",
     )
     p.add_argument(
         "--sign",
@@ -169,6 +171,17 @@ def build_parser() -> argparse.ArgumentParser:
         "--faults",
         metavar="FILE",
         help="inject the faults of a TOML file (dropped edges, loss, delay: fcswarm/faults.py); wall clock",
+    )
+    p.add_argument(
+        "--bodies",
+        choices=("sim", "cfemu", "hardware"),
+        default="sim",
+        help="who flies: simworld (default), emulated Crazyflies through the hardware bridge and cflib "
+        "(cfemu), or the scenario's real Crazyflies ([hardware] section); cfemu and hardware run on the "
+        "wall clock",
+    )
+    p.add_argument(
+        "--cfemu-port", type=int, help="first UDP port of the emulated Crazyflies (default: free from 19850)"
     )
     p.add_argument("--out", help="run folder to write (must be new or empty; default runs/NAME-launch-TIME)")
 
@@ -196,6 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
         ("agent", "one agent process: hears its in-neighbours, commands its body"),
         ("planner", "the planner process: the virtual leader, hears only the leaders"),
         ("world", "the world process: bodies and the leaders' range beams"),
+        ("hwbridge", "the hardware bridge: the scenario's Crazyflies over cflib, in the world's place"),
     ):
         p = sub.add_parser(role, help=text, description=text + ". Normally started by 'fcswarm launch'.")
         p.add_argument(
@@ -226,6 +240,24 @@ def build_parser() -> argparse.ArgumentParser:
             metavar="KEY:VALUE",
             help="a Zenoh configuration entry, e.g. --cfg transport/link/tx/lease:2000 (repeatable)",
         )
+    p = sub.add_parser(
+        "cfemu",
+        help="emulated Crazyflies (CRTP over UDP) for every agent of a scenario, until Ctrl-C",
+        description="One emulated Crazyflie per agent on udp://127.0.0.1:BASE+i, answering cflib like the "
+        "firmware (TOCs, parameters, log blocks, setpoints, high-level commander, watchdogs, emergency "
+        "stop) and flying with simworld's bodies and multi-ranger. Latency and loss apply to streaming "
+        "traffic only (log data, setpoints, pings).",
+    )
+    _scenario_args(p)
+    p.add_argument(
+        "--base-port", type=int, default=19850, help="UDP port of the first vehicle (default 19850)"
+    )
+    p.add_argument("--latency", type=float, default=0.0, metavar="MS", help="added one-way latency [ms]")
+    p.add_argument(
+        "--loss", type=float, default=0.0, metavar="FRAC", help="fraction of streaming packets lost"
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the loss draws")
+
     p = sub.add_parser(
         "compose",
         help="write a docker-compose file for the router profile (one service per process)",
@@ -279,6 +311,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             "agent": _process,
             "planner": _process,
             "world": _process,
+            "hwbridge": _process,
+            "cfemu": _cfemu,
         }[args.command]
         return int(handler(args))
     except FcswarmError as exc:
@@ -447,10 +481,13 @@ def _launch(args: argparse.Namespace) -> int:
     from fcswarm.launch import launch
 
     s = _load(args, [f"controller.law={args.law}"] if args.law else [])
+    clock = args.clock or ("lockstep" if args.bodies == "sim" else "wall")
     code, folder = launch(
         s,
         args.out,
-        clock=args.clock,
+        clock=clock,
+        bodies=args.bodies,
+        cfemu_port=args.cfemu_port,
         profile=args.profile,
         sign=args.sign,
         key_file=args.key_file,
@@ -608,6 +645,8 @@ def _process(args: argparse.Namespace) -> int:
         name, sysid = AGENT.format(agent.name), agent.id
     else:
         name, sysid = (PLANNER, PLANNER_SYSID) if args.command == "planner" else (WORLD, WORLD_SYSID)
+    if args.command == "hwbridge":  # the bridge takes the world's place; it only knows the wall clock
+        options = dataclasses.replace(options, clock="wall")
     if args.command == "agent" and not 1 <= sysid <= 250:
         raise FcswarmError(f"agents ({agent.name}): id {sysid} cannot be a MAVLink system id (1..250)")
     node = Node(name, sysid, options)
@@ -622,11 +661,37 @@ def _process(args: argparse.Namespace) -> int:
             from planner.process import run as run_planner
 
             return run_planner(node)
+        if args.command == "hwbridge":
+            from hwbridge.process import run as run_bridge
+
+            return run_bridge(node)
         from simworld.process import run as run_world
 
         return run_world(node)
     finally:
         node.close()
+
+
+def _cfemu(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from simworld.cfemu.server import Emulator
+
+    s = _load(args)
+    if not 0 <= args.base_port <= 65535 - len(s.agents):
+        raise FcswarmError(f"--base-port {args.base_port}: must leave room for {len(s.agents)} UDP ports")
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    emu = Emulator(s, args.base_port, args.latency / 1000.0, args.loss, args.seed)
+    try:
+        ports = emu.ports
+        print(f"cfemu: {len(ports)} Crazyflies on udp://127.0.0.1:{ports[0]}..{ports[-1]}", flush=True)
+        emu.run(stop)
+    finally:
+        emu.close()
+    return 0
 
 
 def _bench(args: argparse.Namespace) -> int:

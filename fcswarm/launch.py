@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from fcswarm import bus, metrics
+from fcswarm import bus, hwlaunch, metrics
 from fcswarm.errors import FcswarmError
 from fcswarm.faults import load_faults
 from fcswarm.keys import AGENT, PLANNER, WORLD, Keys, swarm_name
@@ -48,15 +48,20 @@ def launch(
     sign: bool | None = None,
     key_file: str | None = None,
     faults: str | None = None,
+    bodies: str = "sim",
+    cfemu_port: int | None = None,
 ) -> tuple[int, Path]:
     """Run the scenario as separate processes; returns (exit code, run folder).
 
     ``sign``: MAVLink 2 signing with a swarm key (default: on for the router profile). The key comes from
     ``key_file``, else $FCSWARM_SWARM_KEY, else a fresh one written to ``secrets/swarm.key`` (mode 600).
+    ``bodies``: ``sim`` (the world process), ``cfemu`` or ``hardware`` (the Crazyflie bridge in the world's
+    place, see :mod:`fcswarm.hwlaunch`; ``cfemu_port``: the emulator's first UDP port).
     """
     analyse(s)
     check_distributable(s)
     s = s.with_controller(acceleration_feedback="delayed")  # what separate processes can do (Remark 2)
+    s, emulator_port = hwlaunch.prepare(s, bodies, clock, cfemu_port)
     fault_list = load_faults(faults, s) if faults else ()
     injected: dict[str, dict[str, Any]] = {}
     if fault_list and clock != "wall":
@@ -107,10 +112,11 @@ def launch(
         if tick is not None:
             last_tick[0] = tick.tick
 
-    def spawn(name: str) -> None:
+    def spawn(name: str, argv: list[str] | None = None) -> None:
         with (folder / "logs" / f"{name}.log").open("wb") as log:  # the child keeps its own descriptor
             children[name] = subprocess.Popen(
-                command(plan, name, scenario_path, swarm, folder, clock, key_path, fault_path),
+                argv
+                or command(plan, name, scenario_path, swarm, folder, clock, key_path, fault_path, bodies),
                 stdout=log,
                 stderr=subprocess.STDOUT,
                 stdin=subprocess.DEVNULL,
@@ -124,6 +130,13 @@ def launch(
     bar = Progress(f"{s.name} ({len(plan.processes) - 1} processes)", s.run.duration)
     interrupted = False
     try:
+        if emulator_port is not None:
+            spawn(hwlaunch.CFEMU, hwlaunch.cfemu_command(scenario_path, emulator_port))
+            ports = list(range(emulator_port, emulator_port + len(s.agents)))
+            if not hwlaunch.wait_ready(ports, hwlaunch.READY_TIMEOUT):
+                raise FcswarmError(
+                    f"cfemu did not answer within {hwlaunch.READY_TIMEOUT:g} s; see logs/cfemu.log"
+                )
         if profile == "router":
             spawn(ROUTER)
         session = bus.open_session(conf)
@@ -157,17 +170,18 @@ def launch(
                 if any(c.poll() not in (None, 0) for n, c in children.items() if n not in injected):
                     break
                 time.sleep(0.02)
-            _wait_all({n: c for n, c in children.items() if n != ROUTER}, STOP_GRACE)
+            _wait_all({n: c for n, c in children.items() if n not in (ROUTER, hwlaunch.CFEMU)}, STOP_GRACE)
         except KeyboardInterrupt:
             interrupted = True
         finally:
             bar.close()
             _stop_all(children)
-    codes = {n: c.returncode for n, c in children.items() if n != ROUTER}
+    codes = {n: c.returncode for n, c in children.items() if n not in (ROUTER, hwlaunch.CFEMU)}
     if fault_list:
         write_json(folder / "faults.json", [_fault_record(event, gone_at) for event in injected.values()])
     cpu = resource.getrusage(resource.RUSAGE_CHILDREN)
     extra = {
+        "bodies": bodies,
         "profile": profile,
         "clock": clock,
         "signed": secret is not None,

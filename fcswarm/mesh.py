@@ -93,12 +93,13 @@ def command(
     clock: str,
     key_file: Path | None = None,
     faults: Path | None = None,
+    bodies: str = "sim",
 ) -> list[str]:
     """The command line that starts process ``name`` of the plan (``key_file``: sign with this swarm key)."""
     if name == ROUTER:
         return [sys.executable, "-m", "fcswarm", "router", "-l", plan.endpoint(ROUTER), "--swarm", swarm]
-    if name == WORLD:
-        role = ["world"]
+    if name == WORLD:  # simulated bodies, or the hardware bridge in their place (cfemu, hardware)
+        role = ["world"] if bodies == "sim" else ["hwbridge"]
     elif name == PLANNER:
         role = ["planner"]
     else:

@@ -1,6 +1,13 @@
-"""The hardware role: one bridge per Crazyradio that stands in for simworld on the same keys.
+"""The hardware role: a bridge that stands in for simworld on the same keys, driving Crazyflies through
+cflib (DESIGN §10).
 
-It will drive Crazyflies through cflib: their state estimates and multi-ranger readings in, full-state
-setpoints (the agents' accelerations as feed-forward) out, with take-off, landing and a dead-man
-watchdog. Nothing here yet: it arrives with the Crazyflie deployment issue.
+* :mod:`hwbridge.convert` — log values in the firmware's units → fcswarm's SI world frame (pure);
+* :mod:`hwbridge.reference` — u_i → the full-state setpoint's references (pure);
+* :mod:`hwbridge.vehicle` — one Crazyflie over cflib: bounded connect, parameters, log blocks, setpoints,
+  high-level commander, emergency stop, link health;
+* :mod:`hwbridge.bridge` — all the vehicles of a scenario through the mission phases (arm checks,
+  take-off, hand-over, landing, watchdogs, lost vehicles, emergency stop);
+* :mod:`hwbridge.process` — the process on the swarm's keys (``fcswarm hwbridge``).
+
+cflib is imported lazily (``pip install -e ".[hw]"``).
 """

@@ -23,7 +23,7 @@ from dataclasses import replace
 import numpy as np
 
 from fcswarm.errors import FcswarmError
-from fcswarm.scenario import Scenario
+from fcswarm.scenario import Beam, Scenario
 from simworld.cfemu import crtp
 from simworld.cfemu.firmware import INVALID_RANGE, Firmware
 from simworld.sensors import MultiRanger
@@ -32,7 +32,7 @@ from simworld.world import World
 log = logging.getLogger(__name__)
 
 DEFAULT_BASE_PORT = 19850
-RANGER_BEAMS = ("front", "back", "left", "right", "up", "down")
+RANGER_BEAMS: tuple[Beam, ...] = ("front", "back", "left", "right", "up", "down")
 RANGER_MAX = 4.0
 """VL53L1x range [m]; beyond it the deck reports an invalid reading."""
 INNER_LAG = 0.03
@@ -259,21 +259,3 @@ def _millimetres(readings: dict[str, float | None], height: float) -> dict[str, 
             beam = "zrange"
         out[beam] = INVALID_RANGE if r is None or r > RANGER_MAX else min(int(r * 1000), 65535)
     return out
-
-
-def wait_ready(ports: list[int], timeout: float) -> bool:
-    """Whether every port answers a null packet (as cflib's scan does) within ``timeout`` [s]."""
-    deadline = time.monotonic() + timeout
-    pending = list(ports)
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        sock.settimeout(0.1)
-        while pending and time.monotonic() < deadline:
-            port = pending[0]
-            try:
-                sock.sendto(b"\xff", ("127.0.0.1", port))
-                _, addr = sock.recvfrom(64)
-                if addr[1] in pending:
-                    pending.remove(addr[1])
-            except OSError:
-                time.sleep(0.05)
-    return not pending

@@ -1,0 +1,192 @@
+"""Every Crazyflie of a scenario through the mission phases, without the swarm's keys (those are
+:mod:`hwbridge.process`'s):
+
+1. connect (all in parallel, each within ``hardware.connect_timeout``), set parameters, start logs;
+2. arm checks: a state estimate arriving, battery ≥ ``min_vbat``, Kalman position variance ≤
+   ``max_variance`` (estimator converged), not locked, standing within 0.5 m (horizontally) of its start;
+3. take-off through the high-level commander to the start height, then go-to the start position;
+4. hand-over: each reference starts at its measured state; the formation controller flies;
+5. landing (mission end, Ctrl-C, a quiet agent, a lost vehicle with ``land-all``) through the HL
+   commander, or an emergency stop (motors off, locked) for a frame on the ``estop`` key.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from fcswarm.errors import FcswarmError
+from fcswarm.hardware import require_vehicles
+from fcswarm.scenario import Scenario
+from hwbridge.vehicle import Vehicle
+
+log = logging.getLogger(__name__)
+
+LOCKED_BIT = 1 << 6
+START_TOLERANCE = 0.5
+"""How far [m, horizontally] a vehicle may stand from its start position at the arm check."""
+ARRIVE_TOLERANCE = 0.15
+"""How close [m] to its start position a vehicle must come before the hand-over."""
+ARM_WAIT = 5.0
+
+
+class Bridge:
+    def __init__(self, s: Scenario) -> None:
+        names = [a.name for a in s.agents]
+        require_vehicles(s.hardware, names)
+        assert s.hardware is not None
+        self.s, self.hw = s, s.hardware
+        self.vehicles: dict[str, Vehicle] = {}
+        for a in s.agents:
+            v = self.hw.vehicle(a.name)
+            assert v is not None
+            self.vehicles[a.name] = Vehicle(a.name, v.uri, a.role == "leader", self.hw)
+        self.starts = {a.name: np.array(a.position, float) for a in s.agents if a.position is not None}
+
+    # -- set-up ----------------------------------------------------------------------------------
+
+    def connect(self) -> None:
+        """Connect and configure every vehicle in parallel; on any failure close them all and raise
+        the first failure (one line)."""
+        errors: dict[str, str] = {}
+
+        def one(v: Vehicle) -> None:
+            try:
+                v.connect(self.hw.connect_timeout)
+                v.configure()
+            except FcswarmError as exc:
+                errors[v.agent] = str(exc)
+            except Exception as exc:  # cflib raising from a half-open link
+                errors[v.agent] = f"{v.agent} ({v.uri}): {type(exc).__name__}: {exc}"
+
+        threads = [threading.Thread(target=one, args=(v,), daemon=True) for v in self.vehicles.values()]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(self.hw.connect_timeout + 15.0)
+        if errors or any(t.is_alive() for t in threads):
+            self.close()
+            first = next(iter(errors.values()), "a vehicle did not finish connecting")
+            more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+            raise FcswarmError(first + more)
+
+    def arm_check(self, stop: threading.Event) -> list[str]:
+        """Problems that forbid take-off (empty: go). Waits up to 5 s for the first samples."""
+        deadline = time.monotonic() + ARM_WAIT
+        while time.monotonic() < deadline and not stop.is_set():
+            samples = {n: v.snapshot() for n, v in self.vehicles.items()}
+            if all(s.state_count > 0 and not math.isnan(s.vbat) for s in samples.values()):
+                break
+            stop.wait(0.05)
+        problems = []
+        for name, v in self.vehicles.items():
+            s = v.snapshot()
+            if s.state_count == 0:
+                problems.append(f"{name}: no state estimate arrives over the link")
+                continue
+            if math.isnan(s.vbat):
+                problems.append(f"{name}: no battery reading arrives over the link")
+            elif s.vbat < self.hw.min_vbat:
+                problems.append(f"{name}: battery {s.vbat:.2f} V < hardware.min_vbat {self.hw.min_vbat} V")
+            if not math.isnan(s.variance) and s.variance > self.hw.max_variance:
+                problems.append(
+                    f"{name}: estimator not converged (position variance {s.variance:.3g} m² > "
+                    f"hardware.max_variance {self.hw.max_variance})"
+                )
+            if s.info & LOCKED_BIT:
+                problems.append(f"{name}: the supervisor is locked (emergency stop or crash); reboot it")
+            start = self.starts.get(name)
+            if start is not None and math.dist(s.p[:2], start[:2]) > START_TOLERANCE:
+                problems.append(
+                    f"{name}: stands {math.dist(s.p[:2], start[:2]):.2f} m from its start; place it under "
+                    f"({start[0]:.2f}, {start[1]:.2f})"
+                )
+        return problems
+
+    def take_off(self, stop: threading.Event) -> bool:
+        """Take off to the start heights, go to the start positions; ``False`` if stopped or a vehicle
+        did not arrive (then everything lands)."""
+        for name, v in self.vehicles.items():
+            v.takeoff(float(self.starts[name][2]), self.hw.takeoff_duration)
+        if stop.wait(self.hw.takeoff_duration):
+            return False
+        for name, v in self.vehicles.items():
+            v.go_to(self.starts[name], self.hw.goto_duration)
+        deadline = time.monotonic() + self.hw.goto_duration + 5.0
+        stop.wait(self.hw.goto_duration)
+        while not stop.is_set():
+            far = {
+                n: math.dist(v.snapshot().p, self.starts[n])
+                for n, v in self.vehicles.items()
+                if math.dist(v.snapshot().p, self.starts[n]) > ARRIVE_TOLERANCE
+            }
+            if not far:
+                return True
+            if time.monotonic() > deadline:
+                worst = max(far, key=lambda n: far[n])
+                log.error("%s did not reach its start position (%.2f m away); landing", worst, far[worst])
+                return False
+            stop.wait(0.05)
+        return False
+
+    def hand_over(self) -> None:
+        for v in self.vehicles.values():
+            v.hand_over()
+
+    # -- ending ----------------------------------------------------------------------------------
+
+    def land(self, names: list[str] | None = None) -> None:
+        for name in names or list(self.vehicles):
+            v = self.vehicles[name]
+            if v.lost is None:
+                try:
+                    v.land(self.hw.land_duration)
+                except Exception as exc:
+                    log.error("%s: land failed: %s", name, exc)
+
+    def wait_landed(self, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            flying = [
+                n for n, v in self.vehicles.items() if v.phase == "landing" and v.snapshot().p[2] > 0.05
+            ]
+            if not flying:
+                return True
+            time.sleep(0.05)
+        return False
+
+    def emergency_stop(self) -> None:
+        for name, v in self.vehicles.items():
+            try:
+                v.emergency_stop()
+            except Exception as exc:
+                log.error("%s: emergency stop failed: %s", name, exc)
+
+    def close(self) -> None:
+        for v in self.vehicles.values():
+            v.close()
+
+
+def health(v: Vehicle, now: float) -> dict[str, Any]:
+    """The msgpack record on ``body/<name>/health``: link and log staleness of one Crazyflie."""
+    s = v.snapshot()
+    return {
+        "agent": v.agent,
+        "uri": v.uri,
+        "phase": v.phase,
+        "lost": v.lost,
+        "latency_ms": None if math.isnan(v.latency_ms) else v.latency_ms,
+        "since_state_s": None if s.state_count == 0 else now - s.state_at,
+        "log_age_s": None if math.isnan(s.log_age) else s.log_age,
+        "state_samples": s.state_count,
+        "range_samples": s.range_count,
+        "setpoints": v.setpoints,
+        "vbat": None if math.isnan(s.vbat) else s.vbat,
+        "supervisor": s.info,
+        "variance": None if math.isnan(s.variance) else s.variance,
+    }

@@ -1,0 +1,53 @@
+"""Log values as the Crazyflie firmware reports them → fcswarm's units (SI, world frame, z up). Pure.
+
+The Crazyflie's world frame is the positioning system's (Lighthouse, Loco or motion capture: right-handed,
+z up); fcswarm takes it as its own world frame, and yaw is held at 0 so the multi-ranger's front, left, …
+beams point along +x, +y, … as in simworld.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+GRAVITY = 9.81
+"""The firmware's GRAVITY_MAGNITUDE: the unit of ``stateEstimate.a*`` [m/s² per g]."""
+INVALID_MM = 8000
+"""A multi-ranger reading at or above this [mm] is "nothing in range" (the deck writes 32767 for an
+invalid reading; cflib's multiranger helper also drops everything ≥ 8000 mm)."""
+STATE_VARIABLES = tuple(f"stateEstimate.{n}" for n in ("x", "y", "z", "vx", "vy", "vz"))
+ACC_VARIABLES = tuple(f"stateEstimate.{n}" for n in ("ax", "ay", "az"))
+RANGE_BEAMS = ("front", "back", "left", "right", "up", "zrange")
+
+
+def position_velocity(values: Mapping[str, float]) -> tuple[np.ndarray, np.ndarray]:
+    """stateEstimate.{x,y,z} [m] and .{vx,vy,vz} [m/s] (already SI, world frame)."""
+    x = np.array([float(values[n]) for n in STATE_VARIABLES])
+    return x[:3], x[3:]
+
+
+def acceleration(values: Mapping[str, float]) -> np.ndarray:
+    """stateEstimate.{ax,ay,az} arrive in g, world frame, with gravity already removed from az by the
+    firmware (az ≈ 0 at hover): multiply by g to get m/s²."""
+    return np.array([float(values[n]) for n in ACC_VARIABLES]) * GRAVITY
+
+
+def acceleration_z_compressed(az_mm: float) -> float:
+    """stateEstimateZ.az [mm/s²] includes gravity ((acc.z + 1) g · 1000): subtract it."""
+    return az_mm / 1000.0 - GRAVITY
+
+
+def range_metres(mm: float, max_range: float) -> float | None:
+    """One multi-ranger reading [mm] in metres, or ``None`` for nothing in range (invalid readings,
+    and readings beyond the scenario's sensor range)."""
+    if mm >= INVALID_MM or mm < 0:
+        return None
+    r = mm / 1000.0
+    return None if r > max_range else r
+
+
+def ranges(mm: Mapping[str, float], beams: tuple[str, ...], max_range: float) -> dict[str, float | None]:
+    """The scenario's beams from a multi-ranger sample ``{front, back, left, right, up, zrange: mm}``
+    (simworld's ``down`` beam is the deck's ``zrange``)."""
+    return {b: range_metres(float(mm["zrange" if b == "down" else b]), max_range) for b in beams}

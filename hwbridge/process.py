@@ -1,0 +1,196 @@
+"""The bridge process (``fcswarm hwbridge``): the world process's keys, served by Crazyflies.
+
+It takes the world's place in a distributed run (process name ``world``), always on the wall clock, so
+agents cannot tell it from simworld: each tick of ``bodies.dt`` it publishes every vehicle's newest
+state estimate on ``body/<name>/state`` (and at sensor ticks each leader's multi-ranger on
+``body/<name>/range``), then turns each agent's newest command into its reference and, at
+``hardware.setpoint_rate``, a full-state setpoint. Once a second it publishes each vehicle's link
+health (msgpack) on ``body/<name>/health``.
+
+Failures and how they end (exit code):
+
+* an agent quiet for ``hardware.agent_timeout`` (or silent for 10 s after the hand-over): its vehicle
+  lands; the others fly on;
+* a vehicle whose log stream stops for ``hardware.lost_after``: reported (log, health record); with
+  ``on_vehicle_lost = "land-all"`` every other vehicle lands and the run ends (5); with "continue" the
+  others fly on (the lost one's own firmware levels out after 0.5 s and stops its motors after 2 s);
+* a frame on the ``estop`` key: **every motor stops at once** (supervisor emergency stop; the vehicles
+  drop and lock, a reboot is needed) — the emergency stop is for when landing is not safe (4);
+* Ctrl-C / SIGTERM, or the end of the mission: every vehicle lands through the HL commander (0);
+* connect failure, failed arm check: a one-line error before anything takes off (2).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from fcswarm.errors import FcswarmError
+from fcswarm.hardware import budget_warnings
+from fcswarm.node import Node
+from hwbridge import convert
+from hwbridge.bridge import Bridge, health
+
+FIRST_COMMAND_TIMEOUT = 10.0
+"""After the hand-over, how long [s] a vehicle hovers waiting for its agent's first command."""
+EXIT_ESTOP = 4
+EXIT_VEHICLE_LOST = 5
+
+
+def run(node: Node) -> int:
+    s = node.scenario
+    bridge = Bridge(s)
+    hw = bridge.hw
+    for name in (a.name for a in s.agents):
+        node.subscribe(node.keys.agent_command(name), "agent_command")
+    node.subscribe(node.keys.estop, "estop")
+    for line in budget_warnings(hw, {a.name for a in s.leaders}):
+        node.log.warning("radio budget: %s", line)
+    bridge.connect()
+    try:
+        problems = bridge.arm_check(node.stop)
+        if problems:
+            raise FcswarmError("arm check failed: " + "; ".join(problems))
+        node.log.info(
+            "connected and armed: %s", ", ".join(f"{v.agent}={v.uri}" for v in bridge.vehicles.values())
+        )
+        node.announce()
+        if not bridge.take_off(node.stop):
+            node.records.write({**node.summary(), "events": [{"t": 0.0, "event": "take-off aborted"}]})
+            return 0 if node.stop.is_set() else 3
+        bridge.hand_over()
+        return _fly(node, bridge)
+    finally:
+        bridge.land()
+        bridge.wait_landed(hw.land_duration + 3.0)
+        bridge.close()
+
+
+def _fly(node: Node, bridge: Bridge) -> int:
+    s, hw, keys = node.scenario, bridge.hw, node.keys
+    dt = s.bodies.dt
+    names = list(bridge.vehicles)
+    leaders = [a.name for a in s.leaders]
+    cmd_keys = {n: keys.agent_command(n) for n in names}
+    ticks = round(s.run.duration / dt)
+    setpoint_every = max(1, round(1.0 / (hw.setpoint_rate * dt)))
+    sensor_every = max(1, round(1.0 / (s.sensors.rate * dt)))
+    health_every = max(1, round(1.0 / dt))
+    sensing = s.goal is not None
+    u = {n: np.zeros(3) for n in names}
+    events: list[dict[str, Any]] = []
+    missed = 0
+    start = time.monotonic()
+    first_deadline = start + FIRST_COMMAND_TIMEOUT
+    code = 0
+
+    def event(t: float, name: str, text: str) -> None:
+        events.append({"t": t, "agent": name, "event": text})
+
+    for k in range(ticks + 1):
+        t = k * dt
+        published = time.monotonic()
+        samples = {n: v.snapshot() for n, v in bridge.vehicles.items()}
+        for n, v in bridge.vehicles.items():  # lost vehicles
+            if v.phase == "lost":
+                continue
+            silent = published - samples[n].state_at
+            if v.lost is not None or silent > hw.lost_after:
+                v.lost = v.lost or f"no log data for {silent:.1f} s"
+                v.phase, v.reference = "lost", None
+                node.log.error("%s (%s) lost: %s", n, v.uri, v.lost)
+                event(t, n, f"lost: {v.lost}")
+                _publish_health(node, v, published)
+                if hw.on_vehicle_lost == "land-all":
+                    node.log.error("hardware.on_vehicle_lost = land-all: landing every vehicle")
+                    bridge.land()
+                    code = EXIT_VEHICLE_LOST
+        if code:
+            break
+        for n in names:
+            if bridge.vehicles[n].phase != "lost":
+                key = keys.body_state(n)
+                smp = samples[n]
+                node.publish(key, node.encoder.state(key, t, smp.p, smp.v, smp.a))
+        if sensing and k % sensor_every == 0:
+            for n in leaders:
+                smp = samples[n]
+                if bridge.vehicles[n].phase == "lost" or smp.range_count == 0:
+                    continue
+                key = keys.body_range(n)
+                for beam, distance in convert.ranges(smp.ranges, s.sensors.beams, s.sensors.range).items():
+                    node.publish(key, node.encoder.range(key, t, beam, distance, s.sensors.range))
+        node.publish(keys.tick, node.encoder.tick(keys.tick, t, k))
+        if k % health_every == 0:
+            for v in bridge.vehicles.values():
+                _publish_health(node, v, published)
+        late = start + (k + 1) * dt - time.monotonic()
+        if late > 0:
+            node.stop.wait(late)
+        if node.stop.is_set():
+            event(t, "*", "interrupted: landing")
+            break
+        with node.mail.cond:
+            stop_frame = node.mail.latest.get(keys.estop)
+            newest = {n: node.mail.latest.get(cmd_keys[n]) for n in names}
+            latency = [
+                node.mail.arrival[cmd_keys[n]][k] - published
+                for n in names
+                if k in node.mail.arrival[cmd_keys[n]]
+            ]
+        if stop_frame is not None:
+            node.log.error("emergency stop (reason %d): stopping every motor", stop_frame.reason)
+            bridge.emergency_stop()
+            event(t, "*", "emergency stop")
+            code = EXIT_ESTOP
+            break
+        now = time.monotonic()
+        for n in names:
+            v = bridge.vehicles[n]
+            if v.phase != "formation" or v.reference is None:
+                continue
+            cmd = newest[n]
+            if cmd is None:
+                if now > first_deadline:
+                    node.log.warning("%s: no command from its agent; landing", n)
+                    event(t, n, "watchdog: no command")
+                    v.land(hw.land_duration)
+                    continue
+                u[n] = np.zeros(3)
+            elif t - cmd.t > hw.agent_timeout:
+                node.log.warning("%s: agent quiet for %.2f s; landing", n, t - cmd.t)
+                event(t, n, f"watchdog: agent quiet for {t - cmd.t:.2f} s")
+                v.land(hw.land_duration)
+                continue
+            else:
+                if round(cmd.t / dt) < k:
+                    missed += 1
+                u[n] = cmd.u
+            v.reference.advance(u[n], dt, samples[n].p, hw.max_lead)
+            if k % setpoint_every == 0:
+                v.send(u[n])
+        node.records.write(
+            {
+                "k": k,
+                "p": [samples[n].p.tolist() for n in names],
+                "v": [samples[n].v.tolist() for n in names],
+                "u": [u[n].tolist() for n in names],
+                "wall": time.monotonic(),
+                "latency": latency,
+            }
+        )
+        if k % 100 == 0:
+            node.mail.forget_before(k - 2)
+        if all(v.phase in ("landing", "landed", "lost", "stopped") for v in bridge.vehicles.values()):
+            event(t, "*", "no vehicle left in formation")
+            break
+    node.records.write({**node.summary(), "missed_ticks": missed, "events": events})
+    return code
+
+
+def _publish_health(node: Node, v: Any, now: float) -> None:
+    key = node.keys.body_health(v.agent)
+    node.publish(key, msgpack.packb(health(v, now), use_bin_type=True))
