@@ -45,10 +45,11 @@ class Hardware:
     feed-forward (Mellinger = 2, Lee = 5). ``setpoint_rate``: full-state setpoints per second (20–50);
     ``state_rate``/``acc_rate``/``range_rate``: the log blocks (position + velocity, acceleration,
     multi-ranger on leaders). ``agent_timeout``: an agent whose newest command is older than this makes
-    its vehicle land. ``lost_after``: a vehicle whose log stream has been silent this long is lost;
-    ``on_vehicle_lost`` says whether the others go on or land. ``min_vbat`` [V], ``max_variance`` [m²]
-    (Kalman position variance) are arm checks. ``max_lead`` [m]: how far the integrated reference may run
-    ahead of the measured position before it is pulled back. ``radio_budget``: packets per second one
+    its vehicle brake and hold its position; ``agent_land_after``: … older than this, it lands.
+    ``lost_after``: a vehicle whose log stream has been silent this long is lost; ``on_vehicle_lost``
+    says whether the others go on or land. ``min_vbat`` [V] and ``max_variance`` [m², the Kalman
+    position variance] are arm checks. ``max_lead`` [m]: how far the integrated reference may run ahead
+    of the measured position before it is pulled back. ``radio_budget``: packets per second one
     Crazyradio carries each way.
     """
 
@@ -64,7 +65,8 @@ class Hardware:
     land_duration: float = 2.5
     connect_timeout: float = 10.0
     agent_timeout: float = 0.5
-    lost_after: float = 1.0
+    agent_land_after: float = 2.0
+    lost_after: float = 1.5
     on_vehicle_lost: Literal["continue", "land-all"] = "continue"
     min_vbat: float = 3.7
     max_variance: float = 0.001
@@ -117,6 +119,11 @@ def validate(hw: Hardware, agents: list[str]) -> None:
     for name in ("takeoff_duration", "goto_duration", "land_duration", "connect_timeout", "agent_timeout"):
         if getattr(hw, name) <= 0:
             raise ScenarioError(f"hardware.{name}: must be > 0, got {getattr(hw, name)}")
+    if hw.agent_land_after <= hw.agent_timeout:
+        raise ScenarioError(
+            f"hardware.agent_land_after: must exceed agent_timeout {hw.agent_timeout} s, "
+            f"got {hw.agent_land_after}"
+        )
     for name in ("lost_after", "max_lead", "max_variance"):
         if getattr(hw, name) <= 0:
             raise ScenarioError(f"hardware.{name}: must be > 0, got {getattr(hw, name)}")

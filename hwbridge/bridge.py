@@ -71,7 +71,8 @@ class Bridge:
             t.join(self.hw.connect_timeout + 15.0)
         if errors or any(t.is_alive() for t in threads):
             self.close()
-            first = next(iter(errors.values()), "a vehicle did not finish connecting")
+            ordered = [errors[n] for n in self.vehicles if n in errors]
+            first = ordered[0] if ordered else "a vehicle did not finish connecting"
             more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
             raise FcswarmError(first + more)
 

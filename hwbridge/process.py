@@ -9,8 +9,10 @@ health (msgpack) on ``body/<name>/health``.
 
 Failures and how they end (exit code):
 
-* an agent quiet for ``hardware.agent_timeout`` (or silent for 10 s after the hand-over): its vehicle
-  lands; the others fly on;
+* an agent quiet for ``hardware.agent_timeout``: its vehicle brakes and holds its position (the reference
+  stops); quiet for ``hardware.agent_land_after`` (or silent for 10 s after the hand-over): it lands; the
+  others fly on. A stall of the bridge itself (its loop late by more than 0.2 s, as on a loaded
+  machine) does not count against agents or vehicles;
 * a vehicle whose log stream stops for ``hardware.lost_after``: reported (log, health record); with
   ``on_vehicle_lost = "land-all"`` every other vehicle lands and the run ends (5); with "continue" the
   others fly on (the lost one's own firmware levels out after 0.5 s and stops its motors after 2 s);
@@ -81,11 +83,14 @@ def _fly(node: Node, bridge: Bridge) -> int:
     health_every = max(1, round(1.0 / dt))
     sensing = s.goal is not None
     u = {n: np.zeros(3) for n in names}
+    holding: set[str] = set()
     events: list[dict[str, Any]] = []
     missed = 0
     start = time.monotonic()
     first_deadline = start + FIRST_COMMAND_TIMEOUT
     code = 0
+    last_tick = time.monotonic()
+    STALL = 0.2
 
     def event(t: float, name: str, text: str) -> None:
         events.append({"t": t, "agent": name, "event": text})
@@ -94,8 +99,10 @@ def _fly(node: Node, bridge: Bridge) -> int:
         t = k * dt
         published = time.monotonic()
         samples = {n: v.snapshot() for n, v in bridge.vehicles.items()}
+        stalled = published - last_tick > STALL  # this process was late: judge nobody on this tick
+        last_tick = published
         for n, v in bridge.vehicles.items():  # lost vehicles
-            if v.phase == "lost":
+            if v.phase == "lost" or (stalled and v.lost is None):
                 continue
             silent = published - samples[n].state_at
             if v.lost is not None or silent > hw.lost_after:
@@ -160,12 +167,20 @@ def _fly(node: Node, bridge: Bridge) -> int:
                     v.land(hw.land_duration)
                     continue
                 u[n] = np.zeros(3)
-            elif t - cmd.t > hw.agent_timeout:
+            elif t - cmd.t > hw.agent_land_after and not stalled:
                 node.log.warning("%s: agent quiet for %.2f s; landing", n, t - cmd.t)
-                event(t, n, f"watchdog: agent quiet for {t - cmd.t:.2f} s")
+                event(t, n, f"watchdog: agent quiet for {t - cmd.t:.2f} s, landing")
                 v.land(hw.land_duration)
                 continue
+            elif t - cmd.t > hw.agent_timeout:
+                if n not in holding:
+                    node.log.warning("%s: agent quiet for %.2f s; holding position", n, t - cmd.t)
+                    event(t, n, f"watchdog: agent quiet for {t - cmd.t:.2f} s, holding")
+                    holding.add(n)
+                    v.reference.v = np.zeros(3)
+                u[n] = np.zeros(3)
             else:
+                holding.discard(n)
                 if round(cmd.t / dt) < k:
                     missed += 1
                 u[n] = cmd.u

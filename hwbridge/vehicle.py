@@ -44,6 +44,17 @@ def init_drivers() -> Any:
     return cflib
 
 
+def one_line(message: object) -> str:
+    """cflib's link-error text on one line: its first line and, if it carries a traceback, the
+    exception's last line (``ConnectionRefusedError: [Errno 111] Connection refused``)."""
+    lines = [line.strip() for line in str(message).splitlines() if line.strip()]
+    if not lines:
+        return ""
+    if any(line.startswith("Traceback") for line in lines):
+        return f"{lines[0]}: {lines[-1]}"
+    return " ".join(lines)
+
+
 @dataclass
 class Sample:
     """The newest log values of one vehicle, with when they arrived (host monotonic time)."""
@@ -113,12 +124,12 @@ class Vehicle:
             self._on_failed(self.uri, str(exc))
 
     def _on_failed(self, uri: str, message: str) -> None:
-        self._failed.append(" ".join(str(message).split()) or "connection failed")
+        self._failed.append(one_line(message) or "connection failed")
         self._fully.set()
 
     def _on_lost(self, uri: str, message: str) -> None:
         with self.lock:
-            self.lost = " ".join(str(message).split()) or "link lost"
+            self.lost = one_line(message) or "link lost"
 
     def _on_latency(self, ms: float) -> None:
         self.latency_ms = float(ms)

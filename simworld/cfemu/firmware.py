@@ -297,7 +297,9 @@ class Firmware:
         stamp = round((now - self.boot) * 1000) & 0xFFFFFF
         out = []
         for ident, block in due:
-            block.due = max(block.due + block.period, now - block.period)
+            block.due += block.period
+            if block.due <= now:  # late by more than a period: no burst to catch up
+                block.due = now + block.period
             body = b"".join(
                 crtp.pack_value(crtp.LOG_TYPES[t][0], values[LOG_TOC[v].full]) for v, t in block.ops
             )

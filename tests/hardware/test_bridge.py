@@ -1,0 +1,236 @@
+"""The bridge through the real cflib (``udp://`` driver) against the emulated Crazyflies: connect, units
+and frames of what it publishes, setpoint packing, take-off/landing, watchdogs, lost vehicles and the
+emergency stop."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from fcswarm.errors import FcswarmError
+from fcswarm.hardware import Hardware
+from hwbridge import convert
+from hwbridge.reference import Reference
+from hwbridge.vehicle import Vehicle
+from simworld.cfemu.server import Emulator
+from tests.hardware.conftest import wait_for, with_uris
+
+FAST = {"takeoff_duration": 1.0, "goto_duration": 1.5, "land_duration": 1.0}
+
+
+def connected(emu: Emulator, name: str = "L1", leader: bool = True) -> Vehicle:
+    v = Vehicle(name, emu.uris[emu.names.index(name)], leader, Hardware())
+    v.connect(5.0)
+    return v
+
+
+def test_real_cflib_reaches_fully_connected_within_a_timeout(emulator):
+    start = time.monotonic()
+    v = connected(emulator)
+    try:
+        took = time.monotonic() - start
+        assert v.cf.is_connected() and took < 3.0, took
+        assert v.cf.platform.get_protocol_version() == 12
+        assert v.cf.param.get_value("deck.bcMultiranger") == "1"
+        v.configure()  # estimator, a controller with acceleration feed-forward, log blocks
+        fw = emulator.vehicle("L1")
+        assert fw.params["stabilizer.estimator"] == 2 and fw.params["stabilizer.controller"] == 2
+        assert sorted(len(b.ops) for b in fw.blocks.values()) == [3, 5, 6, 6]  # acc, health, pose, ranges
+        assert {round(b.period, 2) for b in fw.blocks.values()} == {0.02, 0.04, 0.1, 0.5}
+    finally:
+        v.close()
+
+
+def test_logged_state_arrives_in_si_units_in_the_world_frame(emulator):
+    fw = emulator.vehicle("L1")
+    fw.step = lambda now: None  # freeze the flight: the log carries exactly these values
+    fw.p = np.array([1.25, -0.75, 0.9])
+    fw.v = np.array([0.3, -0.2, 0.1])
+    fw.a = np.array([0.5, -0.4, 1.5])  # m/s², gravity not included
+    fw.ranges = {"front": 1234, "back": 32767, "left": 350, "right": 4500, "up": 2000, "zrange": 900}
+    v = connected(emulator)
+    try:
+        v.configure()
+        assert wait_for(lambda: v.snapshot().range_count > 0 and v.snapshot().state_count > 3, 5.0)
+        s = v.snapshot()
+        assert s.p == pytest.approx(fw.p, abs=1e-6) and s.v == pytest.approx(fw.v, abs=1e-6)
+        assert s.a == pytest.approx(fw.a, abs=5e-3)  # FP16 in g, times 9.81; az not shifted by 1 g
+        ranges = convert.ranges(s.ranges, ("front", "back", "left", "right", "up", "down"), 4.0)
+        assert ranges == {"front": 1.234, "back": None, "left": 0.35, "right": None, "up": 2.0, "down": 0.9}
+        assert s.vbat == pytest.approx(4.1, abs=0.01)
+    finally:
+        v.close()
+
+
+def test_commanded_acceleration_becomes_the_full_state_setpoint_after_cflib_packing(emulator):
+    v = connected(emulator)
+    try:
+        v.reference = Reference(np.array([1.2345, -0.5, 0.8]), np.array([0.25, 0.0, -0.1]))
+        v.send(np.array([0.5, -1.25, 0.05]))
+        fw = emulator.vehicle("L1")
+        assert wait_for(lambda: fw.last_setpoint is not None, 2.0)
+        sp = fw.last_setpoint
+        assert sp.kind == "full"
+        assert sp.position == pytest.approx((1.234, -0.5, 0.8), abs=1e-9)  # mm, truncated by cflib
+        assert sp.velocity == pytest.approx((0.25, 0.0, -0.1), abs=1e-9)
+        assert sp.acceleration == pytest.approx((0.5, -1.25, 0.05), abs=1e-9)
+        assert sp.quaternion == pytest.approx((0, 0, 0, 1), abs=1e-9) and sp.rates == (0.0, 0.0, 0.0)
+        v.send(np.array([50.0, -50.0, 0.0]))  # beyond int16 mm/s²: clamped, not a struct.error
+        assert wait_for(lambda: fw.last_setpoint.acceleration[0] == 32.767, 2.0)
+        assert fw.last_setpoint.acceleration[1] == -32.767
+    finally:
+        v.close()
+
+
+def test_reference_integrates_u_from_the_measured_state_and_keeps_a_leash():
+    ref = Reference.start(np.zeros(3), np.array([0.1, 0.0, 0.0]))
+    for _ in range(100):
+        ref.advance(np.array([0.0, 0.2, 0.0]), 0.01, measured=ref.p.copy(), max_lead=0.3)
+    assert ref.p == pytest.approx([0.1, 0.1, 0.0]) and ref.v == pytest.approx([0.1, 0.2, 0.0])
+    ref.advance(np.array([0.0, 0.0, 0.0]), 0.01, measured=ref.p - np.array([1.0, 0.0, 0.0]), max_lead=0.3)
+    assert np.linalg.norm(ref.p - (ref.p - np.array([1.0, 0.0, 0.0]))) <= 1.0  # pulled back
+    measured = np.array([0.0, 0.0, 0.0])
+    ref = Reference.start(np.array([1.0, 0.0, 0.0]), np.zeros(3))
+    ref.advance(np.zeros(3), 0.01, measured, 0.3)
+    assert np.linalg.norm(ref.p - measured) == pytest.approx(0.3)
+
+
+def test_silent_peer_does_not_hang_the_connect(experiment1):
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as silent:
+        silent.bind(("127.0.0.1", 0))
+        v = Vehicle("L1", f"udp://127.0.0.1:{silent.getsockname()[1]}", True, Hardware())
+        start = time.monotonic()
+        with pytest.raises(
+            FcswarmError, match=r"L1 \(udp://127.0.0.1:\d+\): cannot connect: no answer within 1 s"
+        ):
+            v.connect(1.0)
+        assert time.monotonic() - start < 3.0
+
+
+# -- flights -------------------------------------------------------------------------------------
+
+
+class Agents:
+    """Plays the agent processes: publishes each agent's command at ~50 Hz, stamped with the newest
+    body time, except for the muted ones."""
+
+    def __init__(self, flight, u=None) -> None:
+        self.flight, self.u = flight, u or {}
+        self.muted: set[str] = set()
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while not self.stop.wait(0.02):
+            t = self.flight.mission_time()
+            if t < 0:
+                continue
+            for a in self.flight.s.agents:
+                if a.name not in self.muted:
+                    self.flight.command(a.name, t, self.u.get(a.name, np.zeros(3)))
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(2.0)
+
+
+def in_formation(flight) -> bool:
+    with flight.cond:
+        return len(flight.health) == len(flight.s.agents) and all(
+            h["phase"] == "formation" for h in flight.health.values()
+        )
+
+
+def fly(flight_factory, emu, s, **hw):
+    f = flight_factory(with_uris(s.replace(run=s.run.__class__(30.0)), emu.uris, **{**FAST, **hw})).start()
+    agents = Agents(f)
+    assert wait_for(lambda: in_formation(f) or not f.thread.is_alive(), 20.0), f.error
+    assert f.thread.is_alive(), f.error
+    return f, agents
+
+
+@pytest.mark.slow
+def test_take_off_to_the_starts_hand_over_then_land_on_stop(flight, emulator, experiment1):
+    f, agents = fly(flight, emulator, experiment1)
+    try:
+        for a in experiment1.agents:
+            fw = emulator.vehicle(a.name)
+            assert fw.p == pytest.approx(a.position, abs=0.15), a.name
+            kinds = [e for _, e in fw.events]
+            assert kinds[:2] == ["takeoff", "go_to"], kinds
+        assert wait_for(lambda: f.state("L1") is not None, 2.0)
+        truth = emulator.vehicle("L1").p.copy()
+        assert f.state("L1").p == pytest.approx(truth, abs=0.03)  # published in ENU, metres
+        assert emulator.vehicle("L1").counts["setpoint.full"] > 10
+        f.stop()  # Ctrl-C: every vehicle lands through the HL commander
+        for a in experiment1.agents:
+            fw = emulator.vehicle(a.name)
+            assert wait_for(lambda fw=fw: not fw.motors and fw.p[2] < 0.05, 5.0), a.name
+            assert "land" in [e for _, e in fw.events] and not fw.locked
+        assert f.error is None and f.code == 0
+    finally:
+        agents.close()
+
+
+@pytest.mark.slow
+def test_quiet_agent_makes_its_vehicle_hold_then_land_while_the_others_fly(flight, emulator, experiment1):
+    f, agents = fly(flight, emulator, experiment1, agent_land_after=1.0)
+    try:
+        agents.muted.add("L2")
+        l2 = emulator.vehicle("L2")
+        assert wait_for(lambda: "land" in [e for _, e in l2.events], 5.0)
+        assert wait_for(lambda: not l2.motors, 5.0)
+        others = [emulator.vehicle(a.name) for a in experiment1.agents if a.name != "L2"]
+        before = [fw.counts["setpoint.full"] for fw in others]
+        time.sleep(0.5)
+        assert all(fw.counts["setpoint.full"] > b and fw.motors for fw, b in zip(others, before, strict=True))
+        with f.cond:
+            assert f.health["L2"]["phase"] == "landing"
+    finally:
+        agents.close()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("policy", ["continue", "land-all"])
+def test_a_vehicle_that_stops_answering_is_reported_and_the_others_follow_the_policy(
+    flight, emulator, experiment1, policy
+):
+    f, agents = fly(flight, emulator, experiment1, on_vehicle_lost=policy, lost_after=1.0)
+    try:
+        emulator.silence("F1")
+        assert wait_for(lambda: (f.health.get("F1") or {}).get("lost") is not None, 5.0)
+        assert "no log data" in f.health["F1"]["lost"]
+        others = [emulator.vehicle(a.name) for a in experiment1.agents if a.name != "F1"]
+        if policy == "continue":
+            before = [fw.counts["setpoint.full"] for fw in others]
+            time.sleep(0.5)
+            assert all(
+                fw.counts["setpoint.full"] > b and fw.flying for fw, b in zip(others, before, strict=True)
+            )
+            assert f.thread.is_alive()
+        else:
+            assert wait_for(lambda: all(not fw.motors for fw in others), 6.0)
+            assert all("land" in [e for _, e in fw.events] for fw in others)
+            f.thread.join(10.0)
+            assert f.code == 5, f.error
+    finally:
+        agents.close()
+
+
+@pytest.mark.slow
+def test_an_emergency_stop_frame_stops_every_motor(flight, emulator, experiment1):
+    f, agents = fly(flight, emulator, experiment1)
+    try:
+        f.estop()
+        assert wait_for(lambda: all(fw.emergency for fw in emulator.vehicles), 3.0)
+        assert all(fw.locked and not fw.motors for fw in emulator.vehicles)
+        f.thread.join(10.0)
+        assert f.code == 4, f.error
+    finally:
+        agents.close()
