@@ -647,6 +647,7 @@ def _process(args: argparse.Namespace) -> int:
         name, sysid = (PLANNER, PLANNER_SYSID) if args.command == "planner" else (WORLD, WORLD_SYSID)
     if args.command == "hwbridge":  # the bridge takes the world's place; it only knows the wall clock
         options = dataclasses.replace(options, clock="wall")
+        logging.getLogger("cflib").setLevel(logging.WARNING)  # cflib logs every packet step at INFO
     if args.command == "agent" and not 1 <= sysid <= 250:
         raise FcswarmError(f"agents ({agent.name}): id {sysid} cannot be a MAVLink system id (1..250)")
     node = Node(name, sysid, options)

@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -53,6 +55,15 @@ def one_line(message: object) -> str:
     if any(line.startswith("Traceback") for line in lines):
         return f"{lines[0]}: {lines[-1]}"
     return " ".join(lines)
+
+
+def toc_cache() -> Path:
+    """Where cflib keeps TOCs by CRC ($XDG_CACHE_HOME/fcswarm/cflib): a reconnect skips the item
+    downloads, one radio round trip each on hardware."""
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    path = base / "fcswarm" / "cflib"
+    path.mkdir(parents=True, exist_ok=True)
+    return path
 
 
 @dataclass
@@ -103,7 +114,7 @@ class Vehicle:
         cflib = init_drivers()
         from cflib.crazyflie import Crazyflie
 
-        self.cf = cf = Crazyflie(rw_cache=None)
+        self.cf = cf = Crazyflie(rw_cache=str(toc_cache()))
         cf.fully_connected.add_callback(lambda uri: self._fully.set())
         cf.connection_failed.add_callback(self._on_failed)
         cf.connection_lost.add_callback(self._on_lost)
@@ -286,3 +297,4 @@ class Vehicle:
                 self.cf.close_link()
             except Exception as exc:  # a half-open link: nothing left to do but say so
                 log.debug("%s: close_link: %s", self.agent, exc)
+            self.cf.link_statistics.stop()  # its ping thread is not a daemon: it would keep us alive

@@ -59,6 +59,7 @@ class Flight:
     def __init__(self, s: Scenario, tmp: Path) -> None:
         self.s = s
         self.keys = Keys(f"hwtest-{id(self) % 100000}")
+        tmp.mkdir(parents=True, exist_ok=True)
         path = tmp / "scenario.toml"
         path.write_text(to_toml(s), encoding="utf-8")
         port = bus.free_port()
@@ -145,7 +146,8 @@ class Flight:
 
 
 @pytest.fixture
-def flight(tmp_path: Path) -> Iterator[Callable[[Scenario], Flight]]:
+def flight(tmp_path: Path, emulator: Emulator) -> Iterator[Callable[[Scenario], Flight]]:
+    """Flights against ``emulator``; each stops (lands, closes its links) before the emulator does."""
     flights: list[Flight] = []
 
     def make(s: Scenario) -> Flight:

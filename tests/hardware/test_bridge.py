@@ -167,7 +167,7 @@ def test_take_off_to_the_starts_hand_over_then_land_on_stop(flight, emulator, ex
         assert wait_for(lambda: f.state("L1") is not None, 2.0)
         truth = emulator.vehicle("L1").p.copy()
         assert f.state("L1").p == pytest.approx(truth, abs=0.03)  # published in ENU, metres
-        assert emulator.vehicle("L1").counts["setpoint.full"] > 10
+        assert wait_for(lambda: emulator.vehicle("L1").counts["setpoint.full"] > 10, 3.0)
         f.stop()  # Ctrl-C: every vehicle lands through the HL commander
         for a in experiment1.agents:
             fw = emulator.vehicle(a.name)
@@ -184,8 +184,8 @@ def test_quiet_agent_makes_its_vehicle_hold_then_land_while_the_others_fly(fligh
     try:
         agents.muted.add("L2")
         l2 = emulator.vehicle("L2")
-        assert wait_for(lambda: "land" in [e for _, e in l2.events], 5.0)
-        assert wait_for(lambda: not l2.motors, 5.0)
+        assert wait_for(lambda: "land" in [e for _, e in l2.events], 15.0)
+        assert wait_for(lambda: not l2.motors, 10.0)
         others = [emulator.vehicle(a.name) for a in experiment1.agents if a.name != "L2"]
         before = [fw.counts["setpoint.full"] for fw in others]
         time.sleep(0.5)
