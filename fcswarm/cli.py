@@ -138,6 +138,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="instead: generated swarms of 6, 16 and 64 agent processes on the wall clock at 50 Hz: "
         "neighbour-state age, sense-to-act latency, missed ticks, CPU and memory",
     )
+    p.add_argument(
+        "--cfemu",
+        action="store_true",
+        help="instead: six emulated Crazyflies through cflib's udp:// driver: setpoints per second and "
+        "sense-to-act latency of the bridge's cflib path",
+    )
+    p.add_argument("--seconds", type=float, default=5.0, help="length of each --cfemu measurement [s]")
     p.add_argument("--out", default="runs/bench", help="where --distributed and --wall write run folders")
     p = sub.add_parser(
         "launch",
@@ -698,6 +705,14 @@ def _cfemu(args: argparse.Namespace) -> int:
 def _bench(args: argparse.Namespace) -> int:
     from simworld import bench
 
+    if args.cfemu:
+        from hwbridge.bench import cfemu_table
+
+        if not 0 < args.seconds <= 600:
+            raise FcswarmError(f"--seconds: must be in (0, 600], got {args.seconds}")
+        for line in cfemu_table(args.seconds):
+            print(line, flush=True)
+        return 0
     if args.wall:
         stamp = time.strftime("%Y%m%d-%H%M%S")
         for line in bench.wall_table((6, 16, 64), f"{args.out}/{stamp}"):

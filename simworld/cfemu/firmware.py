@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 import struct
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -163,6 +164,8 @@ class Firmware:
         self.variance = 1e-4
         self.ranges: dict[str, int] = {}
         self.counts: Counter[str] = Counter()
+        self.setpoint_hooks: list[Callable[[Setpoint, float], None]] = []
+        """Called with every decoded low-level setpoint and its receipt time (benchmarks, tests)."""
         self.events: list[tuple[float, str]] = []
         self.log_crc, self.param_crc = crc(LOG_TOC), crc(PARAM_TOC)
 
@@ -424,6 +427,8 @@ class Firmware:
     def _low_level(self, sp: Setpoint, now: float) -> None:
         self.counts[f"setpoint.{sp.kind}"] += 1
         self.last_setpoint, self.setpoint_at = sp, now
+        for hook in self.setpoint_hooks:
+            hook(sp, now)
         if self.locked:
             return
         self.low_priority = True

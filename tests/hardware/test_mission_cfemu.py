@@ -1,0 +1,59 @@
+"""The whole mission with emulated Crazyflies: agents and planner as in simulation, the bridge in the
+world's place talking real cflib (udp://) to ``fcswarm cfemu``."""
+
+from __future__ import annotations
+
+import json
+import shlex
+from pathlib import Path
+
+import pytest
+
+from fcswarm.hwlaunch import prepare
+from fcswarm.mesh import WORLD, command, make_plan
+from fcswarm.node import read_records
+from fcswarm.scenario import load
+
+
+def test_agents_start_with_the_same_command_lines_as_in_simulation(tmp_path):
+    s = load("experiment1")
+    plan = make_plan(s)
+    path, run = Path("scenario.toml"), Path("run")
+    for name in plan.processes[1:]:
+        sim = command(plan, name, path, "swarm", run, "wall")
+        hw = command(plan, name, path, "swarm", run, "wall", bodies="cfemu")
+        if name == WORLD:
+            assert sim[3] == "world" and hw[3] == "hwbridge" and sim[4:] == hw[4:], shlex.join(hw)
+        else:
+            assert sim == hw
+
+
+def test_cfemu_bodies_point_every_agent_at_its_own_emulated_port():
+    s, port = prepare(load("experiment1"), "cfemu", "wall", None)
+    uris = [v.uri for v in s.hardware.vehicles]
+    assert uris == [f"udp://127.0.0.1:{port + i}" for i in range(6)]
+    assert [v.agent for v in s.hardware.vehicles] == [a.name for a in s.agents]
+    assert s.hardware.on_vehicle_lost == "land-all" and s.hardware.vehicle("L1").decks[0] == "multiranger"
+
+
+@pytest.mark.slow
+def test_experiment1_with_emulated_crazyflies_completes_the_mission(tmp_path):
+    from fcswarm.launch import launch
+
+    code, folder = launch(load("experiment1"), str(tmp_path / "cfemu"), clock="wall", bodies="cfemu")
+    m = json.loads((folder / "metrics.json").read_text())
+    assert code == 0, (m["modes"], (folder / "logs" / "world.log").read_text()[-2000:])
+    assert m["goal_reached"] and m["collisions"] == 0
+    assert m["fraction_followers_inside_hull_after_T"] >= 0.95
+    d = m["distributed"]
+    assert d["bodies"] == "cfemu" and d["sense_to_act_latency_ms"]["n"] > 1000
+    assert set(d["exit_codes"].values()) == {0}
+    summary = next(
+        r for r in reversed(read_records(folder / "records" / "world.msgpack")) if r.get("summary")
+    )
+    assert not [e for e in summary["events"] if "lost" in e["event"]]
+    print(
+        f"cfemu mission: goal at {m['time_to_goal']:.1f} s, collisions {m['collisions']}, clearance "
+        f"{m['min_obstacle_clearance']:.3f} m, hull {100 * m['fraction_followers_inside_hull_after_T']:.1f} %, "
+        f"sense-to-act {d['sense_to_act_latency_ms']}"
+    )
