@@ -157,7 +157,8 @@ def launch(
                     failed = [n for n, c in children.items() if c.poll() is not None]
                     if failed:
                         log_path = folder / "logs" / f"{failed[0]}.log"
-                        raise FcswarmError(f"{failed[0]} exited during start-up; see {log_path}")
+                        why = _error_line(log_path)
+                        raise FcswarmError(f"{failed[0]} exited during start-up{why}; see {log_path}")
                     if time.monotonic() > deadline:
                         missing = ", ".join(sorted(expected - alive))
                         raise FcswarmError(f"no sign of {missing} within {START_TIMEOUT:g} s")
@@ -296,6 +297,16 @@ def _fault_record(event: dict[str, Any], gone_at: dict[str, float]) -> dict[str,
     seen = gone_at.get(event["process"])
     detected = None if seen is None or seen < event["wall"] else seen - event["wall"]
     return {k: v for k, v in {**event, "detected_after": detected}.items() if k != "wall"}
+
+
+def _error_line(log_path: Path) -> str:
+    """``: <message>`` of the last one-line error a child printed, or nothing."""
+    try:
+        lines = log_path.read_text(encoding="utf-8", errors="replace").splitlines()
+    except OSError:
+        return ""
+    errors = [line.removeprefix("fcswarm: error: ") for line in lines if line.startswith("fcswarm: error: ")]
+    return f": {errors[-1]}" if errors else ""
 
 
 def _percentiles(values: list[float]) -> dict[str, float] | None:

@@ -35,8 +35,6 @@ DEFAULT_BASE_PORT = 19850
 RANGER_BEAMS: tuple[Beam, ...] = ("front", "back", "left", "right", "up", "down")
 RANGER_MAX = 4.0
 """VL53L1x range [m]; beyond it the deck reports an invalid reading."""
-INNER_LAG = 0.03
-"""Inner-loop lag τ [s] of the emulated vehicles when the scenario's bodies have none."""
 
 
 def streaming(datagram: bytes) -> bool:
@@ -75,7 +73,7 @@ class Emulator:
         self.scenario = s
         self.dt = s.bodies.dt
         self.names = tuple(a.name for a in s.agents)
-        lag = s.bodies.acceleration_lag or INNER_LAG
+        lag = s.bodies.acceleration_lag  # the inner loop of simworld's bodies (τ of eq. 1 + lag)
         self.vehicles = [
             Firmware(
                 (a.position[0], a.position[1], 0.0) if a.position else (0.0, 0.0, 0.0),

@@ -88,3 +88,23 @@ def test_unreachable_vehicle_fails_within_the_connect_timeout(fcswarm, tmp_path)
         took = time.monotonic() - start
     assert took < 8.0, took
     _one_line(r, "cannot connect")
+
+
+def test_launch_on_hardware_reports_the_bridge_error_in_one_line(fcswarm, tmp_path):
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as silent:
+        silent.bind(("127.0.0.1", 0))
+        port = silent.getsockname()[1]
+        uris = [f"udp://127.0.0.1:{port}"] + [f"udp://127.0.0.1:{port + 1 + i}" for i in range(5)]
+        path = _scenario_file(tmp_path, with_uris(load("experiment1"), uris, connect_timeout=1.0))
+        r = fcswarm("launch", str(path), "--bodies", "hardware", "--out", str(tmp_path / "run"))
+    _one_line(r, "world exited during start-up: L1 (udp://127.0.0.1:")
+    assert "cannot connect" in r.err and "logs/world.log" in r.err
+
+
+def test_launch_on_hardware_without_a_crazyradio_fails_cleanly(fcswarm, tmp_path):
+    """The shipped experiment1 names radio:// URIs; on a machine without a Crazyradio the bridge fails
+    to connect (no dongle, or no USB library) and says so on one line."""
+    start = time.monotonic()
+    r = fcswarm("launch", "experiment1", "--bodies", "hardware", "--out", str(tmp_path / "run"))
+    assert time.monotonic() - start < 40.0
+    _one_line(r, "world exited during start-up: L1 (radio://0/80/2M/E7E7E7E701): cannot connect")

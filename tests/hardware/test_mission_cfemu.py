@@ -40,7 +40,11 @@ def test_cfemu_bodies_point_every_agent_at_its_own_emulated_port():
 def test_experiment1_with_emulated_crazyflies_completes_the_mission(tmp_path):
     from fcswarm.launch import launch
 
-    code, folder = launch(load("experiment1"), str(tmp_path / "cfemu"), clock="wall", bodies="cfemu")
+    # This runs on a shared 2-core box where other runs stall whole processes for over a second (all six
+    # links "lost" at once): give the watchdogs room; their own behaviour is tested in test_bridge.py.
+    tolerant = ["hardware.lost_after=4.0", "hardware.agent_land_after=5.0"]
+    s = load("experiment1", tolerant)
+    code, folder = launch(s, str(tmp_path / "cfemu"), clock="wall", bodies="cfemu")
     m = json.loads((folder / "metrics.json").read_text())
     assert code == 0, (m["modes"], (folder / "logs" / "world.log").read_text()[-2000:])
     assert m["goal_reached"] and m["collisions"] == 0
