@@ -234,3 +234,26 @@ def test_an_emergency_stop_frame_stops_every_motor(flight, emulator, experiment1
         assert f.code == 4, f.error
     finally:
         agents.close()
+
+
+def test_injected_latency_and_loss_hit_streaming_traffic_only(experiment1):
+    with Emulator(experiment1, base_port=0, latency=0.04, loss=0.3, seed=3) as emu:
+        v = connected(emu)  # the connect sequence is never dropped: cflib does not retry over UDP
+        try:
+            v.configure()
+            before, start = v.snapshot().state_count, time.monotonic()
+            time.sleep(2.0)
+            rate = (v.snapshot().state_count - before) / (time.monotonic() - start)
+            assert 25 < rate < 43, rate  # 50 Hz with 30 % lost
+            fw = emu.vehicle("L1")
+            arrived: list[float] = []
+            fw.setpoint_hooks.append(lambda sp, now: arrived.append(now))
+            v.reference = Reference.start(np.zeros(3), np.zeros(3))
+            sent = time.monotonic() - emu.start_time  # on the emulator's clock
+            for _ in range(40):
+                v.send(np.zeros(3))
+            assert wait_for(lambda: len(arrived) > 15, 3.0)
+            assert 15 < len(arrived) < 40 and emu.lost_packets > 0
+            assert min(arrived) - sent >= 0.039  # each one held back by the injected 40 ms
+        finally:
+            v.close()

@@ -108,3 +108,33 @@ def test_launch_on_hardware_without_a_crazyradio_fails_cleanly(fcswarm, tmp_path
     r = fcswarm("launch", "experiment1", "--bodies", "hardware", "--out", str(tmp_path / "run"))
     assert time.monotonic() - start < 40.0
     _one_line(r, "world exited during start-up: L1 (radio://0/80/2M/E7E7E7E701): cannot connect")
+
+
+def test_cfemu_refuses_bad_options_in_one_line(fcswarm):
+    _one_line(
+        fcswarm("cfemu", "experiment1", "--loss", "1.5"), "--loss: must be a fraction in [0, 1), got 1.5"
+    )
+    _one_line(fcswarm("cfemu", "experiment1", "--base-port", "65533"), "--base-port 65533: must leave room")
+
+
+def test_cfemu_command_serves_until_sigterm(tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    from fcswarm.hwlaunch import free_udp_base, wait_ready
+
+    base = free_udp_base(6, None)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "fcswarm", "cfemu", "experiment1", "--base-port", str(base), "--latency", "5"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert wait_ready(list(range(base, base + 6)), 20.0)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=10)
+    assert proc.returncode == 0, err
+    assert f"cfemu: 6 Crazyflies on udp://127.0.0.1:{base}..{base + 5}" in out
