@@ -32,7 +32,8 @@ START_TOLERANCE = 0.5
 """How far [m, horizontally] a vehicle may stand from its start position at the arm check."""
 ARRIVE_TOLERANCE = 0.15
 """How close [m] to its start position a vehicle must come before the hand-over."""
-ARM_WAIT = 5.0
+ARM_WAIT = 10.0
+"""How long [s] the arm check waits for first samples and for the estimators to converge."""
 
 
 class Bridge:
@@ -77,11 +78,15 @@ class Bridge:
             raise FcswarmError(first + more)
 
     def arm_check(self, stop: threading.Event) -> list[str]:
-        """Problems that forbid take-off (empty: go). Waits up to 5 s for the first samples."""
+        """Problems that forbid take-off (empty: go). Waits up to 10 s for the first samples and for
+        every Kalman variance to fall below ``max_variance`` (the estimators were just reset)."""
         deadline = time.monotonic() + ARM_WAIT
         while time.monotonic() < deadline and not stop.is_set():
             samples = {n: v.snapshot() for n, v in self.vehicles.items()}
-            if all(s.state_count > 0 and not math.isnan(s.vbat) for s in samples.values()):
+            if all(
+                s.state_count > 0 and not math.isnan(s.vbat) and s.variance <= self.hw.max_variance
+                for s in samples.values()
+            ):
                 break
             stop.wait(0.05)
         problems = []

@@ -152,7 +152,10 @@ class Vehicle:
         controller = CONTROLLERS[self.hw.controller]
         self._set("stabilizer.estimator", ESTIMATORS[self.hw.estimator])
         self._set("stabilizer.controller", controller)
-        self._set("commander.enHighLevel", 1)  # a no-op on current firmware; older builds need it
+        if self.cf.param.toc.get_element_by_complete_name("commander.enHighLevel") is not None:
+            self._set("commander.enHighLevel", 1)  # older builds need it; removed from newer ones
+        self._set("kalman.resetEstimation", 1)  # restart the estimator where the vehicle stands ...
+        self._set("kalman.resetEstimation", 0)  # ... the arm check waits for it to converge
         from cflib.crazyflie.log import LogConfig
 
         blocks: list[tuple[str, float, list[tuple[str, str]], Any]] = [

@@ -257,3 +257,22 @@ def test_injected_latency_and_loss_hit_streaming_traffic_only(experiment1):
             assert min(arrived) - sent >= 0.039  # each one held back by the injected 40 ms
         finally:
             v.close()
+
+
+def test_arm_checks_refuse_a_low_battery_a_locked_vehicle_and_a_misplaced_one(emulator, experiment1):
+    from hwbridge.bridge import Bridge
+
+    emulator.vehicle("L2").vbat = 3.5
+    emulator.vehicle("L3").emergency_stop(0.0, "test")
+    emulator.vehicle("F1").p = np.array([3.0, 3.0, 0.0])
+    bridge = Bridge(with_uris(experiment1, emulator.uris))
+    bridge.connect()
+    try:
+        problems = bridge.arm_check(threading.Event())
+    finally:
+        bridge.close()
+    assert problems[0] == "L2: battery 3.50 V < hardware.min_vbat 3.7 V", problems
+    assert problems[1] == "L3: the supervisor is locked (emergency stop or crash); reboot it"
+    assert problems[2].startswith("F1: stands ") and "place it under (-2.20, -0.40)" in problems[2]
+    assert len(problems) == 3  # the others passed, their estimators converged after the reset
+    assert all(fw.counts["param.kalman.resetEstimation"] == 2 for fw in emulator.vehicles)
