@@ -49,7 +49,9 @@ class Hardware:
     ``lost_after``: a vehicle whose log stream has been silent this long is lost; ``on_vehicle_lost``
     says whether the others go on or land. ``min_vbat`` [V] and ``max_variance`` [m², the Kalman
     position variance] are arm checks. ``max_lead`` [m]: how far the integrated reference may run ahead
-    of the measured position before it is pulled back. ``radio_budget``: packets per second one
+    of the measured position before it is pulled back. ``max_acceleration`` [m/s²] and ``max_speed``
+    [m/s] bound the command and the reference velocity the bridge sends (what a deck-laden Crazyflie
+    2.1 can do, whatever an agent asks). ``radio_budget``: packets per second one
     Crazyradio carries each way.
     """
 
@@ -71,6 +73,8 @@ class Hardware:
     min_vbat: float = 3.7
     max_variance: float = 0.001
     max_lead: float = 0.3
+    max_acceleration: float = 2.0
+    max_speed: float = 1.0
     radio_budget: float = 500.0
 
     def vehicle(self, agent: str) -> Crazyflie | None:
@@ -124,7 +128,7 @@ def validate(hw: Hardware, agents: list[str]) -> None:
             f"hardware.agent_land_after: must exceed agent_timeout {hw.agent_timeout} s, "
             f"got {hw.agent_land_after}"
         )
-    for name in ("lost_after", "max_lead", "max_variance"):
+    for name in ("lost_after", "max_lead", "max_variance", "max_acceleration", "max_speed"):
         if getattr(hw, name) <= 0:
             raise ScenarioError(f"hardware.{name}: must be > 0, got {getattr(hw, name)}")
     agents_seen: dict[str, int] = {}

@@ -36,6 +36,7 @@ def prepare(
         return s, None
     if clock != "wall":
         raise FcswarmError(f"--bodies {bodies}: Crazyflies fly on the wall clock; use --clock wall")
+    s = with_loop_gains(s)
     names = [a.name for a in s.agents]
     if bodies == "hardware":
         require_vehicles(s.hardware, names)
@@ -51,6 +52,18 @@ def prepare(
         for i, n in enumerate(names)
     )
     return s.replace(hardware=dataclasses.replace(hw, vehicles=vehicles)), port
+
+
+def with_loop_gains(s: Scenario) -> Scenario:
+    """Gain ceilings for the loop through the bridge, unless the scenario sets its own: the agents'
+    default clips (k2·dt ≤ 0.5, k1 ≤ k2²/4) assume a one-tick delay, but a command reaches a Crazyflie
+    a log period, a tick and a setpoint period after the sample it answers, so k2 ≤ 0.5 / that delay."""
+    hw = s.hardware or Hardware()
+    if s.controller.k1_max is not None or s.controller.k2_max is not None:
+        return s
+    delay = s.bodies.dt + 1.0 / hw.state_rate + 1.0 / hw.setpoint_rate
+    k2_max = 0.5 / delay
+    return s.with_controller(k1_max=k2_max**2 / 4.0, k2_max=k2_max)
 
 
 def free_udp_base(n: int, start: int | None = None) -> int:

@@ -35,6 +35,7 @@ from fcswarm.hardware import budget_warnings
 from fcswarm.node import Node
 from hwbridge import convert
 from hwbridge.bridge import Bridge, health
+from hwbridge.reference import saturate
 
 FIRST_COMMAND_TIMEOUT = 10.0
 """After the hand-over, how long [s] a vehicle hovers waiting for its agent's first command."""
@@ -183,8 +184,8 @@ def _fly(node: Node, bridge: Bridge) -> int:
                 holding.discard(n)
                 if round(cmd.t / dt) < k:
                     missed += 1
-                u[n] = cmd.u
-            v.reference.advance(u[n], dt, samples[n].p, hw.max_lead)
+                u[n] = saturate(cmd.u, hw.max_acceleration)
+            v.reference.advance(u[n], dt, samples[n].p, hw.max_lead, hw.max_speed)
             if k % setpoint_every == 0:
                 v.send(u[n])
         node.records.write(

@@ -29,15 +29,28 @@ class Reference:
     def start(cls, p: np.ndarray, v: np.ndarray) -> Reference:
         return cls(np.array(p, float), np.array(v, float))
 
-    def advance(self, u: np.ndarray, dt: float, measured: np.ndarray, max_lead: float) -> None:
-        """One exact step of the double integrator under u held over dt, then the leash."""
+    def advance(
+        self, u: np.ndarray, dt: float, measured: np.ndarray, max_lead: float, max_speed: float = np.inf
+    ) -> None:
+        """One exact step of the double integrator under u held over dt, then the leash (and
+        ‖v_ref‖ ≤ max_speed)."""
         u = np.asarray(u, float)
         self.p = self.p + self.v * dt + 0.5 * u * dt * dt
         self.v = self.v + u * dt
+        speed = float(np.linalg.norm(self.v))
+        if speed > max_speed:
+            self.v = self.v * (max_speed / speed)
         lead = self.p - measured
         norm = float(np.linalg.norm(lead))
         if norm > max_lead:
             self.p = measured + lead * (max_lead / norm)
+
+
+def saturate(u: np.ndarray, limit: float) -> np.ndarray:
+    """u scaled down to ‖u‖ ≤ limit, direction kept."""
+    u = np.asarray(u, float)
+    norm = float(np.linalg.norm(u))
+    return u * (limit / norm) if norm > limit else u
 
 
 def clamp16(x: np.ndarray) -> list[float]:

@@ -85,6 +85,17 @@ def test_commanded_acceleration_becomes_the_full_state_setpoint_after_cflib_pack
         v.close()
 
 
+def test_saturation_keeps_direction_and_the_reference_speed_is_capped():
+    from hwbridge.reference import saturate
+
+    assert saturate(np.array([3.0, 4.0, 0.0]), 2.0) == pytest.approx([1.2, 1.6, 0.0])
+    assert saturate(np.array([0.3, 0.0, 0.0]), 2.0) == pytest.approx([0.3, 0.0, 0.0])
+    ref = Reference.start(np.zeros(3), np.zeros(3))
+    for _ in range(200):
+        ref.advance(np.array([2.0, 0.0, 0.0]), 0.01, measured=ref.p.copy(), max_lead=0.3, max_speed=1.0)
+    assert np.linalg.norm(ref.v) == pytest.approx(1.0)
+
+
 def test_reference_integrates_u_from_the_measured_state_and_keeps_a_leash():
     ref = Reference.start(np.zeros(3), np.array([0.1, 0.0, 0.0]))
     for _ in range(100):
@@ -168,6 +179,16 @@ def test_take_off_to_the_starts_hand_over_then_land_on_stop(flight, emulator, ex
         truth = emulator.vehicle("L1").p.copy()
         assert f.state("L1").p == pytest.approx(truth, abs=0.03)  # published in ENU, metres
         assert wait_for(lambda: emulator.vehicle("L1").counts["setpoint.full"] > 10, 3.0)
+        l1 = emulator.vehicle("L1")
+        agents.u["L1"] = np.array([0.3, -0.2, 0.1])  # an agent's u_i, through Zenoh, the bridge and cflib
+        assert wait_for(
+            lambda: l1.last_setpoint.acceleration == pytest.approx((0.3, -0.2, 0.1), abs=1e-9), 3.0
+        )
+        agents.u["L1"] = np.array([100.0, 0.0, 0.0])  # more than a Crazyflie can do: saturated
+        assert wait_for(
+            lambda: l1.last_setpoint.acceleration == pytest.approx((2.0, 0.0, 0.0), abs=1e-9), 3.0
+        )
+        agents.u["L1"] = np.zeros(3)
         f.stop()  # Ctrl-C: every vehicle lands through the HL commander
         for a in experiment1.agents:
             fw = emulator.vehicle(a.name)
