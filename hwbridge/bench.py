@@ -73,7 +73,7 @@ def _measure(emu: Emulator, bridge: Bridge, seconds: float) -> Iterator[str]:
 
         def answer(ts: int, values: dict[str, float], config: object, v: object = v) -> None:
             if echo.is_set():
-                yawrate = (ts % WRAP_MS) / 1000.0
+                yawrate = (ts % WRAP_MS + 0.4) / 1000.0  # + 0.4 ms: cflib's int() must not round it down
                 v.cf.commander.send_full_state_setpoint(  # type: ignore[attr-defined]
                     [0.0, 0.0, 0.5], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0, 0, 0, 1], 0.0, 0.0, yawrate
                 )
@@ -107,7 +107,7 @@ def _measure(emu: Emulator, bridge: Bridge, seconds: float) -> Iterator[str]:
         f"cfemu bench, {len(vehicles)} Crazyflies through cflib udp:// "
         f"(state log {bridge.hw.state_rate:g} Hz): "
         f"event-driven {rate:.0f} setpoints/s, sense-to-act p50 {p50:.2f} ms, p99 {p99:.2f} ms "
-        f"(n = {ms.size})"
+        f"(n = {ms.size}, 1 ms resolution)"
     )
     yield (
         f"cfemu bench, throughput: {sent / elapsed:.0f} full-state setpoints/s sent by one loop, "

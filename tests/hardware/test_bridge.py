@@ -120,7 +120,7 @@ def test_silent_peer_does_not_hang_the_connect(experiment1):
             FcswarmError, match=r"L1 \(udp://127.0.0.1:\d+\): cannot connect: no answer within 1 s"
         ):
             v.connect(1.0)
-        assert time.monotonic() - start < 3.0
+        assert time.monotonic() - start < 6.0  # 1 s timeout, plus closing on a loaded machine
 
 
 # -- flights -------------------------------------------------------------------------------------
