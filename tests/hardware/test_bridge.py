@@ -189,6 +189,29 @@ def test_take_off_to_the_starts_hand_over_then_land_on_stop(flight, emulator, ex
             lambda: l1.last_setpoint.acceleration == pytest.approx((2.0, 0.0, 0.0), abs=1e-9), 3.0
         )
         agents.u["L1"] = np.zeros(3)
+        # what agents hear on body/L1/state and body/L1/range is the emulated vehicle's state: freeze
+        # its flight at known values and read them back through cflib, the bridge, MAVLink and Zenoh
+        l1.step = lambda now: None
+        l1.p, l1.v, l1.a = (
+            np.array([-1.1, 0.65, 0.7]),
+            np.array([0.2, -0.1, 0.05]),
+            np.array([0.4, -0.3, 0.6]),
+        )
+        assert wait_for(  # the acceleration block runs at 25 Hz, after the 50 Hz state block
+            lambda: (
+                np.allclose(f.state("L1").p, l1.p, atol=1e-6)
+                and np.allclose(f.state("L1").a, l1.a, atol=5e-3)
+            ),
+            3.0,
+        )
+        got = f.state("L1")
+        assert got.v == pytest.approx(l1.v, abs=1e-6)  # ENU m/s (NED only on the wire)
+        assert got.a == pytest.approx(l1.a, abs=5e-3)  # m/s², from FP16 g with gravity already removed
+        del l1.step
+        assert wait_for(lambda: len(f.ranges.get("L1", {})) == 5, 3.0)
+        with f.cond:
+            front = f.ranges["L1"]["front"]
+        assert front == pytest.approx(l1.ranges["front"] / 1000, abs=0.03)  # the wall 2.35 m ahead, in m
         f.stop()  # Ctrl-C: every vehicle lands through the HL commander
         for a in experiment1.agents:
             fw = emulator.vehicle(a.name)

@@ -147,3 +147,16 @@ def test_high_level_takeoff_then_land_moves_and_stops_the_motors():
         t += 0.01
         fw.step(t)
     assert fw.p[2] < 0.05 and not fw.motors and "landed" in [e for _, e in fw.events]
+
+
+def test_position_velocity_and_stop_setpoints_decode_as_cflib_packs_them():
+    from cflib.crazyflie.commander import TYPE_POSITION, TYPE_STOP, TYPE_VELOCITY_WORLD
+
+    fw = Firmware((0, 0, 1.0), 0.01)
+    fw.handle(packet(7, 0, struct.pack("<Bffff", TYPE_POSITION, 1.0, -2.0, 0.5, 90.0)), 0.0)
+    assert fw.last_setpoint.position == (1.0, -2.0, 0.5) and fw.last_setpoint.yaw == 90.0  # degrees
+    fw.handle(packet(7, 0, struct.pack("<Bffff", TYPE_VELOCITY_WORLD, 0.5, 0.0, -0.25, 0.0)), 0.1)
+    assert fw.last_setpoint.kind == "velocity" and fw.last_setpoint.velocity == (0.5, 0.0, -0.25)
+    assert fw.motors
+    fw.handle(packet(7, 0, bytes([TYPE_STOP])), 0.2)
+    assert fw.last_setpoint.kind == "stop" and not fw.motors
