@@ -43,8 +43,8 @@ class Hardware:
 
     ``controller``: the on-board controller that uses the full-state setpoint's acceleration as
     feed-forward (Mellinger = 2, Lee = 5). ``setpoint_rate``: full-state setpoints per second (20–50);
-    ``state_rate``/``acc_rate``/``range_rate``: the log blocks (position + velocity, acceleration,
-    multi-ranger on leaders). ``agent_timeout``: an agent whose newest command is older than this makes
+    ``state_rate``/``range_rate``: the log blocks (position, velocity and acceleration in one block;
+    the multi-ranger on leaders). ``agent_timeout``: an agent whose newest command is older than this makes
     its vehicle brake and hold its position; ``agent_land_after``: … older than this, it lands.
     ``lost_after``: a vehicle whose log stream has been silent this long is lost; ``on_vehicle_lost``
     says whether the others go on or land. ``min_vbat`` [V] and ``max_variance`` [m², the Kalman
@@ -60,7 +60,6 @@ class Hardware:
     estimator: Literal["kalman"] = "kalman"
     setpoint_rate: float = 50.0
     state_rate: float = 50.0
-    acc_rate: float = 25.0
     range_rate: float = 10.0
     takeoff_duration: float = 2.5
     goto_duration: float = 2.5
@@ -109,7 +108,7 @@ def check_uri(uri: str, where: str) -> None:
 
 def validate(hw: Hardware, agents: list[str]) -> None:
     """Checks of the section against the scenario's agents (called by the scenario loader)."""
-    for name in ("setpoint_rate", "state_rate", "acc_rate", "range_rate", "radio_budget"):
+    for name in ("setpoint_rate", "state_rate", "range_rate", "radio_budget"):
         if getattr(hw, name) <= 0:
             raise ScenarioError(f"hardware.{name}: must be > 0, got {getattr(hw, name)}")
     if hw.setpoint_rate < 5:
@@ -117,7 +116,7 @@ def validate(hw: Hardware, agents: list[str]) -> None:
             f"hardware.setpoint_rate: {hw.setpoint_rate} Hz is too slow for the firmware's 0.5 s setpoint "
             "watchdog; use 20-50"
         )
-    for name in ("state_rate", "acc_rate", "range_rate"):
+    for name in ("state_rate", "range_rate"):
         if not 0.4 <= getattr(hw, name) <= 100:
             raise ScenarioError(f"hardware.{name}: a log block runs at 0.4..100 Hz, got {getattr(hw, name)}")
     for name in ("takeoff_duration", "goto_duration", "land_duration", "connect_timeout", "agent_timeout"):
@@ -161,7 +160,7 @@ def packet_rates(hw: Hardware, leader: bool) -> tuple[float, float]:
     """(uplink, downlink) packets per second of one Crazyflie: setpoints + pings up; the log blocks
     (one packet per block per period) + ping answers down."""
     up = hw.setpoint_rate + PING_RATE
-    down = hw.state_rate + hw.acc_rate + (hw.range_rate if leader else 0.0) + 2.0 + PING_RATE
+    down = hw.state_rate + (hw.range_rate if leader else 0.0) + 2.0 + PING_RATE
     return up, down
 
 

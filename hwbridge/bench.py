@@ -1,7 +1,7 @@
 """``fcswarm bench --cfemu``: what the bridge's cflib path carries, measured against the emulator.
 
 Six Crazyflies (experiment1's) are emulated in this process and connected through cflib's ``udp://``
-driver with the bridge's own log blocks (hardware defaults: state 50 Hz, acceleration 25 Hz, ranges
+driver with the bridge's own log blocks (hardware defaults: state 50 Hz, ranges
 10 Hz on leaders). Two figures:
 
 * sense-to-act: each state sample, on arrival in cflib's callback, is answered at once by a full-state

@@ -16,15 +16,23 @@ GRAVITY = 9.81
 INVALID_MM = 8000
 """A multi-ranger reading at or above this [mm] is "nothing in range" (the deck writes 32767 for an
 invalid reading; cflib's multiranger helper also drops everything ≥ 8000 mm)."""
-STATE_VARIABLES = tuple(f"stateEstimate.{n}" for n in ("x", "y", "z", "vx", "vy", "vz"))
+POSITION_VARIABLES = tuple(f"stateEstimate.{n}" for n in ("x", "y", "z"))
+VELOCITY_VARIABLES = tuple(f"stateEstimate.{n}" for n in ("vx", "vy", "vz"))
 ACC_VARIABLES = tuple(f"stateEstimate.{n}" for n in ("ax", "ay", "az"))
+STATE_BLOCK = (
+    *((n, "float") for n in POSITION_VARIABLES),
+    *((n, "FP16") for n in VELOCITY_VARIABLES),
+    *((n, "FP16") for n in ACC_VARIABLES),
+)
+"""One log block, 12 + 6 + 6 = 24 of its 26 bytes: position as floats, velocity and acceleration
+fetched as half floats (the firmware converts), so all three are sampled together at one rate."""
 RANGE_BEAMS = ("front", "back", "left", "right", "up", "zrange")
 
 
 def position_velocity(values: Mapping[str, float]) -> tuple[np.ndarray, np.ndarray]:
     """stateEstimate.{x,y,z} [m] and .{vx,vy,vz} [m/s] (already SI, world frame)."""
-    x = np.array([float(values[n]) for n in STATE_VARIABLES])
-    return x[:3], x[3:]
+    p = np.array([float(values[n]) for n in POSITION_VARIABLES])
+    return p, np.array([float(values[n]) for n in VELOCITY_VARIABLES])
 
 
 def acceleration(values: Mapping[str, float]) -> np.ndarray:

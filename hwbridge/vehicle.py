@@ -147,8 +147,8 @@ class Vehicle:
 
     def configure(self) -> None:
         """Estimator, a controller with acceleration feed-forward, the HL commander, then the log
-        blocks: position + velocity (float), acceleration (FP16, in g), and on leaders the multi-ranger
-        (uint16 mm); a slow health block (battery, supervisor, Kalman variance)."""
+        blocks: the state (position float, velocity and acceleration FP16, acceleration in g), on leaders
+        the multi-ranger (uint16 mm), and a slow health block (battery, supervisor, Kalman variance)."""
         controller = CONTROLLERS[self.hw.controller]
         self._set("stabilizer.estimator", ESTIMATORS[self.hw.estimator])
         self._set("stabilizer.controller", controller)
@@ -159,8 +159,7 @@ class Vehicle:
         from cflib.crazyflie.log import LogConfig
 
         blocks: list[tuple[str, float, list[tuple[str, str]], Any]] = [
-            ("state", self.hw.state_rate, [(n, "float") for n in convert.STATE_VARIABLES], self._on_state),
-            ("acc", self.hw.acc_rate, [(n, "FP16") for n in convert.ACC_VARIABLES], self._on_acc),
+            ("state", self.hw.state_rate, list(convert.STATE_BLOCK), self._on_state),
             (
                 "health",
                 2.0,
@@ -209,6 +208,7 @@ class Vehicle:
     def _on_state(self, ts: int, values: dict[str, float], config: Any) -> None:
         now = time.monotonic()
         p, v = convert.position_velocity(values)
+        a = convert.acceleration(values)
         with self.lock:
             s = self.sample
             if s.vehicle_ms >= 0:  # unwrap the 24-bit counter
@@ -220,13 +220,8 @@ class Vehicle:
             s.vehicle_ms = ms
             s.offset = min(s.offset, now - ms / 1000.0)
             s.log_age = now - (ms / 1000.0 + s.offset)
-            s.p, s.v, s.state_at = p, v, now
+            s.p, s.v, s.a, s.state_at = p, v, a, now
             s.state_count += 1
-
-    def _on_acc(self, ts: int, values: dict[str, float], config: Any) -> None:
-        a = convert.acceleration(values)
-        with self.lock:
-            self.sample.a = a
 
     def _on_range(self, ts: int, values: dict[str, float], config: Any) -> None:
         with self.lock:

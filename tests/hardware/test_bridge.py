@@ -38,8 +38,9 @@ def test_real_cflib_reaches_fully_connected_within_a_timeout(emulator):
         v.configure()  # estimator, a controller with acceleration feed-forward, log blocks
         fw = emulator.vehicle("L1")
         assert fw.params["stabilizer.estimator"] == 2 and fw.params["stabilizer.controller"] == 2
-        assert sorted(len(b.ops) for b in fw.blocks.values()) == [3, 5, 6, 6]  # acc, health, pose, ranges
-        assert {round(b.period, 2) for b in fw.blocks.values()} == {0.02, 0.04, 0.1, 0.5}
+        assert sorted(len(b.ops) for b in fw.blocks.values()) == [5, 6, 9]  # health, ranges, p + v + a
+        assert sorted(b.size() for b in fw.blocks.values()) == [12, 18, 24]  # bytes, of at most 26
+        assert {round(b.period, 2) for b in fw.blocks.values()} == {0.02, 0.1, 0.5}
     finally:
         v.close()
 
@@ -56,7 +57,8 @@ def test_logged_state_arrives_in_si_units_in_the_world_frame(emulator):
         v.configure()
         assert wait_for(lambda: v.snapshot().range_count > 0 and v.snapshot().state_count > 3, 5.0)
         s = v.snapshot()
-        assert s.p == pytest.approx(fw.p, abs=1e-6) and s.v == pytest.approx(fw.v, abs=1e-6)
+        assert s.p == pytest.approx(fw.p, abs=1e-6)  # float
+        assert s.v == pytest.approx(fw.v, abs=1e-3)  # FP16
         assert s.a == pytest.approx(fw.a, abs=5e-3)  # FP16 in g, times 9.81; az not shifted by 1 g
         ranges = convert.ranges(s.ranges, ("front", "back", "left", "right", "up", "down"), 4.0)
         assert ranges == {"front": 1.234, "back": None, "left": 0.35, "right": None, "up": 2.0, "down": 0.9}
@@ -197,7 +199,7 @@ def test_take_off_to_the_starts_hand_over_then_land_on_stop(flight, emulator, ex
             np.array([0.2, -0.1, 0.05]),
             np.array([0.4, -0.3, 0.6]),
         )
-        assert wait_for(  # the acceleration block runs at 25 Hz, after the 50 Hz state block
+        assert wait_for(
             lambda: (
                 np.allclose(f.state("L1").p, l1.p, atol=1e-6)
                 and np.allclose(f.state("L1").a, l1.a, atol=5e-3)
@@ -205,7 +207,7 @@ def test_take_off_to_the_starts_hand_over_then_land_on_stop(flight, emulator, ex
             3.0,
         )
         got = f.state("L1")
-        assert got.v == pytest.approx(l1.v, abs=1e-6)  # ENU m/s (NED only on the wire)
+        assert got.v == pytest.approx(l1.v, abs=1e-3)  # ENU m/s (NED only on the wire), from FP16
         assert got.a == pytest.approx(l1.a, abs=5e-3)  # m/s², from FP16 g with gravity already removed
         del l1.step
         assert wait_for(lambda: len(f.ranges.get("L1", {})) == 5, 3.0)

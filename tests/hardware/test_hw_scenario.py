@@ -17,7 +17,7 @@ def test_experiment1_hardware_section_round_trips():
     assert loads(to_toml(s)) == s
 
 
-def test_six_crazyflies_on_one_radio_exceed_its_budget_and_two_radios_do_not():
+def test_the_radio_budget_warns_only_when_a_radio_is_oversubscribed():
     s = load("experiment1")
     leaders = {a.name for a in s.leaders}
     assert budget_warnings(s.hardware, leaders) == []  # 3 + 3 on radio://0 and radio://1
@@ -25,9 +25,10 @@ def test_six_crazyflies_on_one_radio_exceed_its_budget_and_two_radios_do_not():
         dataclasses.replace(v, uri=f"radio://0/80/2M/E7E7E7E70{k + 1}")
         for k, v in enumerate(s.hardware.vehicles)
     )
-    (line,) = budget_warnings(dataclasses.replace(s.hardware, vehicles=one), leaders)
-    assert line.startswith("radio://0: 6 Crazyflies need 562 packets/s, more than the 500")
-    assert packet_rates(s.hardware, leader=True) == (60.0, 97.0)
+    assert budget_warnings(dataclasses.replace(s.hardware, vehicles=one), leaders) == []  # 412 down: fits
+    (line,) = budget_warnings(dataclasses.replace(s.hardware, vehicles=one, state_rate=100.0), leaders)
+    assert line.startswith("radio://0: 6 Crazyflies need 712 packets/s, more than the 500")
+    assert packet_rates(s.hardware, leader=True) == (60.0, 72.0)
     assert radio_of("radio://1/90/2M/E7E7E7E704") == "radio://1" and radio_of("udp://h:1") == "udp://h:1"
 
 
