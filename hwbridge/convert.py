@@ -41,11 +41,6 @@ def acceleration(values: Mapping[str, float]) -> np.ndarray:
     return np.array([float(values[n]) for n in ACC_VARIABLES]) * GRAVITY
 
 
-def acceleration_z_compressed(az_mm: float) -> float:
-    """stateEstimateZ.az [mm/s²] includes gravity ((acc.z + 1) g · 1000): subtract it."""
-    return az_mm / 1000.0 - GRAVITY
-
-
 def range_metres(mm: float, max_range: float) -> float | None:
     """One multi-ranger reading [mm] in metres, or ``None`` for nothing in range (invalid readings,
     and readings beyond the scenario's sensor range)."""
