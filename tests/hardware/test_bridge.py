@@ -48,6 +48,7 @@ def test_real_cflib_reaches_fully_connected_within_a_timeout(emulator):
 def test_logged_state_arrives_in_si_units_in_the_world_frame(emulator):
     fw = emulator.vehicle("L1")
     fw.step = lambda now: None  # freeze the flight: the log carries exactly these values
+    emulator.leaders = []  # and the multi-ranger: fw.ranges below are what the deck reports
     fw.p = np.array([1.25, -0.75, 0.9])
     fw.v = np.array([0.3, -0.2, 0.1])
     fw.a = np.array([0.5, -0.4, 1.5])  # m/s², gravity not included
