@@ -210,11 +210,15 @@ def test_take_off_to_the_starts_hand_over_then_land_on_stop(flight, emulator, ex
         got = f.state("L1")
         assert got.v == pytest.approx(l1.v, abs=1e-3)  # ENU m/s (NED only on the wire), from FP16
         assert got.a == pytest.approx(l1.a, abs=5e-3)  # m/s², from FP16 g with gravity already removed
+
+        def front_matches() -> bool:  # the choke wall 2.35 m ahead of the frozen L1, in m (cm on the wire)
+            with f.cond:
+                front = f.ranges.get("L1", {}).get("front")
+            return front is not None and abs(front - l1.ranges["front"] / 1000) < 0.02
+
+        assert wait_for(front_matches, 3.0)
+        assert len(f.ranges["L1"]) == 5
         del l1.step
-        assert wait_for(lambda: len(f.ranges.get("L1", {})) == 5, 3.0)
-        with f.cond:
-            front = f.ranges["L1"]["front"]
-        assert front == pytest.approx(l1.ranges["front"] / 1000, abs=0.03)  # the wall 2.35 m ahead, in m
         f.stop()  # Ctrl-C: every vehicle lands through the HL commander
         for a in experiment1.agents:
             fw = emulator.vehicle(a.name)
