@@ -38,6 +38,9 @@ def test_cfemu_bodies_point_every_agent_at_its_own_emulated_port():
 
 @pytest.mark.slow
 def test_experiment1_with_emulated_crazyflies_completes_the_mission(tmp_path):
+    """Known flaky (about one run in three passed at the last commit): the goal is reached and the
+    followers stay in the hull, but one contact is often counted (clearance of a few mm, or two agents
+    just under 0.1 m apart) — the bridge's loop is slower than simworld's. See the README (Hardware)."""
     from fcswarm.launch import launch
 
     # This runs on a shared 2-core box where other runs stall whole processes for over a second (all six
