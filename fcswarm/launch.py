@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from fcswarm import acl, bus, metrics
+from fcswarm import acl, bus, hwlaunch, metrics
 from fcswarm.credentials import load as load_credentials
 from fcswarm.credentials import router_entries
 from fcswarm.credentials import write_folder as write_credentials
@@ -59,6 +59,8 @@ def launch(
     access: bool = True,
     secrets_dir: str | None = None,
     tls: bool = False,
+    bodies: str = "sim",
+    cfemu_port: int | None = None,
 ) -> tuple[int, Path]:
     """Run the scenario as separate processes; returns (exit code, run folder).
 
@@ -70,12 +72,15 @@ def launch(
     ``access`` (router profile): every process logs in with its own credentials and the router enforces
     the graph's ACL (:mod:`fcswarm.acl`); credentials come from ``secrets_dir`` (``fcswarm keys
     --scenario``), else fresh ones are written to ``secrets/``. ``tls``: mutual TLS links (with access).
+    ``bodies``: ``sim`` (the world process), ``cfemu`` or ``hardware`` (the Crazyflie bridge in the world's
+    place, see :mod:`fcswarm.hwlaunch`; ``cfemu_port``: the emulator's first UDP port).
     """
     analyse(s)
     check_distributable(s)
     if tls and not (profile == "router" and access):
         raise FcswarmError("--tls needs the router profile with access control")
     s = s.with_controller(acceleration_feedback="delayed")  # what separate processes can do (Remark 2)
+    s, emulator_port = hwlaunch.prepare(s, bodies, clock, cfemu_port)
     fault_list = load_faults(faults, s) if faults else ()
     injected: dict[str, dict[str, Any]] = {}
     if fault_list and clock != "wall":
@@ -147,15 +152,18 @@ def launch(
         if tick is not None:
             last_tick[0] = tick.tick
 
-    def spawn(name: str, again: bool = False) -> None:
-        """Start process ``name``; ``again`` (a restart): it appends to its log and records and takes the
-        scenario the running swarm serves."""
+    def spawn(name: str, again: bool = False, argv: list[str] | None = None) -> None:
+        """Start process ``name`` (``argv``: this command line instead of the plan's); ``again`` (a
+        restart): it appends to its log and records and takes the scenario the running swarm serves."""
         scenario_arg = "swarm:" if again else str(scenario_path)
         with (folder / "logs" / f"{name}.log").open("ab" if again else "wb") as log:  # the child keeps it
             prefix = spaces.prefix(name) if spaces is not None else []
             children[name] = subprocess.Popen(
-                prefix
-                + command(plan, name, scenario_arg, swarm, folder, clock, key_path, fault_path, creds_dir),
+                argv
+                or prefix
+                + command(
+                    plan, name, scenario_arg, swarm, folder, clock, key_path, fault_path, creds_dir, bodies
+                ),
                 stdout=log,
                 stderr=subprocess.STDOUT,
                 stdin=subprocess.DEVNULL,
@@ -174,6 +182,13 @@ def launch(
     try:
         if spaces is not None:
             spaces.open()
+        if emulator_port is not None:
+            spawn(hwlaunch.CFEMU, argv=hwlaunch.cfemu_command(scenario_path, emulator_port))
+            ports = list(range(emulator_port, emulator_port + len(s.agents)))
+            if not hwlaunch.wait_ready(ports, hwlaunch.READY_TIMEOUT):
+                raise FcswarmError(
+                    f"cfemu did not answer within {hwlaunch.READY_TIMEOUT:g} s; see logs/cfemu.log"
+                )
         if profile == "router":
             spawn(ROUTER)
         session = bus.open_session(conf)
@@ -197,7 +212,8 @@ def launch(
                     failed = [n for n, c in children.items() if c.poll() is not None]
                     if failed:
                         log_path = folder / "logs" / f"{failed[0]}.log"
-                        raise FcswarmError(f"{failed[0]} exited during start-up; see {log_path}")
+                        why = _error_line(log_path)
+                        raise FcswarmError(f"{failed[0]} exited during start-up{why}; see {log_path}")
                     if time.monotonic() > deadline:
                         missing = ", ".join(sorted(expected - alive))
                         raise FcswarmError(f"no sign of {missing} within {START_TIMEOUT:g} s")
@@ -213,7 +229,7 @@ def launch(
                 if any(c.poll() not in (None, 0) for n, c in children.items() if n not in injected):
                     break
                 time.sleep(0.02)
-            _wait_all({n: c for n, c in children.items() if n != ROUTER}, STOP_GRACE)
+            _wait_all({n: c for n, c in children.items() if n not in (ROUTER, hwlaunch.CFEMU)}, STOP_GRACE)
         except KeyboardInterrupt:
             interrupted = True
         finally:
@@ -221,7 +237,7 @@ def launch(
             _stop_all(children)
             if spaces is not None:
                 spaces.close()
-    codes = {n: c.returncode for n, c in children.items() if n != ROUTER}
+    codes = {n: c.returncode for n, c in children.items() if n not in (ROUTER, hwlaunch.CFEMU)}
     if fault_list:
         write_json(
             folder / "faults.json",
@@ -230,6 +246,7 @@ def launch(
         )
     cpu = resource.getrusage(resource.RUSAGE_CHILDREN)
     extra = {
+        "bodies": bodies,
         "profile": profile,
         "clock": clock,
         "signed": secret is not None,
@@ -404,6 +421,16 @@ def _fault_record(
         back = back_at.get(event["process"])
         record["rejoined_after"] = None if back is None or back < restarted else back - restarted
     return {k: v for k, v in record.items() if k not in ("wall", "restarted_wall")}
+
+
+def _error_line(log_path: Path) -> str:
+    """``: <message>`` of the last one-line error a child printed, or nothing."""
+    try:
+        lines = log_path.read_text(encoding="utf-8", errors="replace").splitlines()
+    except OSError:
+        return ""
+    errors = [line.removeprefix("fcswarm: error: ") for line in lines if line.startswith("fcswarm: error: ")]
+    return f": {errors[-1]}" if errors else ""
 
 
 def _percentiles(values: list[float]) -> dict[str, float] | None:

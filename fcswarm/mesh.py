@@ -130,6 +130,7 @@ def command(
     key_file: Path | None = None,
     faults: Path | None = None,
     secrets: Path | None = None,
+    bodies: str = "sim",
 ) -> list[str]:
     """The command line that starts process ``name`` of the plan (``scenario``: a file, or "swarm:" to
     fetch the one the running swarm serves; ``key_file``: sign with this swarm key; ``secrets``: a
@@ -142,8 +143,8 @@ def command(
         return [*args, "--scenario", str(scenario), "--secrets", str(secrets)] + (
             ["--tls"] if plan.scheme == "tls" else []
         )
-    if name == WORLD:
-        role = ["world"]
+    if name == WORLD:  # simulated bodies, or the hardware bridge in their place (cfemu, hardware)
+        role = ["world"] if bodies == "sim" else ["hwbridge"]
     elif name == PLANNER:
         role = ["planner"]
     else:
