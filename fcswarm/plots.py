@@ -3,6 +3,7 @@ at t = 0 and t = T with the leaders' hull drawn). matplotlib runs headless (Agg)
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 import matplotlib
@@ -16,6 +17,9 @@ from matplotlib.patches import Rectangle
 from scipy.spatial import ConvexHull, QhullError
 
 from fcswarm.trajectory import Trajectory
+
+LOCK = threading.Lock()
+"""Held while a run's figures are drawn: pyplot and its mathtext parser are not thread-safe."""
 
 
 def error_norms(ax: Axes, tr: Trajectory, mask: np.ndarray, title: str, T: float) -> None:

@@ -69,12 +69,17 @@ def write_run(
     if s.goal is not None:
         write_json(folder / "events.json", tr.events)
     if with_plots:
-        title = f"{s.name}: law {s.controller.law}, T = {s.controller.T:g} s"
-        plots.fig4(tr, s.controller.T, title, folder / "fig4_errors.png")
-        plots.fig5(tr, s.controller.T, title, folder / "fig5_positions.png")
-        if s.goal is not None:
-            boxes = [(np.array(o.min), np.array(o.max)) for o in s.obstacles]
-            goal = np.array(s.goal.position)
-            plots.fig9(tr, boxes, goal, title, folder / "fig9_trajectories.png")
-            plots.fig11(tr, title, folder / "fig11_errors.png")
-            plots.view3d(tr, boxes, goal, title, folder / "view3d.png")
+        with plots.LOCK:  # matplotlib is not thread-safe (runs launched from threads share it)
+            _plots(folder, s, tr)
+
+
+def _plots(folder: Path, s: Scenario, tr: Trajectory) -> None:
+    title = f"{s.name}: law {s.controller.law}, T = {s.controller.T:g} s"
+    plots.fig4(tr, s.controller.T, title, folder / "fig4_errors.png")
+    plots.fig5(tr, s.controller.T, title, folder / "fig5_positions.png")
+    if s.goal is not None:
+        boxes = [(np.array(o.min), np.array(o.max)) for o in s.obstacles]
+        goal = np.array(s.goal.position)
+        plots.fig9(tr, boxes, goal, title, folder / "fig9_trajectories.png")
+        plots.fig11(tr, title, folder / "fig11_errors.png")
+        plots.view3d(tr, boxes, goal, title, folder / "view3d.png")

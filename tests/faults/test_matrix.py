@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,6 +33,8 @@ from fcswarm.topology import Topology
 
 pytestmark = pytest.mark.slow
 
+EXP1 = ["bodies.dt=0.02"]
+"""experiment1 at 50 Hz: its nine processes then take about 0.6 of a core, so two rows run at once."""
 PAPER = ["run.duration=16", "controller.T=2.5", "controller.law=prescribed", "bodies.dt=0.04"]
 """paper-sim's 18 processes at 25 Hz: at 50 Hz they need about all of a 2-core machine (README,
 Performance), and a row must not fail because the machine is busy."""
@@ -83,9 +86,9 @@ class Row:
 def _run(row: Row, tmp_path: Path) -> Outcome:
     path = tmp_path / "faults.toml"
     path.write_text(row.faults)
-    base = PAPER if row.scenario == "paper-sim" else []
+    base = PAPER if row.scenario == "paper-sim" else EXP1
     s = load(row.scenario, [*base, *row.overrides])
-    code, folder = launch(s, str(tmp_path / "run"), clock="wall", faults=str(path))
+    code, folder = launch(s, str(tmp_path / "run"), clock="wall", faults=str(path) if row.faults else None)
     dt = s.bodies.dt
     modes, tables = {}, {}
     for a in s.agents:
@@ -221,6 +224,15 @@ def _frozen(o: Outcome) -> str:
     return f"lost after {event['detected_after']:.2f} s (lease 1 s)"
 
 
+def _baseline(o: Outcome) -> str:
+    _mission(o)
+    d = o.metrics["distributed"]
+    assert d["clock"] == "wall" and d["sense_to_act_latency_ms"]["n"] > 1000
+    assert o.metrics["fraction_followers_inside_hull_after_T"] >= 0.99
+    assert all(m == "normal" for modes in o.modes.values() for _, m in modes)
+    return f"sense-to-act p99 {d['sense_to_act_latency_ms']['p99']:.1f} ms"
+
+
 def _drop(src: str, dst: str, start: float, end: float) -> str:
     return f'[[faults]]\nkind = "drop-edge"\nsrc = "{src}"\ndst = "{dst}"\nstart = {start}\nend = {end}\n'
 
@@ -301,9 +313,23 @@ ROWS = [
 ]
 
 
-@pytest.mark.parametrize("row", ROWS, ids=[f"{r.scenario}: {r.label}" for r in ROWS])
-def test_fault_matrix_row(row, tmp_path):
-    o = _run(row, tmp_path)
+_POOL = ThreadPoolExecutor(max_workers=2)
+_RUNS: dict[int, Future[Outcome]] = {}
+
+
+def _outcome(i: int, tmp_path_factory: pytest.TempPathFactory) -> Outcome:
+    """Row i's run. experiment1 rows run two at a time: asking for row i also starts row i + 1."""
+    for j in (i, i + 1):
+        pair = j == i or (ROWS[j].scenario == ROWS[i].scenario == "experiment1")
+        if j < len(ROWS) and j not in _RUNS and pair:
+            _RUNS[j] = _POOL.submit(_run, ROWS[j], tmp_path_factory.mktemp(f"matrix{j}"))
+    return _RUNS[i].result()
+
+
+@pytest.mark.parametrize("i", range(len(ROWS)), ids=[f"{r.scenario}: {r.label}" for r in ROWS])
+def test_fault_matrix_row(i, tmp_path_factory):
+    row = ROWS[i]
+    o = _outcome(i, tmp_path_factory)
     detection = "-"
     after = row.recovered_from or o.t[-1] - 2.0
     try:

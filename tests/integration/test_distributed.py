@@ -254,20 +254,6 @@ def test_every_command_of_the_generated_compose_file_runs_as_a_local_process(tmp
     assert gap <= 1e-9
 
 
-def test_wall_clock_run_has_the_same_mission_outcome(tmp_path):
-    """Every process on its own clock (the world's timer, agents answering their body's stream)."""
-    code, folder = launch(load("experiment1"), str(tmp_path / "wall"), clock="wall")
-    m = json.loads((folder / "metrics.json").read_text())
-    assert code == 0, m["modes"]
-    assert m["goal_reached"] and m["collisions"] == 0
-    assert m["fraction_followers_inside_hull_after_T"] >= 0.99
-    d = m["distributed"]
-    assert d["clock"] == "wall" and d["sense_to_act_latency_ms"]["n"] > 1000
-    print(
-        f"wall clock: neighbour age {d['neighbour_state_age_ms']}, sense-to-act {d['sense_to_act_latency_ms']}"
-    )
-
-
 @pytest.mark.parametrize("profile", ["router", "mesh"])
 def test_rogue_frames_are_rejected_by_signature_and_never_change_a_command(tmp_path, profile):
     """A process without the swarm key joins a signed run (a client of the router; in the mesh profile a
