@@ -93,11 +93,13 @@ def status(
     endpoints: list[str] | None = None,
     once: bool = False,
     timeout: float = 10.0,
-    out: TextIO = sys.stdout,
+    out: TextIO | None = None,
     login: str | None = None,
 ) -> int:
     """Print the swarm's link tables: live (redrawn every second) until Ctrl-C or the swarm is gone, or
-    ``once`` when every agent's table has arrived (at most ``timeout`` s). 0 if every link is live."""
+    ``once`` when every agent's table has arrived (at most ``timeout`` s). 0 if every link is live.
+    ``out``: where to print (default: the standard output at the time of the call)."""
+    out = out or sys.stdout
     with Watch(folder, endpoints, login) as w:
         agents = [p.removeprefix("agent-") for p in w.plan["processes"] if p.startswith("agent-")]
         if once:
@@ -132,11 +134,12 @@ def estop(
     endpoints: list[str] | None = None,
     key_file: str | None = None,
     timeout: float = 5.0,
-    out: TextIO = sys.stdout,
+    out: TextIO | None = None,
     login: str | None = None,
 ) -> int:
     """Send the emergency stop and wait until the swarm's processes have gone (at most ``timeout`` s).
     Signed with ``key_file``, else $FCSWARM_SWARM_KEY, else the run folder's ``secrets/swarm.key``."""
+    out = out or sys.stdout
     if reason not in ESTOP_REASONS:
         raise FcswarmError(f"--reason {reason!r}: expected one of {', '.join(ESTOP_REASONS)}")
     secret = load_key(key_file)

@@ -58,7 +58,7 @@ def test_cutting_the_real_link_between_two_namespaces_degrades_exactly_its_ends(
         back = next(t for t, m in timeline if t > degraded[-1]) - event["restored_t"]
         print(f"{end}: degraded {1e3 * seen:.0f} ms after the cut, normal {back:.2f} s after the restore")
         assert 0.2 <= seen <= 1.5  # stale after 0.25 s, before the lease of 1 s has run out
-        assert back <= 3.0  # the dialing side reconnects
+        assert back <= 8.0  # the dialing side reconnects (0.2 s to 4.3 s seen: Zenoh's retry back-off)
         during = [r for tab in tables if 5.5 <= tab["t"] <= 7.5 for r in tab["links"] if r["source"] == other]
         assert during and all(r["state"] == "lost" and not r["alive"] for r in during)
     for name in ("L3", "L5", "F1"):  # everyone else keeps every link

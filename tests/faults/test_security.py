@@ -595,9 +595,13 @@ def test_only_the_operator_can_stop_a_router_run_under_the_acl(tmp_path, fcswarm
         assert wait_for(
             lambda: (out / "plan.json").exists() and (out / "secrets" / "launcher.json").exists(), 60
         )
-        r = fcswarm("status", str(out), "--once", "--timeout", "60")
-        tables = [line.split()[0] for line in r.out.splitlines()[2:] if line[:1].strip()]
-        assert {"L1", "F2"} <= set(tables), (r.code, r.out, r.err)  # the operator sees every table
+        deadline = time.monotonic() + 60
+        while True:  # until the operator has seen L1's and F2's tables (the swarm may still be starting)
+            r = fcswarm("status", str(out), "--once", "--timeout", "5")
+            tables = [line.split()[0] for line in r.out.splitlines()[2:] if line[:1].strip()]
+            if {"L1", "F2"} <= set(tables) or time.monotonic() > deadline:
+                break
+        assert {"L1", "F2"} <= set(tables), (r.code, r.out, r.err)  # the operator sees the tables
         t0 = time.monotonic()
         r = fcswarm(
             "estop", str(out), "--credentials", str(out / "secrets" / "agent-L1.json"), "--timeout", "3"
