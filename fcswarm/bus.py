@@ -119,6 +119,11 @@ def free_ports(n: int) -> list[int]:
     return ports
 
 
+def token_change(sample: zenoh.Sample) -> tuple[str, bool]:
+    """A liveliness sample as (process name, alive): the token's last key segment, PUT or DELETE."""
+    return str(sample.key_expr).rsplit("/", 1)[-1], sample.kind == zenoh.SampleKind.PUT
+
+
 def endpoint(port: int, host: str = "127.0.0.1", scheme: str = "tcp") -> str:
     return f"{scheme}/{host}:{port}"
 

@@ -39,6 +39,19 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"fcswarm: error: {message}\n")
 
 
+def _monitor_args(p: argparse.ArgumentParser) -> None:
+    """What 'status' and 'estop' share: the run folder, endpoints, and the operator's login."""
+    p.add_argument("run_dir", help="the run folder of a running 'fcswarm launch', 'plan' or 'compose' run")
+    p.add_argument(
+        "-e", "--connect", action="append", default=[], help="endpoints to use instead of the plan's"
+    )
+    p.add_argument(
+        "--credentials",
+        metavar="FILE",
+        help="router profile with ACL: log in with this file (default: the run's secrets/launcher.json)",
+    )
+
+
 def _scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", help="a scenario file (.toml) or a shipped scenario's name, e.g. paper-sim")
     p.add_argument(
@@ -280,16 +293,8 @@ def build_parser() -> argparse.ArgumentParser:
         "from sequence gaps, last sequence number and heartbeat age, plus the agent's mode and alarms. "
         "Redrawn every second until Ctrl-C or the swarm has gone; with --once, exit 0 if every link is live.",
     )
-    p.add_argument("run_dir", help="the run folder of a running 'fcswarm launch' or 'fcswarm plan' run")
-    p.add_argument(
-        "-e", "--connect", action="append", default=[], help="endpoints to use instead of the plan's"
-    )
+    _monitor_args(p)
     p.add_argument("--once", action="store_true", help="print one table once every agent's has arrived")
-    p.add_argument(
-        "--credentials",
-        metavar="FILE",
-        help="router profile with ACL: log in with this file (default: the run's secrets/launcher.json)",
-    )
     p.add_argument("--timeout", type=float, default=10.0, help="--once: wait at most this long [s]")
 
     p = sub.add_parser(
@@ -299,19 +304,11 @@ def build_parser() -> argparse.ArgumentParser:
         "estop key, signed with the swarm key when the run signs, repeated until every process has gone. "
         "Exit 1 if some process is still alive after the timeout.",
     )
-    p.add_argument("run_dir", help="the run folder of the running swarm")
+    _monitor_args(p)
     p.add_argument(
         "--reason", default="operator", help="operator (default), geofence, separation or watchdog"
     )
-    p.add_argument(
-        "-e", "--connect", action="append", default=[], help="endpoints to use instead of the plan's"
-    )
     p.add_argument("--key-file", help="the swarm key (default $FCSWARM_SWARM_KEY, else the run folder's)")
-    p.add_argument(
-        "--credentials",
-        metavar="FILE",
-        help="router profile with ACL: log in with this file (default: the run's secrets/launcher.json)",
-    )
     p.add_argument(
         "--timeout", type=float, default=5.0, help="wait at most this long for the swarm to stop [s]"
     )

@@ -128,9 +128,9 @@ def launch(
     back_at: dict[str, float] = {}
 
     def on_token(sample: zenoh.Sample) -> None:
-        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        name, put = bus.token_change(sample)
         with cond:
-            if sample.kind == zenoh.SampleKind.PUT:
+            if put:
                 alive.add(name)
                 back_at[name] = time.monotonic()
             else:

@@ -63,9 +63,9 @@ class Watch:
         self.session.close()  # type: ignore[no-untyped-call]
 
     def _on_token(self, sample: zenoh.Sample) -> None:
-        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        name, put = bus.token_change(sample)
         with self.cond:
-            if sample.kind == zenoh.SampleKind.PUT:
+            if put:
                 self.alive.add(name)
             else:
                 self.alive.discard(name)

@@ -198,10 +198,10 @@ class Node:
             self.records.close()
 
     def _on_token(self, sample: zenoh.Sample) -> None:
-        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        name, put = bus.token_change(sample)
         back = False
         with self._alive_cond:
-            if sample.kind == zenoh.SampleKind.PUT:
+            if put:
                 back = name in self._gone
                 self._alive.add(name)
                 self._gone.discard(name)
