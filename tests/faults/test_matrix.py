@@ -67,8 +67,10 @@ class Outcome:
     def error_after(self, t0: float) -> float:
         """max over agents of |xi| from t0 to the end: the true errors of eqs. (3)-(4), over every
         in-neighbour, from the recorded positions (an agent's own xi in a degraded mode covers only the
-        neighbours it still hears)."""
+        neighbours it still hears). NaN when V is not known after t0 (the planner was killed)."""
         window = (self.t >= t0) & (self.t <= self.t_known + 1e-9)
+        if not window.any():
+            return float("nan")
         return float(np.linalg.norm(self.xi[window], axis=2).max())
 
 
@@ -354,9 +356,8 @@ def test_fault_matrix_row(i, tmp_path_factory):
     finally:
         m = o.metrics
         goal = "-" if m["goal_reached"] is None else ("yes" if m["goal_reached"] else "no")
-        line = (
-            f"MATRIX | {row.scenario} | {row.label} | {goal} | {o.collisions} | "
-            f"{o.error_after(after):.3f} m | {detection} | {verdict}"
-        )
+        error = o.error_after(after)
+        shown = "- (V unknown)" if np.isnan(error) else f"{error:.3f} m"
+        line = f"MATRIX | {row.scenario} | {row.label} | {goal} | {o.collisions} | {shown} | {detection} | {verdict}"
         print(line)
         MATRIX.append(line)
