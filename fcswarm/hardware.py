@@ -53,6 +53,15 @@ class Hardware:
     [m/s] bound the command and the reference velocity the bridge sends (what a deck-laden Crazyflie
     2.1 can do, whatever an agent asks). ``radio_budget``: packets per second one
     Crazyradio carries each way.
+
+    ``acceleration``: what the bridge publishes as a_i on ``body/<name>/state``. ``"reference"`` (the
+    default): the command u_i it integrated into the vehicle's reference on the tick before, the
+    acceleration of the double integrator of eq. (1) that the on-board loop makes the vehicle follow.
+    ``"estimate"``: the estimator's ``stateEstimate.a*``, which is u_i after the on-board loop (delayed,
+    and peaking above u_i between 1 and 5 Hz). Eqs. (15)/(23) feed the neighbours' accelerations
+    forward with weights that sum to one, so the leaders' cycles echo that peak: with ``"estimate"``
+    experiment1 through the emulated Crazyflies grew a vertical oscillation of the whole team to 0.6 m
+    and counted 2 contacts (README, Hardware).
     """
 
     vehicles: tuple[Crazyflie, ...] = ()
@@ -75,6 +84,7 @@ class Hardware:
     max_acceleration: float = 2.0
     max_speed: float = 1.0
     radio_budget: float = 500.0
+    acceleration: Literal["reference", "estimate"] = "reference"
 
     def vehicle(self, agent: str) -> Crazyflie | None:
         return next((v for v in self.vehicles if v.agent == agent), None)

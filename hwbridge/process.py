@@ -4,8 +4,9 @@ It takes the world's place in a distributed run (process name ``world``), always
 agents cannot tell it from simworld: each tick of ``bodies.dt`` it publishes every vehicle's newest
 state estimate on ``body/<name>/state`` (and at sensor ticks each leader's multi-ranger on
 ``body/<name>/range``), then turns each agent's newest command into its reference and, at
-``hardware.setpoint_rate``, a full-state setpoint. Once a second it publishes each vehicle's link
-health (msgpack) on ``body/<name>/health``.
+``hardware.setpoint_rate``, a full-state setpoint. The acceleration it publishes is, by default, the
+command its reference integrated on the tick before, not the estimator's (``Hardware.acceleration``).
+Once a second it publishes each vehicle's link health (msgpack) on ``body/<name>/health``.
 
 Failures and how they end (exit code):
 
@@ -121,7 +122,9 @@ def _fly(node: Node, bridge: Bridge) -> int:
             if bridge.vehicles[n].phase != "lost":
                 key = keys.body_state(n)
                 smp = samples[n]
-                node.publish(key, node.encoder.state(key, t, smp.p, smp.v, smp.a))
+                flown = hw.acceleration == "reference" and bridge.vehicles[n].phase == "formation"
+                a = u[n] if flown else smp.a  # Hardware.acceleration; off formation the HL commander flies
+                node.publish(key, node.encoder.state(key, t, smp.p, smp.v, a))
         if sensing and k % sensor_every == 0:
             for n in leaders:
                 smp = samples[n]

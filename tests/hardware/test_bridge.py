@@ -171,7 +171,7 @@ def fly(flight_factory, emu, s, **hw):
 
 @pytest.mark.slow
 def test_take_off_to_the_starts_hand_over_then_land_on_stop(flight, emulator, experiment1):
-    f, agents = fly(flight, emulator, experiment1)
+    f, agents = fly(flight, emulator, experiment1, acceleration="estimate")  # a_i as logged: checked below
     try:
         for a in experiment1.agents:
             fw = emulator.vehicle(a.name)
@@ -233,6 +233,15 @@ def test_take_off_to_the_starts_hand_over_then_land_on_stop(flight, emulator, ex
 def test_quiet_agent_makes_its_vehicle_hold_then_land_while_the_others_fly(flight, emulator, experiment1):
     f, agents = fly(flight, emulator, experiment1, agent_land_after=1.0)
     try:
+        # by default a_i on body/<name>/state is the command the reference integrated (Hardware.acceleration),
+        # not the estimator's: the emulated L1 is held at zero acceleration while it is commanded 0.3 m/s²
+        l1 = emulator.vehicle("L1")
+        l1.step = lambda now: None
+        l1.a = np.zeros(3)
+        agents.u["L1"] = np.array([0.3, -0.2, 0.1])
+        assert wait_for(lambda: np.allclose(f.state("L1").a, (0.3, -0.2, 0.1), atol=1e-6), 3.0)
+        agents.u["L1"] = np.zeros(3)
+        del l1.step
         agents.muted.add("L2")
         l2 = emulator.vehicle("L2")
         assert wait_for(lambda: "land" in [e for _, e in l2.events], 15.0)

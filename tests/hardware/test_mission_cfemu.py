@@ -7,6 +7,7 @@ import json
 import shlex
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from fcswarm.hwlaunch import prepare
@@ -37,17 +38,10 @@ def test_cfemu_bodies_point_every_agent_at_its_own_emulated_port():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    raises=AssertionError,
-    strict=False,
-    reason="known flaky (issue #5 stays open): through the bridge the goal is reached with the followers "
-    "in the hull, but some runs count one contact (a few mm of obstacle clearance, or two agents just "
-    "under 0.1 m apart); only the mission outcome may fail, any other error still fails the suite",
-)
 def test_experiment1_with_emulated_crazyflies_completes_the_mission(tmp_path):
-    """Known flaky (about one run in three passed at the last commit): the goal is reached and the
-    followers stay in the hull, but one contact is often counted (clearance of a few mm, or two agents
-    just under 0.1 m apart) — the bridge's loop is slower than simworld's. See the README (Hardware)."""
+    """The same mission, clearances and hull as simworld's (README, Hardware). It was flaky (1 contact in
+    about half the runs, a vertical oscillation of the whole team) while the bridge published the
+    estimator's acceleration; it publishes the reference's (``Hardware.acceleration``)."""
     from fcswarm.launch import launch
 
     # This runs on a shared 2-core box where other runs stall whole processes for over a second (all six
@@ -60,6 +54,10 @@ def test_experiment1_with_emulated_crazyflies_completes_the_mission(tmp_path):
     assert m["goal_reached"] and m["collisions"] == 0
     # 100 % in most runs; 93 % seen with the machine at load 15-25 (followers lag after the escape)
     assert m["fraction_followers_inside_hull_after_T"] >= 0.9
+    tr = np.load(folder / "trajectory.npz")
+    after = tr["t"] >= s.controller.T
+    height = np.abs(tr["p"][after, :, 2] - tr["p_v"][after, None, 2]).max()
+    assert height < 0.05, f"the team left V's height by {height:.3f} m"  # 0.6 m with the estimator's a_i
     d = m["distributed"]
     assert d["bodies"] == "cfemu" and d["sense_to_act_latency_ms"]["n"] > 1000
     assert set(d["exit_codes"].values()) == {0}
@@ -69,6 +67,6 @@ def test_experiment1_with_emulated_crazyflies_completes_the_mission(tmp_path):
     assert not [e for e in summary["events"] if "lost" in e["event"]]
     print(
         f"cfemu mission: goal at {m['time_to_goal']:.1f} s, collisions {m['collisions']}, clearance "
-        f"{m['min_obstacle_clearance']:.3f} m, hull {100 * m['fraction_followers_inside_hull_after_T']:.1f} %, "
+        f"{m['min_obstacle_clearance']:.3f} m, off V's height {height:.3f} m, hull {100 * m['fraction_followers_inside_hull_after_T']:.1f} %, "
         f"sense-to-act {d['sense_to_act_latency_ms']}"
     )
