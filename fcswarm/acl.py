@@ -39,6 +39,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from fcswarm.keys import AGENT, LAUNCHER, PLANNER, WORLD, Keys
+from fcswarm.mesh import worlds
 from fcswarm.scenario import VIRTUAL_LEADER, Scenario
 
 
@@ -54,9 +55,22 @@ class Grant:
     """Liveliness tokens it may see."""
 
 
+def body_servers(s: Scenario) -> dict[str, tuple[str, ...]]:
+    """Every process that may serve bodies in a run of ``s``, with its agents: the world (simulation, or
+    one bridge for every Crazyflie), and each bridge when the ``[hardware]`` section has several groups
+    (:func:`fcswarm.mesh.worlds`). One ACL and one set of credentials then serve every ``--bodies``."""
+    out = {WORLD: tuple(a.name for a in s.agents)}
+    bridges = worlds(s, "hardware")
+    return out if WORLD in bridges else {**out, **bridges}
+
+
 def processes(s: Scenario, monitored: bool = True) -> list[str]:
     """The client processes of a router-profile run of ``s`` (the names they authenticate as)."""
-    return ([LAUNCHER] if monitored else []) + [WORLD, PLANNER, *(AGENT.format(a.name) for a in s.agents)]
+    return (
+        ([LAUNCHER] if monitored else [])
+        + [*body_servers(s), PLANNER]
+        + [AGENT.format(a.name) for a in s.agents]
+    )
 
 
 def grants(s: Scenario, swarm: str, monitored: bool = True) -> dict[str, Grant]:
@@ -71,6 +85,8 @@ def grants(s: Scenario, swarm: str, monitored: bool = True) -> dict[str, Grant]:
             linked[src].add(AGENT.format(dst))
             linked[dst].add(AGENT.format(src))
     monitor = [LAUNCHER] if monitored else []
+    servers = body_servers(s)
+    body_of = {a: [w for w, names in servers.items() if a in names] for a in heard_by}
     out: dict[str, Grant] = {}
     for a in s.agents:
         me = AGENT.format(a.name)
@@ -88,7 +104,7 @@ def grants(s: Scenario, swarm: str, monitored: bool = True) -> dict[str, Grant]:
             *(k.heartbeat(AGENT.format(j)) for j in sources if j != VIRTUAL_LEADER),
             *([k.heartbeat(PLANNER)] if VIRTUAL_LEADER in sources else []),
         ]
-        peers = sorted(linked[a.name]) + [WORLD] + ([PLANNER] if leader else []) + monitor
+        peers = sorted(linked[a.name]) + body_of[a.name] + ([PLANNER] if leader else []) + monitor
         out[me] = Grant(
             publishes=(
                 k.agent_state(a.name),
@@ -101,20 +117,26 @@ def grants(s: Scenario, swarm: str, monitored: bool = True) -> dict[str, Grant]:
             tokens=(k.alive(me),),
             watches=tuple(k.alive(p) for p in peers),
         )
-    agents = [AGENT.format(a.name) for a in s.agents]
     out[PLANNER] = Grant(
         publishes=(k.reference, k.scale, k.heartbeat(PLANNER)),
         subscribes=(*(k.leader_report(a.name) for a in s.leaders), k.estop),
         tokens=(k.alive(PLANNER),),
         watches=tuple(k.alive(p) for p in [*(AGENT.format(a.name) for a in s.leaders), *monitor]),
     )
-    bodies = [key for a in s.agents for key in (k.body_state(a.name), k.body_range(a.name))]
-    out[WORLD] = Grant(
-        publishes=(*bodies, *(k.body_health(a.name) for a in s.agents), k.tick, k.heartbeat(WORLD)),
-        subscribes=(*(k.agent_command(a.name) for a in s.agents), k.estop),
-        tokens=(k.alive(WORLD),),
-        watches=tuple(k.alive(p) for p in [*agents, *monitor]),
-    )
+    bridges = [w for w in servers if w != WORLD]  # several bridges agree on their start (hwbridge)
+    for world, names in servers.items():
+        others = [b for b in bridges if b != world] if world != WORLD else []
+        out[world] = Grant(
+            publishes=(
+                *(key for n in names for key in (k.body_state(n), k.body_range(n), k.body_health(n))),
+                k.tick,
+                k.heartbeat(world),
+                *([k.bridge_ready(world)] if world != WORLD else []),
+            ),
+            subscribes=(*(k.agent_command(n) for n in names), k.estop, *(k.bridge_ready(b) for b in others)),
+            tokens=(k.alive(world),),
+            watches=tuple(k.alive(p) for p in [*(AGENT.format(n) for n in names), *others, *monitor]),
+        )
     if monitored:
         out[LAUNCHER] = Grant(  # also 'fcswarm status' and 'fcswarm estop', which log in as the launcher
             publishes=(k.estop,),

@@ -229,13 +229,21 @@ def build_parser() -> argparse.ArgumentParser:
         "plan",
         help="prepare a run folder and print the command of every process (for deploy/spawn.sh)",
         description="Write the resolved scenario into a new run folder and print, one per line, "
-        "'NAME<TAB>COMMAND' for the world, the planner and every agent of a mesh-profile lockstep run. "
+        "'NAME<TAB>COMMAND' for the world, the planner and every agent of a mesh-profile lockstep run "
+        "(--bodies hardware: one bridge per Crazyradio in the world's place, on the wall clock). "
         "Run them in any order, on one machine or several (loopback endpoints here); then 'fcswarm "
         "collect RUN_DIR' writes metrics and plots.",
     )
     _scenario_args(p)
     p.add_argument("--run-dir", required=True, help="the run folder to create (must be new or empty)")
     p.add_argument("--swarm", help="swarm name, the key prefix (default: derived from the folder)")
+    p.add_argument(
+        "--bodies",
+        choices=("sim", "hardware"),
+        default="sim",
+        help="hardware: one bridge per Crazyradio of the [hardware] section in the world's place, on the "
+        "wall clock (default sim: the world process, lockstep)",
+    )
 
     p = sub.add_parser(
         "collect",
@@ -260,6 +268,13 @@ def build_parser() -> argparse.ArgumentParser:
             who = p.add_mutually_exclusive_group(required=True)
             who.add_argument("--name", help="the agent's name in the scenario")
             who.add_argument("--id", type=int, help="the agent's id in the scenario")
+        if role == "hwbridge":
+            p.add_argument(
+                "--bridge",
+                metavar="GROUP",
+                help="drive only this bridge group of the [hardware] section (default one per Crazyradio: "
+                "radio0, radio1, ...); the process is then world-GROUP. Without it, one bridge drives all",
+            )
         p.add_argument("--swarm", required=True, help="the run's swarm name (the key prefix)")
         p.add_argument("-m", "--mode", choices=("peer", "client"), default="peer", help="Zenoh session mode")
         p.add_argument("-l", "--listen", action="append", default=[], help="Zenoh endpoint to listen on")
@@ -703,6 +718,7 @@ def _plan(args: argparse.Namespace) -> int:
     import shlex
     from pathlib import Path
 
+    from fcswarm.hwlaunch import prepare
     from fcswarm.keys import swarm_name, valid_swarm_name
     from fcswarm.mesh import command, make_plan, write_plan
     from fcswarm.runfolder import new_folder
@@ -711,6 +727,8 @@ def _plan(args: argparse.Namespace) -> int:
 
     s = _load(args).with_controller(acceleration_feedback="delayed")
     analyse(s)
+    clock = "lockstep" if args.bodies == "sim" else "wall"
+    s, _ = prepare(s, args.bodies, clock)
     folder = new_folder(args.run_dir, "unused")
     swarm = args.swarm or swarm_name(Path(folder).name)
     if not valid_swarm_name(swarm):
@@ -718,10 +736,11 @@ def _plan(args: argparse.Namespace) -> int:
     path = folder / "scenario.toml"
     path.write_text(to_toml(s), encoding="utf-8")
     (folder / "logs").mkdir(exist_ok=True)
-    plan = make_plan(s, monitored=False)
-    write_plan(folder, plan, swarm, "lockstep")
+    plan = make_plan(s, monitored=False, bodies=args.bodies)
+    write_plan(folder, plan, swarm, clock)
     for name in plan.processes:
-        print(f"{name}\t{shlex.join(command(plan, name, path, swarm, folder, 'lockstep'))}")
+        line = command(plan, name, path, swarm, folder, clock, bodies=args.bodies)
+        print(f"{name}\t{shlex.join(line)}")
     return 0
 
 
@@ -755,7 +774,7 @@ def _collect(args: argparse.Namespace) -> int:
     s = load(str(folder / "scenario.toml"))
     codes: dict[str, int | None] = {p: None for p in processes if p not in ("launcher", "router")}
     extra = {"profile": plan.get("profile", "mesh"), "clock": plan.get("clock", "lockstep")}
-    code = collect(s, folder, processes, swarm, codes, extra=extra)
+    code = collect(s, folder, processes, swarm, codes, extra=extra, worlds=plan["worlds"] or None)
     _summary(json.loads((folder / "metrics.json").read_text(encoding="utf-8")), folder)
     return code
 
@@ -805,6 +824,15 @@ def _process(args: argparse.Namespace) -> int:
         name, sysid = AGENT.format(agent.name), agent.id
     else:
         name, sysid = (PLANNER, PLANNER_SYSID) if args.command == "planner" else (WORLD, WORLD_SYSID)
+    if args.command == "hwbridge" and args.bridge is not None:
+        from fcswarm.hardware import bridge_groups
+
+        hardware = load(args.scenario).hardware
+        groups = bridge_groups(hardware) if hardware is not None else {}
+        if args.bridge not in groups:
+            known = ", ".join(groups) or "none: the scenario lists no Crazyflies"
+            raise FcswarmError(f"--bridge {args.bridge!r}: no such bridge group (groups: {known})")
+        name = f"{WORLD}-{args.bridge}"
     if args.command == "hwbridge":  # the bridge takes the world's place; it only knows the wall clock
         options = dataclasses.replace(options, clock="wall")
         logging.getLogger("cflib").setLevel(logging.WARNING)  # cflib logs every packet step at INFO

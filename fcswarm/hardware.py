@@ -8,6 +8,7 @@ them (rates, take-off and landing, watchdogs, arm checks, what to do when a vehi
       ...
     ]
 
+Each ``bridge`` group is one ``fcswarm hwbridge`` process (by default one per Crazyradio).
 URIs are cflib's: ``radio://DONGLE/CHANNEL/RATE/ADDRESS`` (a Crazyradio), ``udp://HOST:PORT`` (an
 emulated Crazyflie or a SITL firmware), ``usb://N``. The Crazyflies that share a dongle share its
 packet budget (research/crazyflie.md §5: about 500 packets per second each way).
@@ -24,17 +25,20 @@ from fcswarm.errors import ScenarioError
 _RADIO = re.compile(r"^radio://(\d+)/(\d{1,3})/(250K|1M|2M)(?:/([0-9A-Fa-f]{10}))?(?:\?[\w=&]*)?$")
 _UDP = re.compile(r"^udp://([A-Za-z0-9_.\-]+):(\d{1,5})$")
 _USB = re.compile(r"^usb://(\d+)$")
+_BRIDGE = re.compile(r"^[a-z0-9]{1,16}$")
 PING_RATE = 10.0
 """cflib's latency ping [Hz], one packet each way per Crazyflie."""
 
 
 @dataclass(frozen=True)
 class Crazyflie:
-    """One vehicle: the agent it flies, its cflib URI and its decks (documentation and arm checks)."""
+    """One vehicle: the agent it flies, its cflib URI, its decks (documentation and arm checks) and the
+    bridge that drives it (``bridge``; default one bridge per Crazyradio, :func:`bridge_of`)."""
 
     agent: str
     uri: str
     decks: tuple[str, ...] = ()
+    bridge: str = ""
 
 
 @dataclass(frozen=True)
@@ -96,6 +100,23 @@ def radio_of(uri: str) -> str:
     return f"radio://{m.group(1)}" if m else uri
 
 
+def bridge_of(v: Crazyflie) -> str:
+    """The bridge group of a vehicle: its ``bridge``, else ``radio<N>`` for Crazyradio N (one bridge per
+    dongle: a dongle belongs to one process), else ``udp`` or ``usb`` (every such vehicle on one)."""
+    if v.bridge:
+        return v.bridge
+    m = _RADIO.match(v.uri)
+    return f"radio{m.group(1)}" if m else v.uri.split(":", 1)[0]
+
+
+def bridge_groups(hw: Hardware) -> dict[str, tuple[str, ...]]:
+    """Bridge group → the agents its vehicles fly, in the order of ``hw.vehicles``."""
+    out: dict[str, list[str]] = {}
+    for v in hw.vehicles:
+        out.setdefault(bridge_of(v), []).append(v.agent)
+    return {g: tuple(agents) for g, agents in out.items()}
+
+
 def check_uri(uri: str, where: str) -> None:
     """A one-line error unless ``uri`` is a cflib URI this bridge can open."""
     m = _RADIO.match(uri)
@@ -151,10 +172,22 @@ def validate(hw: Hardware, agents: list[str]) -> None:
             raise ScenarioError(f"{where}: agent {v.agent} has two Crazyflies (also vehicles[{other}])")
         agents_seen[v.agent] = k
         check_uri(v.uri, f"{where}.uri")
+        if v.bridge and not _BRIDGE.match(v.bridge):
+            raise ScenarioError(f"{where}.bridge: {v.bridge!r} must be 1-16 lower-case letters or digits")
         key = v.uri.lower().split("?")[0]
         if key in uris:
             raise ScenarioError(f"{where}.uri: duplicate URI {v.uri!r} (also vehicles[{uris[key]}])")
         uris[key] = k
+    dongles: dict[str, tuple[str, int]] = {}
+    for k, v in enumerate(hw.vehicles):
+        radio = radio_of(v.uri)
+        if radio.startswith("radio://"):
+            bridge, first = dongles.setdefault(radio, (bridge_of(v), k))
+            if bridge_of(v) != bridge:
+                raise ScenarioError(
+                    f"hardware.vehicles[{k}] ({v.agent}).bridge: {radio} is driven by bridge {bridge!r} "
+                    f"(vehicles[{first}]); a Crazyradio belongs to one bridge process"
+                )
 
 
 def require_vehicles(hw: Hardware | None, agents: list[str]) -> None:

@@ -1,10 +1,11 @@
 """What ``fcswarm launch --bodies cfemu|hardware`` adds to a distributed run.
 
 ``cfemu``: the scenario's Crazyflies become emulated ones on consecutive free UDP ports of 127.0.0.1
-(from 19850 up); the launcher starts ``fcswarm cfemu`` first, waits until every port answers a null
-packet, and the bridge (``fcswarm hwbridge``) takes the world's place. ``hardware``: the bridge flies the
-URIs of the scenario's ``[hardware]`` section; nothing is emulated. Either way the run is on the wall
-clock, and agents and planner start with the same command lines as in simulation.
+(from 19850 up), each kept in its bridge group (one bridge per Crazyradio of the scenario); the
+launcher starts ``fcswarm cfemu`` first and waits until every port answers a null packet. The bridges
+(``fcswarm hwbridge``) take the world's place. ``hardware``: the bridges fly the URIs of the scenario's
+``[hardware]`` section; nothing is emulated. Either way the run is on the wall clock, and agents and
+planner start with the same command lines as in simulation.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import time
 from pathlib import Path
 
 from fcswarm.errors import FcswarmError
-from fcswarm.hardware import Crazyflie, Hardware, require_vehicles
+from fcswarm.hardware import Crazyflie, Hardware, bridge_of, require_vehicles
 from fcswarm.scenario import Scenario
 
 BODIES = ("sim", "cfemu", "hardware")
@@ -43,14 +44,13 @@ def prepare(
         return s, None
     port = free_udp_base(len(names), base_port)
     hw = s.hardware or Hardware()
-    vehicles = tuple(
-        Crazyflie(
-            n,
-            f"udp://127.0.0.1:{port + i}",
-            (hw.vehicle(n) or Crazyflie(n, "")).decks,
-        )
-        for i, n in enumerate(names)
-    )
+
+    def emulated(i: int, name: str) -> Crazyflie:  # the scenario's decks and bridge groups, kept
+        v = hw.vehicle(name)
+        uri = f"udp://127.0.0.1:{port + i}"
+        return Crazyflie(name, uri) if v is None else Crazyflie(name, uri, v.decks, bridge_of(v))
+
+    vehicles = tuple(emulated(i, n) for i, n in enumerate(names))
     return s.replace(hardware=dataclasses.replace(hw, vehicles=vehicles)), port
 
 

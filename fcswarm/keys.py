@@ -14,6 +14,7 @@ key                                    payload                                  
 ``planner/reference``                  POSITION_TARGET_LOCAL_NED (virtual leader)  planner
 ``planner/scale``                      FCSWARM_SCALE (s, ds/dt, mode)              planner
 ``world/tick``                         FCSWARM_TICK (lockstep clock)               world
+``<bridge>/ready``                     msgpack: when its vehicles stood at start   each of 2+ bridges
 ``<process>/heartbeat``                HEARTBEAT at 1 Hz                           every process
 ``alive/<process>``                    liveliness token                            every process
 ``estop``                              COMMAND_LONG DO_FLIGHTTERMINATION           operator (launcher)
@@ -82,6 +83,11 @@ class Keys:
     @property
     def tick(self) -> str:
         return f"{self.prefix}/world/tick"
+
+    def bridge_ready(self, process: str) -> str:
+        """Where one of several bridges says when its vehicles stood at their starts (they then all
+        start the formation at one instant, :func:`hwbridge.process.agree_start`)."""
+        return f"{self.prefix}/{process}/ready"
 
     def heartbeat(self, process: str) -> str:
         return f"{self.prefix}/{process}/heartbeat"

@@ -101,7 +101,8 @@ def launch(
     scenario_path.write_text(to_toml(s), encoding="utf-8")
     swarm = swarm_name(s.name, f"-{os.getpid()}-{secrets.token_hex(3)}")
     keys = Keys(swarm)
-    plan = make_plan(s, profile=profile, tls=tls)
+    plan = make_plan(s, profile=profile, tls=tls, bodies=bodies)
+    served = plan.worlds or {WORLD: tuple(a.name for a in s.agents)}
     spaces = Namespaces(plan.processes, LAUNCHER) if netns else None
     if spaces is not None:
         plan = dataclasses.replace(plan, hosts=spaces.hosts)
@@ -220,7 +221,7 @@ def launch(
                     cond.wait(0.1)
             pending = [f for f in fault_list if f.kind in ("kill", "freeze")]
             cut_events: list[dict[str, Any]] = []
-            while children[WORLD].poll() is None:
+            while all(children[w].poll() is None for w in served):
                 now = max(last_tick[0], 0) * s.bodies.dt
                 bar(now, f"{len(alive & expected)}/{len(expected)} processes alive")
                 pending = _inject(pending, now, children, injected, gone_at, spawn)
@@ -256,7 +257,7 @@ def launch(
         "estop": stopped[0] if stopped else None,
     }
     killed = {n for n, e in injected.items() if e["kind"] == "kill" and "restarted_t" not in e}
-    code = collect(s, folder, plan.processes, swarm, codes, interrupted, extra, ignore=killed)
+    code = collect(s, folder, plan.processes, swarm, codes, interrupted, extra, ignore=killed, worlds=served)
     return code, folder
 
 
@@ -269,22 +270,28 @@ def collect(
     interrupted: bool = False,
     extra: dict[str, Any] | None = None,
     ignore: set[str] | None = None,
+    worlds: dict[str, tuple[str, ...]] | None = None,
 ) -> int:
     """Turn the processes' records into the run folder's trajectory, metrics, plots and links.json;
-    the exit code: 0, 1 if a process or the mission failed, 130 if interrupted."""
-    tr, links = assemble(s, folder, processes, interrupted)
+    the exit code: 0, 1 if a process or the mission failed, 130 if interrupted. ``worlds``: the body
+    servers and their agents (:func:`fcswarm.mesh.worlds`; default the one world)."""
+    served = worlds or {WORLD: tuple(a.name for a in s.agents)}
+    tr, links = assemble(s, folder, processes, interrupted, served)
     write_json(folder / "links.json", {**links, "exit_codes": codes, "swarm": swarm})
     m = metrics.compute(s, tr)
-    world = [r for r in read_records(folder / "records" / "world.msgpack") if "wall" in r]
-    wall = world[-1]["wall"] - world[0]["wall"] if len(world) > 1 else None
-    latency = [1e3 * x for r in world for x in r.get("latency", [])]
+    world = {w: [r for r in read_records(folder / "records" / f"{w}.msgpack") if "wall" in r] for w in served}
+    spans = [rs[-1]["wall"] - rs[0]["wall"] for rs in world.values() if len(rs) > 1]
+    wall = max(spans) if spans else None
+    latency = [1e3 * x for rs in world.values() for r in rs for x in r.get("latency", [])]
     ages = [
         1e3 * s.bodies.dt * age
         for a in s.agents
         for r in read_records(folder / "records" / f"{AGENT.format(a.name)}.msgpack")
         for age in r.get("age", [])
     ]
-    missed = links["processes"].get(WORLD, {}).get("missed_ticks")
+    counts = [links["processes"].get(w, {}).get("missed_ticks") for w in served]
+    missed = None if None in counts else sum(counts)
+    ticks_served = max((len(rs) for rs in world.values()), default=0)
     received = sum(int(p.get("bytes_received", 0)) for p in links["processes"].values())
     m["distributed"] = {
         **(extra or {}),
@@ -295,7 +302,7 @@ def collect(
         "bytes_per_agent_per_tick": received / (len(s.agents) * max(1, len(tr.t))),
         "neighbour_state_age_ms": _percentiles(ages),
         "sense_to_act_latency_ms": _percentiles(latency),
-        "missed_tick_fraction": None if missed is None else missed / (len(s.agents) * max(1, len(world))),
+        "missed_tick_fraction": None if missed is None else missed / (len(s.agents) * max(1, ticks_served)),
     }
     write_run(folder, s, tr, m)
     if interrupted:
@@ -477,15 +484,31 @@ def _stop_all(children: dict[str, subprocess.Popen[bytes]]) -> None:
 
 
 def assemble(
-    s: Scenario, folder: Path, processes: tuple[str, ...], interrupted: bool
+    s: Scenario,
+    folder: Path,
+    processes: tuple[str, ...],
+    interrupted: bool,
+    worlds: dict[str, tuple[str, ...]] | None = None,
 ) -> tuple[Trajectory, dict[str, Any]]:
-    """Build the run's trajectory from the processes' records, and their receive audits."""
+    """Build the run's trajectory from the processes' records, and their receive audits. Each body
+    server (``worlds``) records p, v, u of its own agents per tick; they are joined by tick."""
     records = {
         p: read_records(folder / "records" / f"{p}.msgpack") for p in processes if p not in (LAUNCHER, ROUTER)
     }
-    world = [r for r in records[WORLD] if "k" in r]
-    ticks = len(world)
+    served = worlds or {WORLD: tuple(a.name for a in s.agents)}
+    ticks = min(max((int(r["k"]) + 1 for r in records[w] if "k" in r), default=0) for w in served)
+    bodies = {w: _by_tick([r for r in records[w] if "k" in r], ticks) for w in served}
     n = len(s.agents)
+    column = {name: (w, j) for w, names in served.items() for j, name in enumerate(names)}
+
+    def body(field: str) -> np.ndarray:
+        """(ticks, N, 3) of one recorded field, each agent's column from the server of its body."""
+        out = np.zeros((ticks, n, 3))
+        for i, a in enumerate(s.agents):
+            w, j = column[a.name]
+            out[:, i] = np.array([r[field][j] for r in bodies[w][:ticks]]).reshape(ticks, 3)
+        return out
+
     planner = _by_tick([r for r in records[PLANNER] if "k" in r], ticks)
     agents = {
         a.name: _by_tick([r for r in records[AGENT.format(a.name)] if "k" in r], ticks) for a in s.agents
@@ -505,9 +528,9 @@ def assemble(
         names=tuple(a.name for a in s.agents),
         is_leader=tuple(a.role == "leader" for a in s.agents),
         t=np.arange(ticks) * s.bodies.dt,
-        p=np.array([r["p"] for r in world[:ticks]]).reshape(ticks, n, 3),
-        v=np.array([r["v"] for r in world[:ticks]]).reshape(ticks, n, 3),
-        u=np.array([r["u"] for r in world[:ticks]]).reshape(ticks, n, 3),
+        p=body("p"),
+        v=body("v"),
+        u=body("u"),
         xi=xi,
         zeta=zeta,
         p_v=np.array([r["p_v"] for r in planner[:ticks]]).reshape(ticks, 3),

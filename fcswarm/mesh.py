@@ -18,6 +18,7 @@ from typing import Any
 
 from fcswarm import bus
 from fcswarm.errors import FcswarmError
+from fcswarm.hardware import bridge_groups
 from fcswarm.keys import AGENT, PLANNER, WORLD
 from fcswarm.keys import LAUNCHER as LAUNCHER  # re-exported: the plan names its processes
 from fcswarm.keys import ROUTER as ROUTER
@@ -41,6 +42,8 @@ class Plan:
     """Link protocol of every endpoint: ``tcp`` or ``tls`` (mutual TLS, router profile)."""
     hosts: dict[str, str] | None = None
     """Each process's address (default 127.0.0.1; ``fcswarm launch --netns`` gives each its own)."""
+    worlds: dict[str, tuple[str, ...]] | None = None
+    """The processes that serve the bodies, each with its agents (:func:`worlds`; ``None``: one world)."""
 
     def peers(self, name: str) -> list[str]:
         """The processes ``name`` exchanges data with (sorted by rank)."""
@@ -63,6 +66,22 @@ class Plan:
         return bus.endpoint(self.ports[name], (self.hosts or {}).get(name, "127.0.0.1"), self.scheme)
 
 
+def worlds(s: Scenario, bodies: str = "sim") -> dict[str, tuple[str, ...]]:
+    """The processes that serve the agents' bodies, each with the agents it serves: simworld's one
+    ``world``; for Crazyflies (``bodies`` cfemu or hardware) one bridge per group of the ``[hardware]``
+    section (:func:`fcswarm.hardware.bridge_groups`), named ``world-<group>`` when there are several."""
+    names = tuple(a.name for a in s.agents)
+    groups = bridge_groups(s.hardware) if bodies != "sim" and s.hardware is not None else {}
+    if len(groups) <= 1:
+        return {WORLD: names}
+    return {f"{WORLD}-{group}": agents for group, agents in groups.items()}
+
+
+def is_world(process: str) -> bool:
+    """Whether a process name is a body server (the world, or one of several bridges)."""
+    return process == WORLD or process.startswith(f"{WORLD}-")
+
+
 def write_plan(folder: Path, plan: Plan, swarm: str, clock: str) -> None:
     """The run folder's ``plan.json``: what ``fcswarm collect``, ``status`` and ``estop`` need to find the
     run's processes again."""
@@ -72,6 +91,7 @@ def write_plan(folder: Path, plan: Plan, swarm: str, clock: str) -> None:
         "profile": plan.profile,
         "clock": clock,
         "endpoints": {p: plan.endpoint(p) for p in plan.ports},
+        "worlds": {w: list(agents) for w, agents in (plan.worlds or {}).items()},
     }
     (folder / "plan.json").write_text(json.dumps(record, indent=2) + "\n", encoding="utf-8")
 
@@ -85,6 +105,9 @@ def read_plan(folder: Path) -> dict[str, Any]:
         plan.setdefault("profile", "mesh")
         plan.setdefault("clock", "lockstep")
         plan.setdefault("endpoints", {})
+        plan["worlds"] = {
+            str(w): tuple(str(a) for a in agents) for w, agents in plan.get("worlds", {}).items()
+        }
     except (OSError, ValueError, KeyError, TypeError):
         raise FcswarmError(
             f"{folder}: not a run folder made by 'fcswarm plan', 'launch' or 'compose' (no usable plan.json)"
@@ -92,32 +115,39 @@ def read_plan(folder: Path) -> dict[str, Any]:
     return dict(plan)
 
 
-def make_plan(s: Scenario, monitored: bool = True, profile: str = "mesh", tls: bool = False) -> Plan:
-    """The processes and links for scenario ``s``; ports are picked free now on 127.0.0.1."""
+def make_plan(
+    s: Scenario, monitored: bool = True, profile: str = "mesh", tls: bool = False, bodies: str = "sim"
+) -> Plan:
+    """The processes and links for scenario ``s``; ports are picked free now on 127.0.0.1. Several
+    bridges (:func:`worlds`) are linked with each other: they agree on when the formation starts."""
     for a in s.agents:
         if a.id > 250:
             raise FcswarmError(
                 f"agents ({a.name}): id {a.id} cannot be a MAVLink system id (1..250) in a distributed run"
             )
     agents = [AGENT.format(a.name) for a in s.agents]
+    served = worlds(s, bodies)
     processes = (
         ([LAUNCHER] if monitored else [])
         + ([ROUTER] if profile == "router" else [])
-        + [WORLD, PLANNER, *agents]
+        + [*served, PLANNER, *agents]
     )
     links: set[frozenset[str]] = set()
     for src, dst, _ in s.directed_edges():
         if src != VIRTUAL_LEADER:
             links.add(frozenset((AGENT.format(src), AGENT.format(dst))))
+    links |= {frozenset((w, other)) for w in served for other in served if w != other}
+    for world, names in served.items():
+        links |= {frozenset((AGENT.format(name), world)) for name in names}
     for a in s.agents:
-        links.add(frozenset((AGENT.format(a.name), WORLD)))
         if a.role == "leader":
             links.add(frozenset((AGENT.format(a.name), PLANNER)))
     if monitored:
         links |= {frozenset((LAUNCHER, p)) for p in processes if p != LAUNCHER}
     listening = [p for p in processes if profile == "mesh" or p == ROUTER]
     ports = dict(zip(listening, bus.free_ports(len(listening)), strict=True))
-    return Plan(tuple(processes), ports, frozenset(links), profile, scheme="tls" if tls else "tcp")
+    scheme = "tls" if tls else "tcp"
+    return Plan(tuple(processes), ports, frozenset(links), profile, scheme, worlds=served)
 
 
 def command(
@@ -143,8 +173,10 @@ def command(
         return [*args, "--scenario", str(scenario), "--secrets", str(secrets)] + (
             ["--tls"] if plan.scheme == "tls" else []
         )
-    if name == WORLD:  # simulated bodies, or the hardware bridge in their place (cfemu, hardware)
+    if is_world(name):  # simulated bodies, or the hardware bridges in their place (cfemu, hardware)
         role = ["world"] if bodies == "sim" else ["hwbridge"]
+        if name != WORLD:
+            role += ["--bridge", name.removeprefix(f"{WORLD}-")]
     elif name == PLANNER:
         role = ["planner"]
     else:

@@ -15,7 +15,7 @@ import logging
 import signal
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,8 +28,8 @@ from fcswarm.credentials import load as load_credentials
 from fcswarm.errors import FcswarmError
 from fcswarm.faults import Injector, load_faults
 from fcswarm.health import LinkRow, link_state
-from fcswarm.keys import PLANNER, WORLD, Keys
-from fcswarm.mesh import PLANNER_SYSID, WORLD_SYSID
+from fcswarm.keys import PLANNER, Keys
+from fcswarm.mesh import PLANNER_SYSID, WORLD_SYSID, is_world
 from fcswarm.scenario import VIRTUAL_LEADER, Scenario, load, to_toml
 from fcswarm.wire import ESTOP_REASONS, Decoder, Encoder, Estop, load_key, seal, swarm_tag
 
@@ -218,7 +218,7 @@ class Node:
     def _sysid_of(self, process: str) -> int | None:
         if process == PLANNER:
             return PLANNER_SYSID
-        if process == WORLD:
+        if is_world(process):  # every bridge sends as the one body system
             return WORLD_SYSID
         try:
             return self.scenario.agent(process.removeprefix("agent-")).id
@@ -265,6 +265,20 @@ class Node:
         elif source is not None:
             sender = self.scenario.agent(source).id
         handler = self.mail.handler(key, kind, multi, source, self.injector, sender)
+        self._subscribers.append(self.session.declare_subscriber(key, handler))
+
+    def subscribe_records(self, key: str, on_record: Callable[[dict[str, Any]], None]) -> None:
+        """msgpack records (not telemetry) on ``key`` to ``on_record``; what is not a map is dropped."""
+        assert self.session is not None
+
+        def handler(sample: zenoh.Sample) -> None:
+            try:
+                record = msgpack.unpackb(sample.payload.to_bytes())
+            except Exception:  # msgpack raises several unrelated types on bad input; nothing to keep
+                return
+            if isinstance(record, dict):
+                on_record(record)
+
         self._subscribers.append(self.session.declare_subscriber(key, handler))
 
     def publish(self, key: str, frame: bytes) -> None:

@@ -37,17 +37,24 @@ ARM_WAIT = 10.0
 
 
 class Bridge:
-    def __init__(self, s: Scenario) -> None:
-        names = [a.name for a in s.agents]
-        require_vehicles(s.hardware, names)
+    """The Crazyflies of the agents ``names`` (default every agent of ``s``)."""
+
+    def __init__(self, s: Scenario, names: tuple[str, ...] | None = None) -> None:
+        require_vehicles(s.hardware, [a.name for a in s.agents])
         assert s.hardware is not None
         self.s, self.hw = s, s.hardware
         self.vehicles: dict[str, Vehicle] = {}
         for a in s.agents:
+            if names is not None and a.name not in names:
+                continue
             v = self.hw.vehicle(a.name)
             assert v is not None
             self.vehicles[a.name] = Vehicle(a.name, v.uri, a.role == "leader", self.hw)
-        self.starts = {a.name: np.array(a.position, float) for a in s.agents if a.position is not None}
+        self.starts = {
+            a.name: np.array(a.position, float)
+            for a in s.agents
+            if a.position is not None and a.name in self.vehicles
+        }
 
     # -- set-up ----------------------------------------------------------------------------------
 

@@ -25,7 +25,10 @@ Failures and how they end (exit code):
 
 from __future__ import annotations
 
+import dataclasses
+import hmac
 import time
+from collections.abc import Callable
 from typing import Any
 
 import msgpack
@@ -33,11 +36,17 @@ import numpy as np
 
 from fcswarm.errors import FcswarmError
 from fcswarm.hardware import budget_warnings
+from fcswarm.mesh import worlds
 from fcswarm.node import Node
+from fcswarm.wire import seal
 from hwbridge import convert
 from hwbridge.bridge import Bridge, health
 from hwbridge.reference import saturate
 
+SYNC_TIMEOUT = 30.0
+"""How long [s] a bridge hovers at the starts waiting to hear that the other bridges are ready."""
+START_MARGIN = 0.5
+"""Tick 0 of every bridge is this long [s] after the last of them was ready."""
 FIRST_COMMAND_TIMEOUT = 10.0
 """After the hand-over, how long [s] a vehicle hovers waiting for its agent's first command."""
 EXIT_ESTOP = 4
@@ -46,11 +55,15 @@ EXIT_VEHICLE_LOST = 5
 
 def run(node: Node) -> int:
     s = node.scenario
-    bridge = Bridge(s)
+    served = worlds(s, "hardware")
+    names = served.get(node.name)  # None: this one bridge drives every group
+    peers = [w for w in served if w != node.name] if names is not None else []
+    bridge = Bridge(s, names)
     hw = bridge.hw
-    for name in (a.name for a in s.agents):
+    for name in bridge.vehicles:
         node.subscribe(node.keys.agent_command(name), "agent_command")
-    for line in budget_warnings(hw, {a.name for a in s.leaders}):
+    mine = dataclasses.replace(hw, vehicles=tuple(v for v in hw.vehicles if v.agent in bridge.vehicles))
+    for line in budget_warnings(mine, {a.name for a in s.leaders}):
         node.log.warning("radio budget: %s", line)
     bridge.connect()
     try:
@@ -64,19 +77,72 @@ def run(node: Node) -> int:
         if not bridge.take_off(node.stop):
             node.records.write({**node.summary(), "events": [{"t": 0.0, "event": "take-off aborted"}]})
             return 0 if node.stop.is_set() else 3
+        start = agree_start(node, peers) if peers else time.monotonic()
+        if start is None:
+            node.records.write({**node.summary(), "events": [{"t": 0.0, "event": "no common start"}]})
+            return 0 if node.stop.is_set() else 3
+        node.stop.wait(max(0.0, start - time.monotonic()))
         bridge.hand_over()
-        return _fly(node, bridge)
+        return _fly(node, bridge, start, peers)
     finally:
         bridge.land()
         bridge.wait_landed(hw.land_duration + 3.0)
         bridge.close()
 
 
-def _fly(node: Node, bridge: Bridge) -> int:
+def agree_start(node: Node, peers: list[str], timeout: float = SYNC_TIMEOUT) -> float | None:
+    """With several bridges, the monotonic instant of tick 0, the same for all of them, so that their
+    ticks (and the agents' clocks, t = k·dt) agree: each says on its ``ready`` key when its vehicles
+    stood at their starts (sealed with the swarm key when the run signs), and tick 0 is the latest of
+    those plus ``START_MARGIN`` on the wall clock (``time.time()``: one host, or hosts kept in step by
+    NTP or PTP). ``None`` if stopped, or if a peer bridge went away or said nothing for ``timeout``."""
+    secret = node.encoder.secret
+    ready = time.time()
+    heard: dict[str, float] = {}
+
+    def on_ready(peer: str) -> Callable[[dict[str, Any]], None]:
+        def take(record: dict[str, Any]) -> None:
+            at = record.get("ready")
+            if record.get("process") != peer or not isinstance(at, float):
+                return
+            if hmac.compare_digest(str(record.get("seal", "")), seal(secret, f"{peer}:{at!r}")):
+                heard[peer] = at
+
+        return take
+
+    for peer in peers:
+        node.subscribe_records(node.keys.bridge_ready(peer), on_ready(peer))
+    mine = {"process": node.name, "ready": ready, "seal": seal(secret, f"{node.name}:{ready!r}")}
+    deadline = time.monotonic() + timeout
+    start: float | None = None
+    while start is None or time.time() < start:
+        node.publish_record(node.keys.bridge_ready(node.name), mine)  # again and again: for late listeners
+        if start is None and set(heard) == set(peers):
+            start = max([ready, *heard.values()]) + START_MARGIN
+            node.log.info("bridges %s ready: tick 0 in %.2f s", ", ".join(peers), start - time.time())
+        gone = [p for p in peers if not node.is_alive(p)]
+        if node.stop.is_set() or gone or (start is None and time.monotonic() > deadline):
+            if not node.stop.is_set():
+                why = (
+                    f"{', '.join(gone)} went away"
+                    if gone
+                    else f"no word from {', '.join(sorted(set(peers) - set(heard)))}"
+                )
+                node.log.error(
+                    "no common start with the other bridges (%s within %g s); landing", why, timeout
+                )
+            return None
+        node.stop.wait(0.05)
+    return time.monotonic() - (time.time() - start)
+
+
+def _fly(node: Node, bridge: Bridge, start: float, peers: list[str]) -> int:
+    """The formation phase from the monotonic instant ``start`` of tick 0; ``peers``: the other bridges
+    (with ``on_vehicle_lost = "land-all"``, one of them going away lands this one's vehicles too)."""
     s, hw, keys = node.scenario, bridge.hw, node.keys
     dt = s.bodies.dt
     names = list(bridge.vehicles)
-    leaders = [a.name for a in s.leaders]
+    leaders = [a.name for a in s.leaders if a.name in bridge.vehicles]
     cmd_keys = {n: keys.agent_command(n) for n in names}
     ticks = round(s.run.duration / dt)
     setpoint_every = max(1, round(1.0 / (hw.setpoint_rate * dt)))
@@ -87,7 +153,6 @@ def _fly(node: Node, bridge: Bridge) -> int:
     holding: set[str] = set()
     events: list[dict[str, Any]] = []
     missed = 0
-    start = time.monotonic()
     first_deadline = start + FIRST_COMMAND_TIMEOUT
     code = 0
     last_tick = time.monotonic()
@@ -116,6 +181,14 @@ def _fly(node: Node, bridge: Bridge) -> int:
                     node.log.error("hardware.on_vehicle_lost = land-all: landing every vehicle")
                     bridge.land()
                     code = EXIT_VEHICLE_LOST
+        gone = [p for p in peers if not node.is_alive(p)]
+        if gone and hw.on_vehicle_lost == "land-all" and not code:
+            node.log.error(
+                "bridge %s went away; hardware.on_vehicle_lost = land-all: landing", ", ".join(gone)
+            )
+            event(t, "*", f"bridge {', '.join(gone)} went away: landing")
+            bridge.land()
+            code = EXIT_VEHICLE_LOST
         if code:
             break
         for n in names:

@@ -665,6 +665,13 @@ def test_acl_names_the_processes_as_the_plan_does():
     from fcswarm import mesh
 
     s = load(SCENARIO)
-    plan = mesh.make_plan(s, profile="router")
     assert acl.LAUNCHER == mesh.LAUNCHER
-    assert set(acl.processes(s)) == set(plan.processes) - {mesh.ROUTER}
+    # one ACL for every --bodies: the simulated world and, for experiment1's two radios, each bridge
+    named = set(acl.processes(s))
+    for bodies in ("sim", "hardware"):
+        plan = mesh.make_plan(s, profile="router", bodies=bodies)
+        assert set(plan.processes) - {mesh.ROUTER} <= named, bodies
+    assert named == set(mesh.make_plan(s, profile="router").processes) - {mesh.ROUTER} | {
+        "world-radio0",
+        "world-radio1",
+    }

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import socket
 import time
 
@@ -102,12 +103,14 @@ def test_launch_on_hardware_reports_the_bridge_error_in_one_line(fcswarm, tmp_pa
 
 
 def test_launch_on_hardware_without_a_crazyradio_fails_cleanly(fcswarm, tmp_path):
-    """The shipped experiment1 names radio:// URIs; on a machine without a Crazyradio the bridge fails
+    """The shipped experiment1 names radio:// URIs; on a machine without a Crazyradio the bridge of radio 0 fails
     to connect (no dongle, or no USB library) and says so on one line."""
     start = time.monotonic()
     r = fcswarm("launch", "experiment1", "--bodies", "hardware", "--out", str(tmp_path / "run"))
     assert time.monotonic() - start < 40.0
-    _one_line(r, "world exited during start-up: L1 (radio://0/80/2M/E7E7E7E701): cannot connect")
+    _one_line(r, "cannot connect")
+    # two radios, two bridges: whichever fails first is named, with the first vehicle of its radio
+    assert re.search(r"world-radio(0|1) exited during start-up: L(1|4) \(radio://\1/", r.err), r.err
 
 
 def test_cfemu_refuses_bad_options_in_one_line(fcswarm):
@@ -138,3 +141,17 @@ def test_cfemu_command_serves_until_sigterm(tmp_path):
         out, err = proc.communicate(timeout=10)
     assert proc.returncode == 0, err
     assert f"cfemu: 6 Crazyflies on udp://127.0.0.1:{base}..{base + 5}" in out
+
+
+def test_a_bridge_group_the_scenario_does_not_have_is_a_one_line_error(fcswarm, tmp_path):
+    path = _scenario_file(tmp_path, load("experiment1"))
+    r = fcswarm("hwbridge", str(path), "--bridge", "radio7", "--swarm", "x", "--run-dir", str(tmp_path / "r"))
+    _one_line(r, "--bridge 'radio7': no such bridge group (groups: radio0, radio1)")
+
+
+def test_plan_for_hardware_prints_one_bridge_per_radio(fcswarm, tmp_path):
+    r = fcswarm("plan", "experiment1", "--bodies", "hardware", "--run-dir", str(tmp_path / "p"))
+    assert r.code == 0, r.err
+    lines = dict(line.split("\t", 1) for line in r.out.splitlines())
+    assert list(lines)[:2] == ["world-radio0", "world-radio1"] and "world" not in lines
+    assert "hwbridge --bridge radio1 " in lines["world-radio1"] and "--clock wall" in lines["agent-F2"]

@@ -3,12 +3,17 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import pytest
 
 from fcswarm.errors import ScenarioError
-from fcswarm.hardware import budget_warnings, packet_rates, radio_of
+from fcswarm.hardware import bridge_groups, budget_warnings, packet_rates, radio_of
+from fcswarm.hwlaunch import prepare
+from fcswarm.keys import WORLD
+from fcswarm.mesh import command, make_plan, worlds
 from fcswarm.scenario import load, loads, to_toml
+from tests.hardware.conftest import with_uris
 
 
 def test_experiment1_hardware_section_round_trips():
@@ -46,6 +51,12 @@ def test_the_radio_budget_warns_only_when_a_radio_is_oversubscribed():
             "hardware.vehicles=[{agent='L1', uri='usb://0'}, {agent='L1', uri='usb://1'}]",
             "agent L1 has two Crazyflies (also vehicles[0])",
         ),
+        (
+            "hardware.vehicles=[{agent='L1', uri='radio://0/80/2M/E7E7E7E701'}, "
+            "{agent='L2', uri='radio://0/80/2M/E7E7E7E702', bridge='b'}]",
+            "vehicles[1] (L2).bridge: radio://0 is driven by bridge 'radio0' (vehicles[0]); a Crazyradio",
+        ),
+        ("hardware.vehicles=[{agent='L1', uri='usb://0', bridge='Radio 1'}]", "must be 1-16 lower-case"),
     ],
 )
 def test_bad_hardware_settings_name_their_entry(override, message):
@@ -53,3 +64,35 @@ def test_bad_hardware_settings_name_their_entry(override, message):
         ScenarioError, match=message.replace("(", r"\(").replace(")", r"\)").replace("[", r"\[")
     ):
         load("experiment1", [override])
+
+
+def test_one_bridge_per_crazyradio_unless_the_scenario_groups_them():
+    s = load("experiment1")
+    assert bridge_groups(s.hardware) == {"radio0": ("L1", "L2", "L3"), "radio1": ("L4", "F1", "F2")}
+    udp = with_uris(s, [f"udp://127.0.0.1:{19850 + i}" for i in range(6)])
+    assert bridge_groups(udp.hardware) == {"udp": ("L1", "L2", "L3", "L4", "F1", "F2")}
+    mixed = dataclasses.replace(
+        udp.hardware,
+        vehicles=tuple(
+            dataclasses.replace(v, bridge="a" if v.agent < "G" else "b") for v in udp.hardware.vehicles
+        ),
+    )
+    assert bridge_groups(mixed) == {"b": ("L1", "L2", "L3", "L4"), "a": ("F1", "F2")}
+
+
+def test_the_plan_runs_one_bridge_per_group_each_linked_to_its_agents_and_the_other_bridges():
+    s, _ = prepare(load("experiment1"), "cfemu", "wall")  # emulated, but in experiment1's two radio groups
+    assert worlds(load("experiment1")) == {WORLD: ("L1", "L2", "L3", "L4", "F1", "F2")}  # simulation: one
+    plan = make_plan(s, bodies="cfemu")
+    assert plan.worlds == {"world-radio0": ("L1", "L2", "L3"), "world-radio1": ("L4", "F1", "F2")}
+    assert plan.processes[1:3] == ("world-radio0", "world-radio1")
+    assert plan.peers("world-radio1") == ["launcher", "world-radio0", "agent-L4", "agent-F1", "agent-F2"]
+    assert "world-radio0" not in plan.peers("agent-F1") and "world-radio1" in plan.peers("agent-F1")
+    line = command(plan, "world-radio1", "s.toml", "sw", Path("run"), "wall", bodies="cfemu")
+    assert line[3:6] == ["hwbridge", "--bridge", "radio1"]
+    one = dataclasses.replace(
+        s.hardware, vehicles=tuple(dataclasses.replace(v, bridge="all") for v in s.hardware.vehicles)
+    )
+    assert make_plan(s.replace(hardware=one), bodies="cfemu").worlds == {
+        WORLD: plan.worlds["world-radio0"] + plan.worlds["world-radio1"]
+    }

@@ -61,12 +61,23 @@ def test_experiment1_with_emulated_crazyflies_completes_the_mission(tmp_path):
     d = m["distributed"]
     assert d["bodies"] == "cfemu" and d["sense_to_act_latency_ms"]["n"] > 1000
     assert set(d["exit_codes"].values()) == {0}
-    summary = next(
-        r for r in reversed(read_records(folder / "records" / "world.msgpack")) if r.get("summary")
-    )
-    assert not [e for e in summary["events"] if "lost" in e["event"]]
+    bridges = ("world-radio0", "world-radio1")  # experiment1's two Crazyradios: one bridge each
+    assert set(bridges) <= set(d["exit_codes"]) and WORLD not in d["exit_codes"]
+    for bridge in bridges:
+        summary = next(
+            r for r in reversed(read_records(folder / "records" / f"{bridge}.msgpack")) if r.get("summary")
+        )
+        assert not [e for e in summary["events"] if "lost" in e["event"]], bridge
+    # one tick clock: both bridges published tick k at the same instant (start agreed, hwbridge.process)
+    ticks = [
+        {r["k"]: r["wall"] for r in read_records(folder / "records" / f"{b}.msgpack") if "k" in r}
+        for b in bridges
+    ]
+    common = sorted(set(ticks[0]) & set(ticks[1]))
+    skew = np.median([abs(ticks[0][k] - ticks[1][k]) for k in common])
+    assert len(common) > 5000 and skew < 0.005, skew
     print(
         f"cfemu mission: goal at {m['time_to_goal']:.1f} s, collisions {m['collisions']}, clearance "
         f"{m['min_obstacle_clearance']:.3f} m, off V's height {height:.3f} m, hull {100 * m['fraction_followers_inside_hull_after_T']:.1f} %, "
-        f"sense-to-act {d['sense_to_act_latency_ms']}"
+        f"sense-to-act {d['sense_to_act_latency_ms']}, tick skew between the bridges {1e3 * skew:.2f} ms"
     )
