@@ -22,6 +22,11 @@ fcswarm's readings of the paper's gaps (``research/theory.md`` §4, DESIGN §8):
 - Distances to obstacle points are measured in the formation's scaled frame, (p_o − p)/s, so the safe
   radius r_s of Assumption 2 scales with s and a shrunk formation meets the choke's walls as a full-size
   one would meet walls 1/s further away.
+- A level beam (front, back, left, right) measures how far an obstacle is, not how tall: its point is
+  taken at V's height, so it pushes V only sideways (:class:`planner.obstacle_map.ObstacleMap`). Taken
+  at the leader's height, it pushes V down whenever the leaders fly above V, and the team follows V
+  down. In a run through the emulated Crazyflies where the leaders swung 0.2 m above and below V, V sank
+  from 0.8 m to 0.3 m in the choke. Up and down beams keep their points.
 - ‖v_ref‖ is capped at ``v_max`` and its change rate-limited to ``a_max``; a_ref = dv_ref/dt is what the
   leaders feed forward.
 """
@@ -44,10 +49,12 @@ LATERAL_BEAMS = {0: ("front", "back"), 1: ("left", "right"), 2: ("up", "down")}
 MODES = ("seek", "avoid", "escape", "choke-stop", "shrink", "pass", "restore", "arrived")
 
 
-def detections(report: LeaderReport) -> np.ndarray:
-    """World points p_i + r·e_beam of a leader's readings (n, 3); beams that saw nothing give none."""
-    pts = [report.position + r * np.array(BEAMS[beam]) for beam, r in report.ranges.items() if r is not None]
-    return np.array(pts).reshape(-1, 3)
+def detections(report: LeaderReport) -> tuple[np.ndarray, np.ndarray]:
+    """World points p_i + r·e_beam of a leader's readings (n, 3), and which came from a level beam (front,
+    back, left, right: not up or down); beams that saw nothing give none."""
+    seen = [(beam, r) for beam, r in report.ranges.items() if r is not None]
+    pts = [report.position + r * np.array(BEAMS[beam]) for beam, r in seen]
+    return np.array(pts).reshape(-1, 3), np.array([BEAMS[beam][2] == 0.0 for beam, _ in seen], bool)
 
 
 class Planner:
@@ -316,9 +323,10 @@ class Planner:
         if reports is not None:
             self._reports = {r.name: r for r in reports}
             for r in reports:
-                self.map.add(detections(r), t)
+                points, level = detections(r)
+                self.map.add(points, t, level)
         p, v, _ = self.reference.at(t)
-        points = self.map.points(t)
+        points = self.map.points(t, around=p)
         self._track_progress(t, p)
         self.scale_rate = np.zeros(3)
         target = np.zeros(3)

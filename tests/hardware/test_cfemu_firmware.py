@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import math
 import struct
 
 import numpy as np
 import pytest
 
+from hwbridge.reference import Reference
 from simworld.cfemu import crtp
-from simworld.cfemu.firmware import E2BIG, EEXIST, ENOENT, Firmware
+from simworld.cfemu.firmware import E2BIG, EEXIST, ENOENT, Firmware, Setpoint
 from simworld.cfemu.toc import LOG_INDEX, LOG_TOC
 
 encoding = pytest.importorskip("cflib.utils.encoding")
@@ -160,3 +162,45 @@ def test_position_velocity_and_stop_setpoints_decode_as_cflib_packs_them():
     assert fw.motors
     fw.handle(packet(7, 0, bytes([TYPE_STOP])), 0.2)
     assert fw.last_setpoint.kind == "stop" and not fw.motors
+
+
+def _acceleration_gain(axis: int, hz: float, lag: float) -> float:
+    """|a/u| at ``hz`` of the emulated loop the bridge closes: u_i integrated into the reference every
+    10 ms, a full-state setpoint every 20 ms (held in between, as the firmware does), the firmware's
+    tracking law, and the estimator's acceleration read back."""
+    dt, w = 0.01, 2 * math.pi * hz
+    fw = Firmware((0.0, 0.0, 1.0), dt, lag)
+    fw.params["stabilizer.controller"] = 2  # Mellinger, as the bridge sets it: u_i is feed-forward
+    ref = Reference.start(fw.p, fw.v)
+    n = round(max(20.0, 10.0 / hz) / dt)
+    a, u = np.zeros(n), np.zeros(n)
+    for k in range(n):
+        now = k * dt
+        u3 = np.zeros(3)
+        u3[axis] = 0.2 * math.sin(w * now)
+        ref.advance(u3, dt, fw.p, max_lead=10.0)
+        if k % 2 == 0:
+            sp = Setpoint("full", now, tuple(ref.p), tuple(ref.v), tuple(u3))
+            fw._low_level(sp, now)
+        fw.step(now + dt)
+        a[k], u[k] = fw.a[axis], u3[axis]
+    phase = np.exp(-1j * w * dt * np.arange(n))[n // 2 :]
+    return float(abs((a[n // 2 :] @ phase) / (u[n // 2 :] @ phase)))
+
+
+def test_the_estimators_acceleration_peaks_above_the_command_in_the_bridges_loop():
+    """Why the bridge publishes the command it integrated as a_i (hardware.acceleration = "reference"):
+    eqs. (15)/(23) feed the neighbours' accelerations forward with weights summing to one, so a gain
+    above 1 here is echoed around the leaders' cycles (README, Hardware)."""
+    gains = {
+        (axis, lag): max(_acceleration_gain(axis, hz, lag) for hz in (1, 2, 3, 5))
+        for axis in (0, 2)
+        for lag in (0.0, 0.03)
+    }
+    print(
+        "estimator a/u peak, 1-5 Hz: "
+        + ", ".join(f"{'xz'[axis // 2]} lag {lag * 1e3:.0f} ms {g:.3f}" for (axis, lag), g in gains.items())
+    )
+    assert gains[(2, 0.0)] > 1.05 and gains[(0, 0.0)] > 1.03  # no motor lag: above 1 already
+    assert gains[(2, 0.03)] > 1.3  # a 30 ms motor lag makes it worse
+    assert _acceleration_gain(2, 0.05, 0.0) == pytest.approx(1.0, abs=0.01)  # slow commands pass as sent

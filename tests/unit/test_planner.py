@@ -179,3 +179,24 @@ def test_roles_never_import_the_world_or_the_hardware(package):
                     [node.module or ""] if isinstance(node, ast.ImportFrom) else [a.name for a in node.names]
                 )
                 assert not any(n.startswith(("simworld", "hwbridge")) for n in names), (path, names)
+
+
+def test_a_level_beam_pushes_the_virtual_leader_only_sideways_whatever_the_leaders_height(exp1):
+    """A leader 0.3 m above V sees a wall 0.5 m to its left: V is pushed right, not down. Taken at the
+    leader's height, the point would push V down, the team following V would stay above it, and the push
+    would grow (a whole team driven to the floor through the bridge, README Hardware)."""
+    planner = Planner(exp1)
+    p0 = planner.reference.p.copy()
+    above = p0 + np.array([0.0, 0.0, 0.3])
+    reports = [LeaderReport(n, above, {"left": 0.5 if n == "L1" else None}, 0.0) for n in planner.offsets]
+    for k in range(20):
+        planner.step(0.02 * k, 0.02, reports)
+    v = planner.reference.v
+    assert v[1] < -1e-3 and v[2] == 0.0, v
+    seen = planner.map.points(0.4, around=planner.reference.p)
+    assert np.allclose(seen[:, 2], planner.reference.p[2]) and np.allclose(
+        planner.map.points(0.4)[:, 2], above[2]
+    )
+    up = LeaderReport("L1", p0, {"up": 0.5}, 0.0)  # an up or down beam's point keeps its height
+    planner.step(0.4, 0.02, [up])
+    assert np.isclose(planner.map.points(0.42, around=planner.reference.p)[:, 2].max(), p0[2] + 0.5)
