@@ -56,9 +56,18 @@ def emulator(experiment1: Scenario) -> Iterator[Emulator]:
 class Flight:
     """The bridge process (in a thread) and a test session on the same swarm keys."""
 
-    def __init__(self, s: Scenario, tmp: Path) -> None:
+    def __init__(
+        self,
+        s: Scenario,
+        tmp: Path,
+        name: str = WORLD,
+        swarm: str | None = None,
+        connect: tuple[str, ...] = (),
+    ) -> None:
+        """``name``: the bridge process (``world-<group>`` for one of several); ``swarm`` and
+        ``connect``: another flight's swarm and endpoint, to fly two bridges of one swarm."""
         self.s = s
-        self.keys = Keys(f"hwtest-{id(self) % 100000}")
+        self.keys = Keys(swarm or f"hwtest-{id(self) % 100000}")
         tmp.mkdir(parents=True, exist_ok=True)
         path = tmp / "scenario.toml"
         path.write_text(to_toml(s), encoding="utf-8")
@@ -67,17 +76,20 @@ class Flight:
             scenario=str(path),
             swarm=self.keys.swarm,
             listen=(bus.endpoint(port),),
-            connect=(),
-            links=0,
+            connect=connect,
+            links=len(connect),
             run_dir=tmp,
             clock="wall",
         )
-        self.node = Node(WORLD, 252, options)
+        self.endpoint = bus.endpoint(port)
+        self.node = Node(name, 252, options)
         self.decoder = Decoder()
         self.states: dict[str, Any] = {}
         self.ranges: dict[str, dict[str, Any]] = {}
         self.health: dict[str, dict[str, Any]] = {}
         self.cond = threading.Condition()
+        self.closed = False
+        self.put_lock = threading.Lock()
         self.code: int | None = None
         self.error: BaseException | None = None
         self.node.open()
@@ -127,7 +139,9 @@ class Flight:
 
     def command(self, name: str, t: float, u: Any) -> None:
         key = self.keys.agent_command(name)
-        self.session.put(key, self.encoders[name].command(key, t, u, self.encoders[name].sysid))
+        with self.put_lock:  # not after stop() has closed the session (an agent helper may still run)
+            if not self.closed:
+                self.session.put(key, self.encoders[name].command(key, t, u, self.encoders[name].sysid))
 
     def estop(self) -> None:
         self.session.put(self.keys.estop, Encoder(253).estop(self.keys.estop, 0.0))
@@ -142,7 +156,10 @@ class Flight:
         with self.node.mail.cond:
             self.node.mail.cond.notify_all()
         self.thread.join(30.0)
-        self.session.close()
+        with self.put_lock:
+            if not self.closed:
+                self.closed = True
+                self.session.close()
 
 
 @pytest.fixture
@@ -150,8 +167,8 @@ def flight(tmp_path: Path, emulator: Emulator) -> Iterator[Callable[[Scenario], 
     """Flights against ``emulator``; each stops (lands, closes its links) before the emulator does."""
     flights: list[Flight] = []
 
-    def make(s: Scenario) -> Flight:
-        flights.append(Flight(s, tmp_path / f"run{len(flights)}"))
+    def make(s: Scenario, **kw: Any) -> Flight:
+        flights.append(Flight(s, tmp_path / f"run{len(flights)}", **kw))
         return flights[-1]
 
     try:

@@ -4,6 +4,7 @@ emergency stop."""
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 
@@ -336,3 +337,46 @@ def test_arm_checks_refuse_a_low_battery_a_locked_vehicle_and_a_misplaced_one(em
     assert problems[2].startswith("F1: stands ") and "place it under (-2.20, -0.40)" in problems[2]
     assert len(problems) == 3  # the others passed, their estimators converged after the reset
     assert all(fw.counts["param.kalman.resetEstimation"] == 2 for fw in emulator.vehicles)
+
+
+@pytest.mark.slow
+def test_two_bridges_share_one_tick_clock_and_land_all_when_the_other_goes_away(
+    flight, emulator, experiment1
+):
+    """One bridge per radio: world-a flies L1-L3, world-b flies L4, F1, F2. They start the formation at
+    one instant; with land-all, world-b going away (here Ctrl-C: it lands its own) lands world-a's too."""
+    s = with_uris(
+        experiment1.replace(run=experiment1.run.__class__(30.0)),
+        emulator.uris,
+        **FAST,
+        on_vehicle_lost="land-all",
+    )
+    grouped = tuple(
+        dataclasses.replace(v, bridge="a" if v.agent in ("L1", "L2", "L3") else "b")
+        for v in s.hardware.vehicles
+    )
+    s = s.replace(hardware=dataclasses.replace(s.hardware, vehicles=grouped))
+    a = flight(s, name="world-a")
+    b = flight(s, name="world-b", swarm=a.keys.swarm, connect=(a.endpoint,))
+    a.start()
+    b.start()
+    helpers = [Agents(a), Agents(b)]
+    try:
+        mine = {"world-a": ("L1", "L2", "L3"), "world-b": ("L4", "F1", "F2")}
+
+        def flying(f) -> bool:
+            with f.cond:
+                return all((f.health.get(n) or {}).get("phase") == "formation" for n in mine[f.node.name])
+
+        assert wait_for(lambda: flying(a) and flying(b), 25.0), (a.error, b.error)
+        ta, tb = a.mission_time(), b.mission_time()
+        assert abs(ta - tb) < 0.1, (ta, tb)  # one tick clock (both within a tick or two of each other)
+        b.stop()
+        ours = [emulator.vehicle(n) for n in mine["world-a"]]
+        assert wait_for(lambda: all(not fw.motors for fw in ours), 8.0)
+        assert all("land" in [e for _, e in fw.events] for fw in ours)
+        a.thread.join(10.0)
+        assert a.code == 5, a.error
+    finally:
+        for h in helpers:
+            h.close()
