@@ -832,7 +832,7 @@ def _process(args: argparse.Namespace) -> int:
         if args.bridge not in groups:
             known = ", ".join(groups) or "none: the scenario lists no Crazyflies"
             raise FcswarmError(f"--bridge {args.bridge!r}: no such bridge group (groups: {known})")
-        name = f"{WORLD}-{args.bridge}"
+        name = f"{WORLD}-{args.bridge}" if len(groups) > 1 else WORLD  # one group: the world, as planned
     if args.command == "hwbridge":  # the bridge takes the world's place; it only knows the wall clock
         options = dataclasses.replace(options, clock="wall")
         logging.getLogger("cflib").setLevel(logging.WARNING)  # cflib logs every packet step at INFO

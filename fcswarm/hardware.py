@@ -33,7 +33,9 @@ PING_RATE = 10.0
 @dataclass(frozen=True)
 class Crazyflie:
     """One vehicle: the agent it flies, its cflib URI, its decks (documentation and arm checks) and the
-    bridge that drives it (``bridge``; default one bridge per Crazyradio, :func:`bridge_of`)."""
+    bridge that drives it (``bridge``; default one bridge per Crazyradio, :func:`bridge_of`). A radio's
+    vehicles share one bridge (a dongle belongs to one process), unless every one of them names its
+    bridge: then the same ``radio://N`` stands for radio N of several hosts, one bridge on each."""
 
     agent: str
     uri: str
@@ -59,7 +61,8 @@ class Hardware:
     Crazyradio carries each way.
 
     ``acceleration``: what the bridge publishes as a_i on ``body/<name>/state``. ``"reference"`` (the
-    default): the command u_i it integrated into the vehicle's reference on the tick before, the
+    default): the command u_i (saturated at ``max_acceleration``) it integrated into the vehicle's
+    reference on the tick before (a hold or the speed limit may then change the reference more), the
     acceleration of the double integrator of eq. (1) that the on-board loop makes the vehicle follow.
     ``"estimate"``: the estimator's ``stateEstimate.a*``, which is u_i after the on-board loop (delayed,
     and peaking above u_i between 1 and 5 Hz). Eqs. (15)/(23) feed the neighbours' accelerations
@@ -179,9 +182,12 @@ def validate(hw: Hardware, agents: list[str]) -> None:
             raise ScenarioError(f"{where}.uri: duplicate URI {v.uri!r} (also vehicles[{uris[key]}])")
         uris[key] = k
     dongles: dict[str, tuple[str, int]] = {}
+    named = {radio_of(v.uri) for v in hw.vehicles if v.bridge} - {
+        radio_of(v.uri) for v in hw.vehicles if not v.bridge
+    }
     for k, v in enumerate(hw.vehicles):
         radio = radio_of(v.uri)
-        if radio.startswith("radio://"):
+        if radio.startswith("radio://") and radio not in named:  # all named: radios of several hosts
             bridge, first = dongles.setdefault(radio, (bridge_of(v), k))
             if bridge_of(v) != bridge:
                 raise ScenarioError(

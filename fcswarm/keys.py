@@ -8,13 +8,13 @@ key                                    payload                                  
 ``agent/<name>/cmd``                   SET_POSITION_TARGET_LOCAL_NED (accel)       agent <name>
 ``agent/<name>/report``                FCSWARM_LEADER_REPORT                       leader <name>
 ``agent/<name>/health``                msgpack: the agent's link table (1 Hz)      agent <name>
-``body/<name>/state``                  LOCAL_POSITION_NED_COV (p, v, a)            world / bridge
-``body/<name>/range``                  DISTANCE_SENSOR, one frame per beam         world / bridge
-``body/<name>/health``                 msgpack: radio link and log staleness       bridge
+``body/<name>/state``                  LOCAL_POSITION_NED_COV (p, v, a)            world / its bridge
+``body/<name>/range``                  DISTANCE_SENSOR, one frame per beam         world / its bridge
+``body/<name>/health``                 msgpack: radio link and log staleness       its bridge
 ``planner/reference``                  POSITION_TARGET_LOCAL_NED (virtual leader)  planner
 ``planner/scale``                      FCSWARM_SCALE (s, ds/dt, mode)              planner
-``world/tick``                         FCSWARM_TICK (lockstep clock)               world
-``<bridge>/ready``                     msgpack: when its vehicles stood at start   each of 2+ bridges
+``world/tick``                         FCSWARM_TICK (lockstep clock)               world / first bridge
+``<bridge>/ready``                     msgpack: ready, done, land-all (sealed)     each of 2+ bridges
 ``<process>/heartbeat``                HEARTBEAT at 1 Hz                           every process
 ``alive/<process>``                    liveliness token                            every process
 ``estop``                              COMMAND_LONG DO_FLIGHTTERMINATION           operator (launcher)
@@ -85,8 +85,8 @@ class Keys:
         return f"{self.prefix}/world/tick"
 
     def bridge_ready(self, process: str) -> str:
-        """Where one of several bridges says when its vehicles stood at their starts (they then all
-        start the formation at one instant, :func:`hwbridge.process.agree_start`)."""
+        """Where one of several bridges says it is ready (its vehicles stand at their starts), done or
+        landing every vehicle (:mod:`hwbridge.peers`)."""
         return f"{self.prefix}/{process}/ready"
 
     def heartbeat(self, process: str) -> str:

@@ -26,14 +26,14 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from fcswarm import acl, bus, hwlaunch, metrics
+from fcswarm import bus, hwlaunch, metrics
 from fcswarm.credentials import load as load_credentials
 from fcswarm.credentials import router_entries
 from fcswarm.credentials import write_folder as write_credentials
 from fcswarm.errors import FcswarmError
 from fcswarm.faults import load_faults
 from fcswarm.keys import AGENT, PLANNER, WORLD, Keys, swarm_name
-from fcswarm.mesh import LAUNCHER, ROUTER, command, make_plan, write_plan
+from fcswarm.mesh import LAUNCHER, ROUTER, command, make_plan, worlds, write_plan
 from fcswarm.netns import Namespaces, available
 from fcswarm.node import read_records
 from fcswarm.progress import Progress
@@ -82,6 +82,12 @@ def launch(
     s = s.with_controller(acceleration_feedback="delayed")  # what separate processes can do (Remark 2)
     s, emulator_port = hwlaunch.prepare(s, bodies, clock, cfemu_port)
     fault_list = load_faults(faults, s) if faults else ()
+    bridges = worlds(s, bodies)
+    if any(f.process == WORLD for f in fault_list) and WORLD not in bridges:
+        raise FcswarmError(
+            f"--faults: process 'world': this run's bodies are served by {', '.join(bridges)}, "
+            "one bridge per Crazyradio; a fault cannot name one of them"
+        )
     injected: dict[str, dict[str, Any]] = {}
     if fault_list and clock != "wall":
         raise FcswarmError("--faults needs --clock wall: in lockstep a lost sample would stop the tick")
@@ -114,7 +120,8 @@ def launch(
         (folder / "secrets").mkdir(mode=0o700)
         key_path = folder / "secrets" / "swarm.key"
         write_key(key_path, secret)
-    creds_dir = _credentials(s, folder, secrets_dir, tls) if profile == "router" and access else None
+    router = profile == "router" and access
+    creds_dir = _credentials(plan.processes, folder, secrets_dir, tls) if router else None
     (folder / "logs").mkdir()
     write_plan(folder, plan, swarm, clock)
     usage = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -319,10 +326,10 @@ def collect(
     return 1 if child_failed or mission_failed or stop else 0
 
 
-def _credentials(s: Scenario, folder: Path, secrets_dir: str | None, tls: bool) -> Path:
-    """The credentials folder of a router-profile run: ``secrets_dir`` if given (each process's file
-    checked now), else fresh credentials in the run's ``secrets/``."""
-    names = acl.processes(s)
+def _credentials(processes: tuple[str, ...], folder: Path, secrets_dir: str | None, tls: bool) -> Path:
+    """The credentials folder of a router-profile run: ``secrets_dir`` if given (the file of each of the
+    run's ``processes`` checked now), else fresh credentials in the run's ``secrets/``."""
+    names = [p for p in processes if p != ROUTER]
     if secrets_dir is None:
         write_credentials(folder / "secrets", names, tls=tls)
         return folder / "secrets"
@@ -496,7 +503,8 @@ def assemble(
         p: read_records(folder / "records" / f"{p}.msgpack") for p in processes if p not in (LAUNCHER, ROUTER)
     }
     served = worlds or {WORLD: tuple(a.name for a in s.agents)}
-    ticks = min(max((int(r["k"]) + 1 for r in records[w] if "k" in r), default=0) for w in served)
+    # a body server that ended early keeps its last record (as any process does, _by_tick)
+    ticks = max(max((int(r["k"]) + 1 for r in records[w] if "k" in r), default=0) for w in served)
     bodies = {w: _by_tick([r for r in records[w] if "k" in r], ticks) for w in served}
     n = len(s.agents)
     column = {name: (w, j) for w, names in served.items() for j, name in enumerate(names)}

@@ -74,7 +74,8 @@ def worlds(s: Scenario, bodies: str = "sim") -> dict[str, tuple[str, ...]]:
     groups = bridge_groups(s.hardware) if bodies != "sim" and s.hardware is not None else {}
     if len(groups) <= 1:
         return {WORLD: names}
-    return {f"{WORLD}-{group}": agents for group, agents in groups.items()}
+    # each bridge's agents in the scenario's order: the order its records list their bodies in
+    return {f"{WORLD}-{g}": tuple(n for n in names if n in agents) for g, agents in groups.items()}
 
 
 def is_world(process: str) -> bool:

@@ -89,8 +89,9 @@ class Records:
         self._pending = 0
 
     def close(self) -> None:
-        self.flush()
-        self._file.close()
+        if not self._file.closed:  # closing twice (a node closed by its run and by a test) is no error
+            self.flush()
+            self._file.close()
 
 
 def read_records(path: Path) -> list[dict[str, Any]]:

@@ -1,7 +1,8 @@
 """The bridge process (``fcswarm hwbridge``): the world process's keys, served by Crazyflies.
 
-It takes the world's place in a distributed run (process name ``world``), always on the wall clock, so
-agents cannot tell it from simworld: each tick of ``bodies.dt`` it publishes every vehicle's newest
+It takes the world's place in a distributed run (process name ``world``, or ``world-<group>`` for one
+of several bridges, one per Crazyradio), always on the wall clock, so agents cannot tell it from
+simworld: each tick of ``bodies.dt`` it publishes every vehicle's newest
 state estimate on ``body/<name>/state`` (and at sensor ticks each leader's multi-ranger on
 ``body/<name>/range``), then turns each agent's newest command into its reference and, at
 ``hardware.setpoint_rate``, a full-state setpoint. The acceleration it publishes is, by default, the
@@ -17,6 +18,8 @@ Failures and how they end (exit code):
 * a vehicle whose log stream stops for ``hardware.lost_after``: reported (log, health record); with
   ``on_vehicle_lost = "land-all"`` every other vehicle lands and the run ends (5); with "continue" the
   others fly on (the lost one's own firmware levels out after 0.5 s and stops its motors after 2 s);
+* with several bridges and ``land-all``: another bridge landing everything, or going away before it
+  said its mission was done, lands this one's vehicles too (5);
 * a frame on the ``estop`` key: **every motor stops at once** (supervisor emergency stop; the vehicles
   drop and lock, a reboot is needed) — the emergency stop is for when landing is not safe (4);
 * Ctrl-C / SIGTERM, or the end of the mission: every vehicle lands through the HL commander (0);
@@ -26,9 +29,7 @@ Failures and how they end (exit code):
 from __future__ import annotations
 
 import dataclasses
-import hmac
 import time
-from collections.abc import Callable
 from typing import Any
 
 import msgpack
@@ -38,13 +39,11 @@ from fcswarm.errors import FcswarmError
 from fcswarm.hardware import budget_warnings
 from fcswarm.mesh import worlds
 from fcswarm.node import Node
-from fcswarm.wire import seal
 from hwbridge import convert
 from hwbridge.bridge import Bridge, health
+from hwbridge.peers import SYNC_TIMEOUT, PeerBridges
 from hwbridge.reference import saturate
 
-SYNC_TIMEOUT = 30.0
-"""How long [s] a bridge hovers at the starts waiting to hear that the other bridges are ready."""
 START_MARGIN = 0.5
 """Tick 0 of every bridge is this long [s] after the last of them was ready."""
 FIRST_COMMAND_TIMEOUT = 10.0
@@ -57,7 +56,8 @@ def run(node: Node) -> int:
     s = node.scenario
     served = worlds(s, "hardware")
     names = served.get(node.name)  # None: this one bridge drives every group
-    peers = [w for w in served if w != node.name] if names is not None else []
+    others = [w for w in served if w != node.name] if names is not None else []
+    peers = PeerBridges(node, others) if others else None
     bridge = Bridge(s, names)
     hw = bridge.hw
     for name in bridge.vehicles:
@@ -77,57 +77,39 @@ def run(node: Node) -> int:
         if not bridge.take_off(node.stop):
             node.records.write({**node.summary(), "events": [{"t": 0.0, "event": "take-off aborted"}]})
             return 0 if node.stop.is_set() else 3
-        start = agree_start(node, peers) if peers else time.monotonic()
+        start = agree_start(node, peers) if peers is not None else time.monotonic()
         if start is None:
             node.records.write({**node.summary(), "events": [{"t": 0.0, "event": "no common start"}]})
             return 0 if node.stop.is_set() else 3
         node.stop.wait(max(0.0, start - time.monotonic()))
         bridge.hand_over()
-        return _fly(node, bridge, start, peers)
+        return _fly(node, bridge, start, peers, ticking=names is None or node.name == next(iter(served)))
     finally:
         bridge.land()
         bridge.wait_landed(hw.land_duration + 3.0)
         bridge.close()
 
 
-def agree_start(node: Node, peers: list[str], timeout: float = SYNC_TIMEOUT) -> float | None:
+def agree_start(node: Node, peers: PeerBridges, timeout: float = SYNC_TIMEOUT) -> float | None:
     """With several bridges, the monotonic instant of tick 0, the same for all of them, so that their
-    ticks (and the agents' clocks, t = k·dt) agree: each says on its ``ready`` key when its vehicles
-    stood at their starts (sealed with the swarm key when the run signs), and tick 0 is the latest of
-    those plus ``START_MARGIN`` on the wall clock (``time.time()``: one host, or hosts kept in step by
-    NTP or PTP). ``None`` if stopped, or if a peer bridge went away or said nothing for ``timeout``."""
-    secret = node.encoder.secret
+    ticks (and the agents' clocks, t = k·dt) agree: each says ``ready`` when its vehicles stood at their
+    starts (:mod:`hwbridge.peers`), and tick 0 is the latest of those plus ``START_MARGIN`` on the wall
+    clock (``time.time()``: one host, or hosts kept in step by NTP or PTP). ``None`` if stopped, or if a
+    peer bridge went away or said nothing for ``timeout``."""
     ready = time.time()
-    heard: dict[str, float] = {}
-
-    def on_ready(peer: str) -> Callable[[dict[str, Any]], None]:
-        def take(record: dict[str, Any]) -> None:
-            at = record.get("ready")
-            if record.get("process") != peer or not isinstance(at, float):
-                return
-            if hmac.compare_digest(str(record.get("seal", "")), seal(secret, f"{peer}:{at!r}")):
-                heard[peer] = at
-
-        return take
-
-    for peer in peers:
-        node.subscribe_records(node.keys.bridge_ready(peer), on_ready(peer))
-    mine = {"process": node.name, "ready": ready, "seal": seal(secret, f"{node.name}:{ready!r}")}
     deadline = time.monotonic() + timeout
     start: float | None = None
     while start is None or time.time() < start:
-        node.publish_record(node.keys.bridge_ready(node.name), mine)  # again and again: for late listeners
-        if start is None and set(heard) == set(peers):
+        peers.say("ready", ready)  # again and again: for peers that subscribe late
+        heard = peers.all_ready() if start is None else None
+        if heard is not None:
             start = max([ready, *heard.values()]) + START_MARGIN
-            node.log.info("bridges %s ready: tick 0 in %.2f s", ", ".join(peers), start - time.time())
-        gone = [p for p in peers if not node.is_alive(p)]
+            node.log.info("bridges %s ready: tick 0 in %.2f s", ", ".join(peers.peers), start - time.time())
+        gone = peers.gone()
         if node.stop.is_set() or gone or (start is None and time.monotonic() > deadline):
             if not node.stop.is_set():
-                why = (
-                    f"{', '.join(gone)} went away"
-                    if gone
-                    else f"no word from {', '.join(sorted(set(peers) - set(heard)))}"
-                )
+                silent = sorted(set(peers.peers) - set(peers.ready_at))
+                why = f"{', '.join(gone)} went away" if gone else f"no word from {', '.join(silent)}"
                 node.log.error(
                     "no common start with the other bridges (%s within %g s); landing", why, timeout
                 )
@@ -136,9 +118,11 @@ def agree_start(node: Node, peers: list[str], timeout: float = SYNC_TIMEOUT) -> 
     return time.monotonic() - (time.time() - start)
 
 
-def _fly(node: Node, bridge: Bridge, start: float, peers: list[str]) -> int:
-    """The formation phase from the monotonic instant ``start`` of tick 0; ``peers``: the other bridges
-    (with ``on_vehicle_lost = "land-all"``, one of them going away lands this one's vehicles too)."""
+def _fly(node: Node, bridge: Bridge, start: float, peers: PeerBridges | None, ticking: bool) -> int:
+    """The formation phase from the monotonic instant ``start`` of tick 0. ``peers``: the other bridges;
+    with ``on_vehicle_lost = "land-all"`` one of them landing everything, or going away before it said
+    it was done, lands this one's vehicles too. ``ticking``: this bridge publishes the tick key (one
+    sender per key: the first body server of the plan)."""
     s, hw, keys = node.scenario, bridge.hw, node.keys
     dt = s.bodies.dt
     names = list(bridge.vehicles)
@@ -181,14 +165,17 @@ def _fly(node: Node, bridge: Bridge, start: float, peers: list[str]) -> int:
                     node.log.error("hardware.on_vehicle_lost = land-all: landing every vehicle")
                     bridge.land()
                     code = EXIT_VEHICLE_LOST
-        gone = [p for p in peers if not node.is_alive(p)]
-        if gone and hw.on_vehicle_lost == "land-all" and not code:
-            node.log.error(
-                "bridge %s went away; hardware.on_vehicle_lost = land-all: landing", ", ".join(gone)
-            )
-            event(t, "*", f"bridge {', '.join(gone)} went away: landing")
-            bridge.land()
-            code = EXIT_VEHICLE_LOST
+        if code and peers is not None:
+            peers.say("land-all")  # this bridge's vehicle was lost: the others land theirs too
+        elif peers is not None and hw.on_vehicle_lost == "land-all":
+            why = [f"{p} lands every vehicle" for p in peers.landing()] + [
+                f"{p} went away" for p in peers.gone()
+            ]
+            if why:
+                node.log.error("bridge %s; hardware.on_vehicle_lost = land-all: landing", ", ".join(why))
+                event(t, "*", f"bridge {', '.join(why)}: landing")
+                bridge.land()
+                code = EXIT_VEHICLE_LOST
         if code:
             break
         for n in names:
@@ -206,7 +193,8 @@ def _fly(node: Node, bridge: Bridge, start: float, peers: list[str]) -> int:
                 key = keys.body_range(n)
                 for beam, distance in convert.ranges(smp.ranges, s.sensors.beams, s.sensors.range).items():
                     node.publish(key, node.encoder.range(key, t, beam, distance, s.sensors.range))
-        node.publish(keys.tick, node.encoder.tick(keys.tick, t, k))
+        if ticking:
+            node.publish(keys.tick, node.encoder.tick(keys.tick, t, k))
         if k % health_every == 0:
             for v in bridge.vehicles.values():
                 _publish_health(node, v, published)
@@ -278,6 +266,9 @@ def _fly(node: Node, bridge: Bridge, start: float, peers: list[str]) -> int:
         if all(v.phase in ("landing", "landed", "lost", "stopped") for v in bridge.vehicles.values()):
             event(t, "*", "no vehicle left in formation")
             break
+    else:  # the mission's last tick: a normal end, which the others must not take for a failure
+        if peers is not None:
+            peers.say("done")
     node.records.write({**node.summary(), "missed_ticks": missed, "events": events})
     return code
 

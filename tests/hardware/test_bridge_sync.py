@@ -1,6 +1,7 @@
 """Several bridges (one per Crazyradio) start the formation at one instant, so that their ticks and the
-agents' clocks agree (``hwbridge.process.agree_start``): two bridge nodes on real loopback Zenoh
-sessions, with the swarm key, and a rogue that publishes forged ``ready`` records."""
+agents' clocks agree (``hwbridge.process.agree_start``), and hear each other's ``done`` and ``land-all``
+(``hwbridge.peers``): bridge nodes on real loopback Zenoh sessions, signed and unsigned, and a rogue that
+publishes forged or implausible records."""
 
 from __future__ import annotations
 
@@ -17,17 +18,19 @@ from fcswarm import bus
 from fcswarm.node import Node, NodeOptions
 from fcswarm.scenario import load, to_toml
 from fcswarm.wire import new_key, write_key
+from hwbridge.peers import PeerBridges
 from hwbridge.process import START_MARGIN, agree_start
 
 BRIDGES = ("world-radio0", "world-radio1")
 
 
-@pytest.fixture
-def bridges(tmp_path: Path) -> Iterator[dict[str, Node]]:
+@pytest.fixture(params=["signed", "unsigned"])
+def bridges(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[dict[str, Node]]:
     path = tmp_path / "scenario.toml"
     path.write_text(to_toml(load("experiment1")), encoding="utf-8")
     key = tmp_path / "swarm.key"
     write_key(key, new_key())
+    signed = request.param == "signed"
     ports = bus.free_ports(len(BRIDGES))
     nodes = {}
     for i, name in enumerate(BRIDGES):
@@ -40,7 +43,7 @@ def bridges(tmp_path: Path) -> Iterator[dict[str, Node]]:
             run_dir=tmp_path / name,
             clock="wall",
             peers=tuple(b for b in BRIDGES if b != name),
-            key_file=str(key),
+            key_file=str(key) if signed else None,
         )
         nodes[name] = Node(name, 252, options)
     try:
@@ -57,28 +60,40 @@ def bridges(tmp_path: Path) -> Iterator[dict[str, Node]]:
             node.close()
 
 
-def _agree(node: Node, delay: float, timeout: float = 10.0) -> tuple[float | None, float]:
+def _peers(node: Node) -> PeerBridges:
+    return PeerBridges(node, [b for b in BRIDGES if b != node.name])
+
+
+def _agree(node: Node, peers: PeerBridges, delay: float, timeout: float = 10.0) -> tuple[float | None, float]:
     time.sleep(delay)
     ready = time.monotonic()
-    return agree_start(node, [b for b in BRIDGES if b != node.name], timeout), ready
+    return agree_start(node, peers, timeout), ready
 
 
-def test_two_bridges_start_tick_0_at_one_instant_after_the_later_is_ready(bridges):
-    rogue = bus.open_session(bus.config([], [bridges["world-radio0"].options.listen[0]]))
-    forged = {"process": "world-radio1", "ready": time.time() + 5.0, "seal": "0" * 64}
+def test_two_bridges_start_tick_0_at_one_instant_after_the_later_is_ready(bridges, monkeypatch):
+    a_node, b_node = bridges["world-radio0"], bridges["world-radio1"]
+    rogue = bus.open_session(bus.config([], [a_node.options.listen[0]]))
+    signed = a_node.encoder.secret is not None
+    # signed: a far-future "ready" without the swarm key's seal; unsigned (no seal to check): one beyond
+    # what a clock can be ahead. Neither may delay tick 0.
+    forged = {"process": "world-radio1", "state": "ready", "at": time.time() + (5.0 if signed else 50.0)}
+    forged["seal"] = "0" * 64 if signed else ""
+    infinite = {**forged, "at": float("inf")}
     stop = threading.Event()
 
-    def forge() -> None:  # a far-future "ready" without the swarm key's seal: it must not delay tick 0
+    def forge() -> None:
         while not stop.is_set():
-            rogue.put(bridges["world-radio0"].keys.bridge_ready("world-radio1"), msgpack.packb(forged))
+            for record in (forged, infinite):
+                rogue.put(a_node.keys.bridge_ready("world-radio1"), msgpack.packb(record))
             stop.wait(0.02)
 
     forger = threading.Thread(target=forge, daemon=True)
     forger.start()
     try:
+        pa, pb = _peers(a_node), _peers(b_node)
         with ThreadPoolExecutor(2) as pool:
-            first = pool.submit(_agree, bridges["world-radio0"], 0.0)
-            second = pool.submit(_agree, bridges["world-radio1"], 0.4)  # its vehicles arrive 0.4 s later
+            first = pool.submit(_agree, a_node, pa, 0.0)
+            second = pool.submit(_agree, b_node, pb, 0.4)  # its vehicles arrive 0.4 s later
             (a, ready_a), (b, ready_b) = first.result(), second.result()
     finally:
         stop.set()
@@ -94,5 +109,23 @@ def test_two_bridges_start_tick_0_at_one_instant_after_the_later_is_ready(bridge
 
 def test_a_bridge_that_never_says_ready_gives_no_common_start(bridges):
     start = time.monotonic()
-    assert agree_start(bridges["world-radio0"], ["world-radio1"], timeout=1.0) is None
+    assert agree_start(bridges["world-radio0"], _peers(bridges["world-radio0"]), timeout=1.0) is None
     assert 1.0 <= time.monotonic() - start < 3.0
+
+
+def test_a_peer_that_said_done_is_not_gone_and_one_that_lands_everything_is_heard(bridges):
+    a_node, b_node = bridges["world-radio0"], bridges["world-radio1"]
+    pa, pb = _peers(a_node), _peers(b_node)
+    assert pa.gone() == [] and pa.landing() == []  # world-radio1 is alive (and now seen)
+    pb.say("land-all")
+    deadline = time.monotonic() + 3.0
+    while not pa.landing() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert pa.landing() == ["world-radio1"]
+    pb.say("done")
+    while pa.said.get("world-radio1") != "done" and time.monotonic() < deadline:
+        time.sleep(0.02)
+    b_node.close()  # after "done", its going is the normal end of its mission
+    while a_node.is_alive("world-radio1") and time.monotonic() < deadline + 3.0:
+        time.sleep(0.02)
+    assert not a_node.is_alive("world-radio1") and pa.gone() == []

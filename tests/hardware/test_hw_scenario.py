@@ -1,17 +1,20 @@
-"""The [hardware] section: round trip, validation, the radio budget."""
+"""The [hardware] section: round trip, validation, the radio budget, bridge groups and their records."""
 
 from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from fcswarm.errors import ScenarioError
-from fcswarm.hardware import bridge_groups, budget_warnings, packet_rates, radio_of
+from fcswarm.hardware import bridge_groups, budget_warnings, packet_rates, radio_of, validate
 from fcswarm.hwlaunch import prepare
 from fcswarm.keys import WORLD
+from fcswarm.launch import assemble
 from fcswarm.mesh import command, make_plan, worlds
+from fcswarm.node import Records
 from fcswarm.scenario import load, loads, to_toml
 from tests.hardware.conftest import with_uris
 
@@ -78,6 +81,13 @@ def test_one_bridge_per_crazyradio_unless_the_scenario_groups_them():
         ),
     )
     assert bridge_groups(mixed) == {"b": ("L1", "L2", "L3", "L4"), "a": ("F1", "F2")}
+    # two hosts with one Crazyradio each: both are radio://0, and every vehicle names its host's bridge
+    hosts = tuple(
+        dataclasses.replace(v, uri=f"radio://0/80/2M/E7E7E7E70{k + 1}", bridge="hosta" if k < 3 else "hostb")
+        for k, v in enumerate(s.hardware.vehicles)
+    )
+    validate(dataclasses.replace(s.hardware, vehicles=hosts), [a.name for a in s.agents])
+    assert list(bridge_groups(dataclasses.replace(s.hardware, vehicles=hosts))) == ["hosta", "hostb"]
 
 
 def test_the_plan_runs_one_bridge_per_group_each_linked_to_its_agents_and_the_other_bridges():
@@ -96,3 +106,35 @@ def test_the_plan_runs_one_bridge_per_group_each_linked_to_its_agents_and_the_ot
     assert make_plan(s.replace(hardware=one), bodies="cfemu").worlds == {
         WORLD: plan.worlds["world-radio0"] + plan.worlds["world-radio1"]
     }
+
+
+def test_two_bridges_records_join_into_one_trajectory_by_agent_name_and_tick(tmp_path):
+    """Whatever order [hardware] lists its vehicles in, each bridge records its agents in the scenario's
+    order, and the launcher puts every agent's body in its own column; a bridge that stopped early keeps
+    its last record for the ticks after it."""
+    s = load("experiment1")
+    backwards = dataclasses.replace(s.hardware, vehicles=s.hardware.vehicles[::-1])
+    s = s.replace(hardware=backwards)
+    served = worlds(s, "hardware")
+    assert served == {"world-radio1": ("L4", "F1", "F2"), "world-radio0": ("L1", "L2", "L3")}
+    index = {a.name: i for i, a in enumerate(s.agents)}
+    folder = tmp_path / "run"
+    ticks = {"world-radio0": 5, "world-radio1": 3}  # radio1's bridge stopped after tick 2
+    for world, names in served.items():
+        records = Records(folder / "records" / f"{world}.msgpack")
+        for k in range(ticks[world]):
+            at = [[index[n], k, 0.0] for n in names]  # x = the agent's index, y = the tick
+            records.write({"k": k, "p": at, "v": at, "u": at, "wall": float(k)})
+        records.close()
+    for name in ("planner", *(f"agent-{a.name}" for a in s.agents)):
+        records = Records(folder / "records" / f"{name}.msgpack")
+        for k in range(5):
+            zero = [0.0, 0.0, 0.0]
+            records.write({"k": k, "p_v": zero, "v_v": zero, "scale": [1.0] * 3, "xi": zero, "zeta": zero})
+        records.close()
+    processes = ("world-radio1", "world-radio0", "planner", *(f"agent-{a.name}" for a in s.agents))
+    tr, _ = assemble(s, folder, processes, False, served)
+    assert tr.p.shape == (5, 6, 3)
+    assert (tr.p[:, :, 0] == np.arange(6)).all()  # every column holds its own agent
+    assert (tr.p[:, index["L1"], 1] == np.arange(5)).all()
+    assert (tr.p[:, index["F2"], 1] == [0, 1, 2, 2, 2]).all()  # held after its bridge stopped
