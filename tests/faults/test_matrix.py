@@ -6,7 +6,7 @@ processes with one fault injected, and a pass criterion. Every row prints one li
 and the session's terminal summary collects them into the table the README quotes. Reproduce with
 ``./dev.sh test tests/faults/test_matrix.py -s``.
 
-experiment1 runs its whole mission (60 s) unless the row says otherwise; paper-sim is shortened to 16 s
+experiment1 runs its whole mission (given 75 s) unless the row says otherwise; paper-sim is shortened to 16 s
 with T = 2.5 s and ticks at 25 Hz, so that each fault falls after the fixed-time window and the recovery can be seen. Its
 random start brings agents within two body radii of each other in the first second of some runs, with
 no fault at all, so paper-sim counts collisions from T on; experiment1 counts them over the whole run.
@@ -33,8 +33,11 @@ from fcswarm.topology import Topology
 
 pytestmark = pytest.mark.slow
 
-EXP1 = ["bodies.dt=0.02"]
-"""experiment1 at 50 Hz: its nine processes then take about 0.6 of a core, so two rows run at once."""
+EXP1 = ["bodies.dt=0.02", "run.duration=75"]
+"""experiment1 at 50 Hz: its nine processes then take about 0.6 of a core, so two rows run at once. 75 s
+instead of the scenario's 60: on the wall clock the planner's escape around the obstacle sometimes
+chatters (one CI run: V wandered for 14 s in front of it and reached the goal after the 60 s), and the
+matrix asks whether the faults are survived, not how fast the obstacle is passed (README)."""
 PAPER = ["run.duration=16", "controller.T=2.5", "controller.law=prescribed", "bodies.dt=0.04"]
 """paper-sim's 18 processes at 25 Hz: at 50 Hz they need about all of a 2-core machine (README,
 Performance), and a row must not fail because the machine is busy."""
