@@ -47,6 +47,11 @@ def run(node: Node) -> int:
     u = np.zeros_like(p)
     box = node.mail.by_tick
     ticks = round(s.run.duration / dt)
+
+    def arrived(k: int) -> bool:
+        with node.mail.cond:  # re-entrant: also called from inside node.wait
+            return all(k in box[key] for key in cmd_keys)
+
     missed = 0
     start = time.monotonic()
     for k in range(ticks + 1):
@@ -69,17 +74,23 @@ def run(node: Node) -> int:
             if node.stop.is_set():
                 break
         elif not node.wait(
-            lambda k=k: all(k in box[key] for key in cmd_keys), FIRST_TIMEOUT if k == 0 else TIMEOUT
-        ):
+            lambda k=k: arrived(k) or (k == ticks and _agents_gone(node)),
+            FIRST_TIMEOUT if k == 0 else TIMEOUT,
+        ) or not arrived(k):
             if node.stop.is_set():
                 break
             missed += 1
             gone = [p for p in node.options.peers if not node.is_alive(p)]
-            if gone:  # a process of the swarm has left: the lockstep run cannot go on
+            if k == ticks:  # the last tick's commands are only recorded, never applied: not a failure
+                node.log.info(
+                    "tick %d (the last): %s ended before their commands arrived", k, ", ".join(gone)
+                )
+            elif gone:  # a process of the swarm has left: the lockstep run cannot go on
                 node.log.error("tick %d: %s gone; stopping", k, ", ".join(gone))
                 node.records.write({**node.summary(), "missed_ticks": missed})
                 return 3
-            node.log.warning("tick %d: commands missing, holding the last ones", k)
+            else:
+                node.log.warning("tick %d: commands missing, holding the last ones", k)
         latency = []
         with node.mail.cond:
             for i, key in enumerate(cmd_keys):
@@ -106,3 +117,8 @@ def run(node: Node) -> int:
             node.mail.forget_before(k - 2)
     node.records.write({**node.summary(), "missed_ticks": missed})
     return 0
+
+
+def _agents_gone(node: Node) -> bool:
+    """Every agent of the run has ended (its liveliness token is gone)."""
+    return not any(node.is_alive(p) for p in node.options.peers if p.startswith("agent-"))
