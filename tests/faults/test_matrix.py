@@ -286,8 +286,8 @@ ROWS = [
     ),
     Row("experiment1", "5 % loss everywhere", _loss(0.05), _lossy(0.05, True)),
     Row("experiment1", "20 % loss everywhere", _loss(0.2), _lossy(0.2, True)),
-    # half of every link's samples lost: the team still reaches the goal and re-converges, but one CI run
-    # in four touched a choke wall (clearance 0.043 m, under the 0.05 m body radius): reported (README)
+    # half of every link's samples lost: the team still reaches the goal and re-converges, but two CI runs
+    # in five touched a choke wall (clearance 0.043 m, under the 0.05 m body radius): reported (README)
     Row("experiment1", "50 % loss everywhere", _loss(0.5), _lossy(0.5, False, contacts=True)),
     Row("experiment1", "50 ms delay, 10 ms jitter", DELAY, _delayed),
     Row("experiment1", "F1 killed at 10 s, restarted at 12 s", _kill("F1", 10, 12), _killed_and_back),
