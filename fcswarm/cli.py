@@ -774,7 +774,7 @@ def _collect(args: argparse.Namespace) -> int:
     s = load(str(folder / "scenario.toml"))
     codes: dict[str, int | None] = {p: None for p in processes if p not in ("launcher", "router")}
     extra = {"profile": plan.get("profile", "mesh"), "clock": plan.get("clock", "lockstep")}
-    code = collect(s, folder, processes, swarm, codes, extra=extra, worlds=plan["worlds"] or None)
+    code = collect(s, folder, processes, swarm, codes, extra=extra, served=plan["worlds"] or None)
     _summary(json.loads((folder / "metrics.json").read_text(encoding="utf-8")), folder)
     return code
 

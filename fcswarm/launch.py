@@ -82,10 +82,10 @@ def launch(
     s = s.with_controller(acceleration_feedback="delayed")  # what separate processes can do (Remark 2)
     s, emulator_port = hwlaunch.prepare(s, bodies, clock, cfemu_port)
     fault_list = load_faults(faults, s) if faults else ()
-    bridges = worlds(s, bodies)
-    if any(f.process == WORLD for f in fault_list) and WORLD not in bridges:
+    served = worlds(s, bodies)  # the body servers, as make_plan names them
+    if any(f.process == WORLD for f in fault_list) and WORLD not in served:
         raise FcswarmError(
-            f"--faults: process 'world': this run's bodies are served by {', '.join(bridges)}, "
+            f"--faults: process 'world': this run's bodies are served by {', '.join(served)}, "
             "one bridge per Crazyradio; a fault cannot name one of them"
         )
     injected: dict[str, dict[str, Any]] = {}
@@ -108,7 +108,6 @@ def launch(
     swarm = swarm_name(s.name, f"-{os.getpid()}-{secrets.token_hex(3)}")
     keys = Keys(swarm)
     plan = make_plan(s, profile=profile, tls=tls, bodies=bodies)
-    served = plan.worlds or {WORLD: tuple(a.name for a in s.agents)}
     spaces = Namespaces(plan.processes, LAUNCHER) if netns else None
     if spaces is not None:
         plan = dataclasses.replace(plan, hosts=spaces.hosts)
@@ -264,7 +263,7 @@ def launch(
         "estop": stopped[0] if stopped else None,
     }
     killed = {n for n, e in injected.items() if e["kind"] == "kill" and "restarted_t" not in e}
-    code = collect(s, folder, plan.processes, swarm, codes, interrupted, extra, ignore=killed, worlds=served)
+    code = collect(s, folder, plan.processes, swarm, codes, interrupted, extra, ignore=killed, served=served)
     return code, folder
 
 
@@ -277,12 +276,12 @@ def collect(
     interrupted: bool = False,
     extra: dict[str, Any] | None = None,
     ignore: set[str] | None = None,
-    worlds: dict[str, tuple[str, ...]] | None = None,
+    served: dict[str, tuple[str, ...]] | None = None,
 ) -> int:
     """Turn the processes' records into the run folder's trajectory, metrics, plots and links.json;
-    the exit code: 0, 1 if a process or the mission failed, 130 if interrupted. ``worlds``: the body
+    the exit code: 0, 1 if a process or the mission failed, 130 if interrupted. ``served``: the body
     servers and their agents (:func:`fcswarm.mesh.worlds`; default the one world)."""
-    served = worlds or {WORLD: tuple(a.name for a in s.agents)}
+    served = served or worlds(s)
     tr, links = assemble(s, folder, processes, interrupted, served)
     write_json(folder / "links.json", {**links, "exit_codes": codes, "swarm": swarm})
     m = metrics.compute(s, tr)
@@ -495,14 +494,15 @@ def assemble(
     folder: Path,
     processes: tuple[str, ...],
     interrupted: bool,
-    worlds: dict[str, tuple[str, ...]] | None = None,
+    served: dict[str, tuple[str, ...]] | None = None,
 ) -> tuple[Trajectory, dict[str, Any]]:
     """Build the run's trajectory from the processes' records, and their receive audits. Each body
-    server (``worlds``) records p, v, u of its own agents per tick; they are joined by tick."""
+    server (``served``, default the one world) records p, v, u of its own agents per tick; they are
+    joined by tick."""
     records = {
         p: read_records(folder / "records" / f"{p}.msgpack") for p in processes if p not in (LAUNCHER, ROUTER)
     }
-    served = worlds or {WORLD: tuple(a.name for a in s.agents)}
+    served = served or worlds(s)
     # a body server that ended early keeps its last record (as any process does, _by_tick)
     ticks = max(max((int(r["k"]) + 1 for r in records[w] if "k" in r), default=0) for w in served)
     bodies = {w: _by_tick([r for r in records[w] if "k" in r], ticks) for w in served}
