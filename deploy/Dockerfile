@@ -1,5 +1,8 @@
-# The image every fcswarm service of a docker-compose run uses (see 'fcswarm compose').
-FROM python:3.11-slim
+# The image every fcswarm service of a docker-compose run uses (see 'fcswarm compose'); the build
+# context is the repository root. Built from the wheel, as a user would install it: the build stage
+# makes the wheel, the final stage installs only that wheel (no sources, no editable install), so the
+# image runs exactly what tests/packaging/test_install.py checks.
+FROM python:3.11-slim AS build
 WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY fcswarm fcswarm
@@ -7,6 +10,10 @@ COPY agent agent
 COPY planner planner
 COPY simworld simworld
 COPY hwbridge hwbridge
-RUN pip install --no-cache-dir .
+RUN pip wheel --no-cache-dir --no-deps -w /wheels .
+
+FROM python:3.11-slim
+COPY --from=build /wheels /wheels
+RUN pip install --no-cache-dir /wheels/fcswarm-*.whl && rm -rf /wheels
 WORKDIR /run
 ENTRYPOINT []
