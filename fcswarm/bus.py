@@ -28,10 +28,17 @@ from typing import Any
 import zenoh
 
 from fcswarm.errors import FcswarmError
-from fcswarm.wire import Decoder
+from fcswarm.wire import MAX_FRAME, Decoder
 
 LEASE_MS = 1000
-"""Link lease: a frozen peer is detected in about 0.75 s (research/zenoh.md §4.3)."""
+"""Link lease: a frozen peer is detected in about 0.75 s (docs/runtime.md §4.3)."""
+MAX_MESSAGE = 512 * 1024
+"""The largest message a session accepts [bytes] (Zenoh's ``transport/link/rx/max_message_size``, 1 GiB
+by default): larger ones are dropped by the transport before they reach a callback. The largest thing
+fcswarm sends is a served scenario (a resolved scenario of the largest swarm a launch accepts is well
+under this); telemetry frames are at most :data:`fcswarm.wire.MAX_FRAME` bytes."""
+MAX_RECORD = 64 * 1024
+"""The largest msgpack record (health table, bridge ready record) a subscriber decodes [bytes]."""
 
 
 def config(
@@ -68,6 +75,7 @@ def config(
     c.insert_json5("scouting/gossip/enabled", "false")
     c.insert_json5("scouting/delay", json.dumps(0))
     c.insert_json5("transport/link/tx/lease", json.dumps(LEASE_MS))
+    c.insert_json5("transport/link/rx/max_message_size", json.dumps(MAX_MESSAGE))
     for entry in entries or []:
         key, sep, value = entry.partition(":")
         if not sep or not key:
@@ -161,10 +169,14 @@ class Mailbox:
         be dropped or delivered late."""
 
         def on_sample(sample: zenoh.Sample) -> None:
-            frame = sample.payload.to_bytes()
+            size = len(sample.payload)
             with self.cond:
                 self.heard.add(str(sample.key_expr))
-                self.bytes += len(frame)
+                self.bytes += size
+                if size > MAX_FRAME:  # no frame is this long: refused before it is even copied
+                    self.decoder.dropped["oversized"] += 1
+                    return
+                frame = sample.payload.to_bytes()
                 mark = self.decoder.mark(key)
                 decoded = self.decoder.decode(key, kind, frame)
                 if decoded is None:

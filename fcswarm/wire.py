@@ -11,11 +11,17 @@ key (pymavlink's ``pack()`` does not advance it; research/mavlink.md §1.2). :cl
 a frame that does not decode, has the wrong message type for its key or carries non-finite values is
 dropped and counted, and gaps in a key's sequence numbers are counted as lost frames.
 
-With a swarm key (32 bytes, never in a scenario: :func:`load_key`), frames are MAVLink 2 signed: each
-published key is its own signing stream (its own link id) whose timestamp follows the wall clock, and the
-decoder drops, and counts, unsigned, forged and replayed frames. It verifies the signature before it
-stores a stream's timestamp, as MAVLink's C library does; pymavlink stores it first, so one forged frame
-with a far-future timestamp would lock a stream out (research/mavlink.md §2.4).
+With a swarm key (32 bytes, never in a scenario: :func:`load_key`), frames are MAVLink 2 signed, and
+every signing stream is bound to the key it is published on: its secret is derived from the swarm key and
+the key (:func:`stream_secret`) and its link id from the key (:func:`link_id`). A signed frame moved to
+another key (the world's ``body/L1/state`` frames re-published on ``body/F1/state``, one agent's state on
+another's key) therefore fails the check on receipt, although it carries a valid signature for the key it
+was sent on; the decoder drops and counts it (``wrong key``, or ``forged`` when the link ids collide),
+with unsigned, forged and replayed frames. Replay windows are kept per receiving key. The decoder verifies
+the signature before it stores a stream's timestamp, as MAVLink's C library does; pymavlink stores it
+first, so one forged frame with a far-future timestamp would lock a stream out (docs/wire.md §2.4).
+
+A frame longer than a MAVLink 2 frame can be (:data:`MAX_FRAME`) is refused before any decoding.
 """
 
 from __future__ import annotations
@@ -82,6 +88,23 @@ def load_key(path: str | None = None) -> bytes | None:
     if len(key) != 32:
         raise FcswarmError(f"{origin}: a swarm key is 32 bytes (64 hex digits), got {len(key)} bytes")
     return key
+
+
+def stream_secret(secret: bytes, key: str) -> bytes:
+    """The signing secret of the stream published on ``key``: HMAC-SHA256(swarm key, "fcswarm-stream" 0
+    key). A signature made for one key is no signature on any other, and the swarm key itself never
+    signs a frame."""
+    return hmac.new(secret, b"fcswarm-stream\x00" + key.encode("utf-8"), hashlib.sha256).digest()
+
+
+def link_id(key: str) -> int:
+    """The MAVLink 2 link id of the stream published on ``key`` (8 bits of its CRC-32): lets a receiver
+    name a frame moved between keys as such; the binding itself is :func:`stream_secret`."""
+    return zlib.crc32(key.encode("utf-8")) & 0xFF
+
+
+MAX_FRAME = 280
+"""The longest MAVLink 2 frame [bytes]: 10 header + 255 payload + 2 checksum + 13 signature."""
 
 
 def _now_10us() -> int:
@@ -224,10 +247,10 @@ class Encoder:
         link = self._links.get(key)
         if link is None:
             link = self._links[key] = mav.MAVLink(None, srcSystem=self.sysid, srcComponent=COMPONENT)
-            if self.secret is not None:  # one signing stream per key: its own link id
-                link.signing.secret_key = self.secret
+            if self.secret is not None:  # one signing stream per key, bound to the key
+                link.signing.secret_key = stream_secret(self.secret, key)
                 link.signing.sign_outgoing = True
-                link.signing.link_id = (len(self._links) - 1) % 256
+                link.signing.link_id = link_id(key)
         if self.secret is not None:
             link.signing.timestamp = max(link.signing.timestamp, _now_10us())
         frame = bytes(msg.pack(link))
@@ -339,19 +362,23 @@ _EXPECTED = {
 
 
 class _Verifying(mav.MAVLink):  # type: ignore[misc]
-    """pymavlink's link with the signature checked before the stream timestamp is stored."""
+    """pymavlink's link with the signature checked before the stream timestamp is stored, against the
+    secret and link id of the key the frame arrived on (:attr:`key`, set before each frame)."""
 
     reject: str | None = None
+    key: str = ""
 
     def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
-        key = self.signing.secret_key
-        if hashlib.sha256(key + bytes(msgbuf[:-6])).digest()[:6] != bytes(msgbuf[-6:]):
+        if msgbuf[-13] != link_id(self.key):
+            self.reject = "wrong key"  # signed for another key's stream
+            return False
+        secret = self.signing.secret_key
+        if hashlib.sha256(secret + bytes(msgbuf[:-6])).digest()[:6] != bytes(msgbuf[-6:]):
             self.reject = "forged"
             return False
-        link_id = msgbuf[-13]
         low, high = self.mav_sign_unpacker.unpack(msgbuf[-12:-6])
         stamp = low + (high << 32)
-        stream = (link_id, srcSystem, srcComponent)
+        stream = (self.key, srcSystem, srcComponent)
         last = self.signing.stream_timestamps.get(stream)
         if last is not None and stamp <= last:
             self.reject = "replayed"
@@ -377,6 +404,7 @@ class Decoder:
     lost: Counter[str] = field(default_factory=Counter)
     _last_seq: dict[str, int] = field(default_factory=dict)
     _sender: dict[str, int] = field(default_factory=dict)
+    _secrets: dict[str, bytes] = field(default_factory=dict)
     _mav: Any = None
 
     def __post_init__(self) -> None:
@@ -388,7 +416,16 @@ class Decoder:
 
     def decode(self, key: str, kind: str, frame: bytes) -> Any:
         """The sample a frame on ``key`` (of payload ``kind``) carries, or ``None`` if it is dropped."""
+        if len(frame) > MAX_FRAME:
+            self.dropped["oversized"] += 1
+            return None
         self._mav.reject = None
+        if self.secret is not None:
+            secret = self._secrets.get(key)
+            if secret is None:
+                secret = self._secrets[key] = stream_secret(self.secret, key)
+            self._mav.signing.secret_key = secret
+            self._mav.key = key
         try:
             msg = self._mav.decode(bytearray(frame))
         except Exception as exc:  # pymavlink raises MAVError, IndexError, struct.error … on garbage

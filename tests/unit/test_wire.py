@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from fcswarm.dialect import MODULE, generate
 from fcswarm.dialect import fcswarm_v20 as mav
 from fcswarm.keys import Keys
-from fcswarm.wire import Decoder, Encoder, enu_to_ned, ned_to_enu, quantise
+from fcswarm.wire import MAX_FRAME, Decoder, Encoder, enu_to_ned, link_id, ned_to_enu, new_key, quantise
 
 
 def test_enu_to_ned_with_known_directions():
@@ -150,6 +150,7 @@ def test_decoder_fuzz_100k_random_and_mutated_frames_never_raise():
         "wrong type for key",
         "non-finite values",
         "bad values",
+        "oversized",
     }
 
 
@@ -252,7 +253,7 @@ def test_a_forged_frame_with_a_future_timestamp_does_not_lock_out_the_stream():
     attacker = mav.MAVLink(None, srcSystem=4, srcComponent=mav.MAV_COMP_ID_ONBOARD_COMPUTER)
     attacker.signing.secret_key = new_key()
     attacker.signing.sign_outgoing = True
-    attacker.signing.link_id = 0  # the victim's stream
+    attacker.signing.link_id = link_id("k")  # the victim's stream
     attacker.signing.timestamp = 2**47  # far in the future
     msg = mav.MAVLink_local_position_ned_cov_message(
         0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, [float("nan")] + [0.0] * 44
@@ -353,9 +354,7 @@ def test_a_sample_on_a_key_from_another_system_id_is_dropped():
     handler = box.handler("fcswarm/s/agent/L3/state", "agent_state", source="L3", sender=3)
 
     def sample(frame: bytes) -> SimpleNamespace:
-        return SimpleNamespace(
-            payload=SimpleNamespace(to_bytes=lambda: frame), key_expr="fcswarm/s/agent/L3/state"
-        )
+        return SimpleNamespace(payload=_Payload(frame), key_expr="fcswarm/s/agent/L3/state")
 
     l1, l3 = Encoder(1), Encoder(3)
     handler(sample(l1.state("k", 0.01, [9, 9, 9], [0, 0, 0], [0, 0, 0])))  # L1's frame replayed as L3's
@@ -364,3 +363,63 @@ def test_a_sample_on_a_key_from_another_system_id_is_dropped():
     handler(sample(l3.state("k", 0.02, [1, 2, 3], [0, 0, 0], [0, 0, 0])))
     assert box.latest["fcswarm/s/agent/L3/state"].p.tolist() == [1, 2, 3]
     assert box.decoder.lost["fcswarm/s/agent/L3/state"] == 0
+
+
+class _Payload:
+    """What a Zenoh sample's payload offers a handler: its length and its bytes."""
+
+    def __init__(self, frame: bytes) -> None:
+        self.frame = frame
+
+    def __len__(self) -> int:
+        return len(self.frame)
+
+    def to_bytes(self) -> bytes:
+        return self.frame
+
+
+def test_a_signed_frame_moved_to_another_key_is_dropped_and_counted():
+    """The world signs every body's frames with one system id: only the key binds a stream to its body."""
+    secret = new_key()
+    world, dec = Encoder(252, secret), Decoder(secret)
+    l1, f1 = "fcswarm/s/body/L1/state", "fcswarm/s/body/F1/state"
+    frame = world.state(l1, 0.1, [1, 0, 1], [0, 0, 0], [0, 0, 0])
+    assert dec.decode(f1, "body_state", frame) is None  # relayed onto F1's key before F1 hears L1's
+    assert dec.decode(l1, "body_state", frame) is not None  # on its own key it is good
+    for k in range(1, 20):  # a relay that follows each genuine frame
+        genuine = world.state(f1, 0.1 + k * 0.01, [0, 0, 1], [0, 0, 0], [0, 0, 0])
+        relayed = world.state(l1, 0.1 + k * 0.01, [1, 0, 1], [0, 0, 0], [0, 0, 0])
+        assert dec.decode(f1, "body_state", genuine).p.tolist() == [0, 0, 1]
+        assert dec.decode(f1, "body_state", relayed) is None
+    assert dec.dropped["wrong key"] + dec.dropped["forged"] == 20
+    assert dec.received[f1] == 19
+    # one agent's signed state on another agent's state key
+    a1, a2 = Encoder(1, secret), "fcswarm/s/agent/L2/state"
+    moved = a1.state("fcswarm/s/agent/L1/state", 0.5, [5, 5, 5], [0, 0, 0], [0, 0, 0])
+    assert dec.decode(a2, "agent_state", moved) is None
+    assert dec.total_dropped == 21
+
+
+def test_keys_whose_link_ids_collide_are_still_bound_by_their_secret():
+    keys = [f"fcswarm/s/body/A{i}/state" for i in range(600)]
+    first: dict[int, str] = {}
+    a = b = ""
+    for k in keys:
+        if link_id(k) in first:
+            a, b = first[link_id(k)], k
+            break
+        first[link_id(k)] = k
+    assert a and b and link_id(a) == link_id(b)
+    secret = new_key()
+    dec = Decoder(secret)
+    frame = Encoder(252, secret).state(a, 0.1, [1, 0, 1], [0, 0, 0], [0, 0, 0])
+    assert dec.decode(b, "body_state", frame) is None
+    assert dec.dropped["forged"] == 1
+
+
+def test_an_oversized_frame_is_refused_before_decoding():
+    dec = Decoder()
+    frame = Encoder(3).state("k", 0.1, [1, 0, 1], [0, 0, 0], [0, 0, 0])
+    assert dec.decode("k", "agent_state", frame + bytes(MAX_FRAME)) is None
+    assert dec.dropped == {"oversized": 1}
+    assert dec.decode("k", "agent_state", frame) is not None
