@@ -77,19 +77,25 @@ def local_command(
 def limit_command(u: np.ndarray, v: np.ndarray, dt: float, u_max: float, v_max: float) -> np.ndarray:
     """Saturate commands: ‖u_i‖ ≤ u_max (direction kept), then keep ‖v_i + u_i dt‖ ≤ v_max.
 
+    ``u_max`` is a hard bound: the speed clamp's correction, (v_cap − v)/dt, can be far larger when the
+    velocity is already above v_max (a bad estimate), and is saturated again, so it brakes at u_max.
     Works on one agent ((3,) arrays) or many ((N, 3)).
     """
-    u = np.asarray(u, float)
-    if np.isfinite(u_max):
+
+    def bounded(u: np.ndarray) -> np.ndarray:
+        if not np.isfinite(u_max):
+            return u
         norm = np.linalg.norm(u, axis=-1, keepdims=True)
-        u = u * np.minimum(1.0, u_max / np.maximum(norm, 1e-300))
+        return u * np.minimum(1.0, u_max / np.maximum(norm, 1e-300))  # type: ignore[no-any-return]
+
+    u = bounded(np.asarray(u, float))
     if np.isfinite(v_max):
         v_next = v + u * dt
         speed = np.linalg.norm(v_next, axis=-1, keepdims=True)
         over = speed > v_max
         if np.any(over):
             capped = v_next * (v_max / np.maximum(speed, 1e-300))
-            u = np.where(over, (capped - v) / dt, u)
+            u = bounded(np.where(over, (capped - v) / dt, u))
     return u
 
 
@@ -157,7 +163,7 @@ class SwarmOperator:
 
         ``p``, ``v``: (N+1, 3) with the virtual leader last; ``h_hat``: (N+1, 3) scaled offsets ĥ with
         zero rows for followers and the virtual leader. ``h_hat_dot``: their rate ṡ ∘ h while s changes;
-        it enters ζ as Σ a_ij (v_i − v_j − δ̂̇_ij), the term the paper omits (theory.md §3.4, item 4).
+        it enters ζ as Σ a_ij (v_i − v_j − δ̂̇_ij), the term the paper omits (docs/theory.md §3.4, item 4).
         """
         xi = self._L @ p - self._L_leaders @ h_hat
         zeta = self._L @ v
@@ -178,7 +184,7 @@ class SwarmOperator:
     ) -> np.ndarray:
         """u (N, 3) of eq. (15)/(23) with the feed-forward v̇_j = u_j of the same instant: the algebraic
         loop γ_i u_i − Σ_j a_ij u_j = −k1 ξ_i − k2 ζ_i + a_{i,N+1} v̇_{N+1}, i.e. L_NN u = rhs, solved
-        exactly (theory.md §3.4; L_NN is the agents' block of eq. (2), non-singular under Assumption 1).
+        exactly (docs/theory.md §3.4; L_NN is the agents' block of eq. (2), non-singular under Assumption 1).
         """
         n = self.topology.n
         rhs = -k1 * xi - k2 * zeta + self._A[:, n].toarray() * np.asarray(a_virtual)[None, :]

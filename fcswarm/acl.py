@@ -1,4 +1,4 @@
-"""The router's access-control list, generated from the graph (DESIGN §4, router profile).
+"""The router's access-control list, generated from the graph (docs/design.md §4, router profile).
 
 Each process of a run is a Zenoh client of one router and authenticates as itself: user name (and,
 with mutual TLS, certificate common name) = process name (``agent-L1``, ``planner``, ``world``,
@@ -20,13 +20,15 @@ process            may publish (put)                       may subscribe to
 =================  =========================================================================================
 
 Liveliness: each process declares only its own ``alive/<process>`` token and sees only the tokens of
-the processes it shares a link with (the launcher sees all). Everyone may serve and fetch the resolved
-scenario (``scenario`` queryable). Anything else, including every key of another swarm, is denied.
+the processes it shares a link with (the launcher sees all). Everyone may ask for the resolved scenario
+(``scenario`` queryable); only the operator's process serves it (the launcher, or the process a deployment
+names: :mod:`fcswarm.operator`), so no other login can even declare the queryable. Anything else,
+including every key of another swarm, is denied.
 
 Zenoh evaluates a rule on the router, per link and direction: ``ingress`` is what a client sends (its
 puts, its subscriber declarations), ``egress`` what the router forwards to it. A subscription is only
 forwarded to the publisher if the publisher may receive that declaration (rule ``owner``), otherwise
-the publisher's write-side filtering drops its own samples (research/zenoh.md §3.3, verified here too):
+the publisher's write-side filtering drops its own samples (docs/runtime.md §3.3, verified here too):
 ``owner`` is needed for delivery, while ``put``, ``sub`` and ``recv`` are what keep others out
 (tests/faults/test_security.py removes each kind in turn).
 A message matches a rule only if its key is included in one of the rule's keys. Pure functions, no I/O.
@@ -38,8 +40,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from fcswarm.keys import AGENT, LAUNCHER, PLANNER, WORLD, Keys
-from fcswarm.mesh import worlds
+from fcswarm.keys import AGENT, LAUNCHER, PLANNER, WORLD, Keys, worlds
 from fcswarm.scenario import VIRTUAL_LEADER, Scenario
 
 
@@ -58,7 +59,7 @@ class Grant:
 def body_servers(s: Scenario) -> dict[str, tuple[str, ...]]:
     """Every process that may serve bodies in a run of ``s``, with its agents: the world (simulation, or
     one bridge for every Crazyflie), and each bridge when the ``[hardware]`` section has several groups
-    (:func:`fcswarm.mesh.worlds`). One ACL and one set of credentials then serve every ``--bodies``."""
+    (:func:`fcswarm.keys.worlds`). One ACL and one set of credentials then serve every ``--bodies``."""
     out = {WORLD: tuple(a.name for a in s.agents)}
     bridges = worlds(s, "hardware")
     return out if WORLD in bridges else {**out, **bridges}
@@ -148,18 +149,26 @@ def grants(s: Scenario, swarm: str, monitored: bool = True) -> dict[str, Grant]:
 
 
 def access_control(
-    s: Scenario, swarm: str, monitored: bool = True, usernames: bool = True, cert_names: bool = False
+    s: Scenario,
+    swarm: str,
+    monitored: bool = True,
+    usernames: bool = True,
+    cert_names: bool = False,
+    scenario_server: str = LAUNCHER,
 ) -> dict[str, Any]:
     """The ``access_control`` section of the router's Zenoh config: one policy per process, its subject
     the process name as a user name (``usernames``) and/or as a certificate common name (``cert_names``;
-    with both, a link must carry both)."""
+    with both, a link must carry both). ``scenario_server``: the one process that may serve the scenario."""
     if not (usernames or cert_names):
         raise ValueError("an ACL subject needs user names or certificate common names")
     k = Keys(swarm)
     rules: list[dict[str, Any]] = [
         _rule("watch-in", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], [k.alive_all]),
         _rule("watch-out", "egress", ["declare_liveliness_subscriber"], [k.alive_all]),
-        _rule("scenario", None, ["declare_queryable", "query", "reply"], [k.scenario]),
+        _rule("scenario-ask", "ingress", ["query"], [k.scenario]),
+        _rule("scenario-answer", "egress", ["reply"], [k.scenario]),
+        _rule("scenario-serve", "ingress", ["declare_queryable", "reply"], [k.scenario]),
+        _rule("scenario-asked", "egress", ["query"], [k.scenario]),
     ]
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
@@ -185,7 +194,9 @@ def access_control(
         policies.append(
             {
                 "id": name,
-                "rules": [r["id"] for r in own] + ["watch-in", "watch-out", "scenario"],
+                "rules": [r["id"] for r in own]
+                + ["watch-in", "watch-out", "scenario-ask", "scenario-answer"]
+                + (["scenario-serve", "scenario-asked"] if name == scenario_server else []),
                 "subjects": [name],
             }
         )

@@ -3,7 +3,9 @@
 One service per process: the Zenoh router (the eclipse/zenoh image, pinned to the Zenoh release fcswarm
 is built against), the world, the planner and one per agent, all from the image ``deploy/Dockerfile``
 builds, sharing the run folder as a volume. Frames are signed with a swarm key written to
-``secrets/swarm.key`` ($FCSWARM_SWARM_KEY if set, else a new one). The file is written as JSON, which is
+``secrets/swarm.key`` ($FCSWARM_SWARM_KEY if set, else a new one). The planner serves the scenario to
+late joiners, signed with the operator's key (``secrets/operator.key``, given to the planner only; every
+service checks it with ``operator.pub``, :mod:`fcswarm.operator`). The file is written as JSON, which is
 valid YAML.
 
 Access control (on unless ``access=False``): every service logs in with its own credentials
@@ -21,10 +23,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from fcswarm import acl
+from fcswarm import acl, operator
 from fcswarm.credentials import PASSWORDS, tls_entries, write_folder
-from fcswarm.keys import swarm_name
+from fcswarm.keys import PLANNER, swarm_name
 from fcswarm.mesh import ROUTER, command, make_plan, write_plan
+from fcswarm.operator import new_signer, write_signer
 from fcswarm.runfolder import new_folder
 from fcswarm.scenario import Scenario, to_toml
 from fcswarm.topology import analyse
@@ -48,6 +51,7 @@ def compose(s: Scenario, out: str | None, repo: Path, access: bool = True, tls: 
     write_plan(folder, plan, swarm, "lockstep")
     (folder / "secrets").mkdir(mode=0o700, exist_ok=True)
     write_key(folder / "secrets" / "swarm.key", load_key() or new_key())  # signing: on for the router profile
+    write_signer(folder / "secrets", new_signer())  # the planner serves the scenario, signed with it
     local_router = plan.endpoint(ROUTER)
     secrets = Path(RUN) / "secrets" if access else None
     services: dict[str, Any] = {
@@ -85,6 +89,8 @@ def compose(s: Scenario, out: str | None, repo: Path, access: bool = True, tls: 
             "lockstep",
             Path(RUN) / "secrets" / "swarm.key",
             secrets=secrets,
+            operator_key=Path(RUN) / "secrets" / operator.PUBLIC,
+            scenario_signer=Path(RUN) / "secrets" / operator.PRIVATE if name == PLANNER else None,
         )
         cmd = ["fcswarm", *cmd[3:]] if cmd[:3] == [sys.executable, "-m", "fcswarm"] else cmd
         services[name] = {
@@ -114,7 +120,9 @@ def router_config(s: Scenario, swarm: str, tls: bool = False) -> dict[str, Any]:
         "listen": {"endpoints": [f"{'tls' if tls else 'tcp'}/0.0.0.0:7447"]},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": {"auth": {"usrpwd": {"dictionary_file": f"{RUN}/secrets/{PASSWORDS}"}}},
-        "access_control": acl.access_control(s, swarm, monitored=True, cert_names=tls),
+        "access_control": acl.access_control(
+            s, swarm, monitored=True, cert_names=tls, scenario_server=PLANNER
+        ),
     }
     if tls:
         folder = Path(RUN) / "secrets"
@@ -131,7 +139,8 @@ def _secrets(name: str, tls: bool | None) -> list[dict[str, str]]:
     dictionary, a process the swarm key and its own credentials (``tls=None``: no access control), and
     with ``tls`` the CA certificate and its own certificate and key."""
     own = [] if tls is None else [f"{name}.json"]
-    files = [PASSWORDS] if name == ROUTER else ["swarm.key", *own]
+    signer = [operator.PRIVATE] if name == PLANNER else []
+    files = [PASSWORDS] if name == ROUTER else ["swarm.key", operator.PUBLIC, *signer, *own]
     if tls:
         files += ["ca.pem", f"{name}.pem", f"{name}.key"]
     return [{"source": f, "target": f} for f in files]

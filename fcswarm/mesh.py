@@ -1,9 +1,10 @@
 """The plan of a distributed run: which processes a scenario needs, which of them talk to each other,
 how they are linked, and the command line of each.
 
-``mesh`` profile, "the network is the graph" (DESIGN §4): a link exists only for a graph edge between two
-agents, a leader and the planner, an agent and the world, and (for monitoring only) the launcher and
-each process; every process listens on its own loopback port and the lower-ranked end of a link dials.
+``mesh`` profile, "the network is the graph" (docs/design.md §4): a link exists only for a graph edge
+between two agents, a leader and the planner, an agent and the world, and (for monitoring only) the
+launcher and each process; every process listens on its own loopback port and the lower-ranked end of a
+link dials.
 ``router`` profile: every process is a client of one router (``fcswarm router``, or zenohd in a
 container); the same processes talk to each other, but the links all go through the router.
 """
@@ -18,15 +19,10 @@ from typing import Any
 
 from fcswarm import bus
 from fcswarm.errors import FcswarmError
-from fcswarm.hardware import bridge_groups
-from fcswarm.keys import AGENT, PLANNER, WORLD
+from fcswarm.keys import AGENT, PLANNER, WORLD, is_world, worlds
 from fcswarm.keys import LAUNCHER as LAUNCHER  # re-exported: the plan names its processes
 from fcswarm.keys import ROUTER as ROUTER
 from fcswarm.scenario import VIRTUAL_LEADER, Scenario
-
-PLANNER_SYSID = 251
-WORLD_SYSID = 252
-LAUNCHER_SYSID = 253
 
 
 @dataclass(frozen=True)
@@ -64,23 +60,6 @@ class Plan:
 
     def endpoint(self, name: str) -> str:
         return bus.endpoint(self.ports[name], (self.hosts or {}).get(name, "127.0.0.1"), self.scheme)
-
-
-def worlds(s: Scenario, bodies: str = "sim") -> dict[str, tuple[str, ...]]:
-    """The processes that serve the agents' bodies, each with the agents it serves: simworld's one
-    ``world``; for Crazyflies (``bodies`` cfemu or hardware) one bridge per group of the ``[hardware]``
-    section (:func:`fcswarm.hardware.bridge_groups`), named ``world-<group>`` when there are several."""
-    names = tuple(a.name for a in s.agents)
-    groups = bridge_groups(s.hardware) if bodies != "sim" and s.hardware is not None else {}
-    if len(groups) <= 1:
-        return {WORLD: names}
-    # each bridge's agents in the scenario's order: the order its records list their bodies in
-    return {f"{WORLD}-{g}": tuple(n for n in names if n in agents) for g, agents in groups.items()}
-
-
-def is_world(process: str) -> bool:
-    """Whether a process name is a body server (the world, or one of several bridges)."""
-    return process == WORLD or process.startswith(f"{WORLD}-")
 
 
 def write_plan(folder: Path, plan: Plan, swarm: str, clock: str) -> None:
@@ -162,11 +141,16 @@ def command(
     faults: Path | None = None,
     secrets: Path | None = None,
     bodies: str = "sim",
+    operator_key: Path | None = None,
+    scenario_signer: Path | None = None,
 ) -> list[str]:
     """The command line that starts process ``name`` of the plan (``scenario``: a file, or "swarm:" to
     fetch the one the running swarm serves; ``key_file``: sign with this swarm key; ``secrets``: a
     credentials folder, :mod:`fcswarm.credentials`, whose ``NAME.json`` the process uses and from which
-    the router takes its password dictionary and enforces the graph's ACL)."""
+    the router takes its password dictionary and enforces the graph's ACL; ``operator_key``: the
+    operator's public key, with which a late joiner checks the scenario it fetches; ``scenario_signer``:
+    the operator's private key, given to the one process that serves the scenario; see
+    :mod:`fcswarm.operator`)."""
     if name == ROUTER:
         args = [sys.executable, "-m", "fcswarm", "router", "-l", plan.endpoint(ROUTER), "--swarm", swarm]
         if secrets is None:
@@ -200,4 +184,8 @@ def command(
         args += ["--faults", str(faults)]
     if secrets is not None:
         args += ["--credentials", str(secrets / f"{name}.json")]
+    if operator_key is not None:
+        args += ["--operator-key", str(operator_key)]
+    if scenario_signer is not None:
+        args += ["--scenario-signer", str(scenario_signer)]
     return args

@@ -10,7 +10,6 @@ every path.
 
 from __future__ import annotations
 
-import hmac
 import logging
 import signal
 import threading
@@ -23,15 +22,14 @@ from typing import Any
 import msgpack
 import zenoh
 
-from fcswarm import bus
+from fcswarm import bus, operator
 from fcswarm.credentials import load as load_credentials
 from fcswarm.errors import FcswarmError
 from fcswarm.faults import Injector, load_faults
 from fcswarm.health import LinkRow, link_state
-from fcswarm.keys import PLANNER, Keys
-from fcswarm.mesh import PLANNER_SYSID, WORLD_SYSID, is_world
+from fcswarm.keys import PLANNER, PLANNER_SYSID, WORLD_SYSID, Keys, is_world
 from fcswarm.scenario import VIRTUAL_LEADER, Scenario, load, to_toml
-from fcswarm.wire import ESTOP_REASONS, Decoder, Encoder, Estop, load_key, seal, swarm_tag
+from fcswarm.wire import ESTOP_REASONS, Decoder, Encoder, Estop, load_key, swarm_tag
 
 
 @dataclass(frozen=True)
@@ -59,6 +57,11 @@ class NodeOptions:
     """A fault file (:mod:`fcswarm.faults`) to apply to what this process receives."""
     credentials: str | None = None
     """This process's credentials file (:mod:`fcswarm.credentials`): user/password, TLS certificates."""
+    operator_key: str | None = None
+    """The operator's public key (:mod:`fcswarm.operator`): a scenario fetched from the swarm
+    (``swarm:``) is taken only with the operator's signature. Required for ``swarm:`` in a signed run."""
+    scenario_signer: str | None = None
+    """The operator's private key: this process serves the resolved scenario to late joiners, signed."""
 
     def session_config(self) -> zenoh.Config:
         """The session config: endpoints, then credentials, then ``--cfg`` entries."""
@@ -95,17 +98,24 @@ class Records:
 
 
 def read_records(path: Path) -> list[dict[str, Any]]:
-    """Every entry of a records file (a truncated last entry, from a kill mid-write, is ignored)."""
+    """Every entry of a records file that is a table with string keys, in order (what a process writes;
+    anything else decoded from the file is skipped). Reading stops, keeping what came before, at a torn
+    or corrupted tail (a kill mid-write, a full disk, junk appended). A missing file has no entries; one
+    that cannot be read is a one-line :class:`~fcswarm.errors.FcswarmError`."""
     if not path.exists():
         return []
-    out = []
-    unpacker = msgpack.Unpacker(raw=False)
-    unpacker.feed(path.read_bytes())
+    out: list[dict[str, Any]] = []
     try:
-        for entry in unpacker:
-            out.append(entry)
-    except (msgpack.ExtraData, ValueError):  # pragma: no cover - truncated tail
-        pass
+        with path.open("rb") as handle:
+            unpacker = msgpack.Unpacker(handle, raw=False)  # streamed: no limit on the file's size
+            try:
+                for entry in unpacker:
+                    if isinstance(entry, dict) and all(isinstance(key, str) for key in entry):
+                        out.append(entry)
+            except (ValueError, TypeError, OverflowError, msgpack.UnpackException):
+                pass  # a torn or corrupted tail: keep everything before it
+    except OSError as exc:
+        raise FcswarmError(f"{path}: cannot read records: {exc.strerror or exc}") from None
     return out
 
 
@@ -177,18 +187,17 @@ class Node:
         self._subscribers.append(
             self.session.liveliness().declare_subscriber(self.keys.alive_all, self._on_token, history=True)
         )
-        toml = to_toml(self.scenario)
-        served = msgpack.packb(
-            {"name": self.scenario.name, "toml": toml, "mac": seal(self.encoder.secret, toml)},
-            use_bin_type=True,
-        )
-        self._subscribers.append(
-            self.session.declare_queryable(
-                self.keys.scenario, lambda query: query.reply(self.keys.scenario, served)
-            )
-        )
+        signer = operator.load_signer(self.options.scenario_signer) if self.options.scenario_signer else None
+        trusting = self.encoder.secret is None and self.options.operator_key is None
+        if signer is not None or (trusting and self.name == PLANNER):  # an unsigned run trusts everyone
+            self.serve_scenario(self.session, self.keys, self.scenario, signer)
         self._subscribers.append(self.session.declare_subscriber(self.keys.estop, self._on_estop))
         return self.session
+
+    def serve_scenario(self, session: zenoh.Session, keys: Keys, s: Scenario, signer: Any) -> None:
+        """Answer the ``scenario`` queryable with ``s``, signed by the operator's ``signer``."""
+        reply = operator.served(signer, keys.swarm, s.name, to_toml(s))
+        self._subscribers.append(serve(session, keys, reply))
 
     def close(self) -> None:
         try:
@@ -255,12 +264,18 @@ class Node:
 
     # -- pub/sub -----------------------------------------------------------------------------------
 
-    def subscribe(self, key: str, kind: str, multi: bool = False, source: str | None = None) -> None:
-        """Subscribe to ``key``; ``source`` names the graph node it comes from (for fault injection, and
-        a frame on it must carry that node's system id: a signed frame replayed onto another agent's key
-        is dropped)."""
+    def subscribe(
+        self,
+        key: str,
+        kind: str,
+        multi: bool = False,
+        source: str | None = None,
+        sender: int | None = None,
+    ) -> None:
+        """Subscribe to ``key``; ``source`` names the graph node it comes from (for fault injection).
+        A frame on it must carry the system id of the process that publishes the key: ``sender``, else
+        that of the ``source`` node (a frame moved from another process's key is dropped)."""
         assert self.session is not None
-        sender = None
         if source == VIRTUAL_LEADER:
             sender = PLANNER_SYSID
         elif source is not None:
@@ -273,6 +288,8 @@ class Node:
         assert self.session is not None
 
         def handler(sample: zenoh.Sample) -> None:
+            if len(sample.payload) > bus.MAX_RECORD:
+                return
             try:
                 record = msgpack.unpackb(sample.payload.to_bytes())
             except Exception:  # msgpack raises several unrelated types on bad input; nothing to keep
@@ -372,27 +389,37 @@ class Node:
         }
 
 
+def serve(session: zenoh.Session, keys: Keys, reply: bytes) -> Any:
+    """Declare the ``scenario`` queryable answering ``reply`` (:func:`fcswarm.operator.served`)."""
+    return session.declare_queryable(keys.scenario, lambda query: query.reply(keys.scenario, reply))
+
+
 def fetch_scenario(options: NodeOptions, timeout: float = 30.0) -> str:
-    """The resolved scenario that the processes of ``options.swarm`` serve (msgpack on the ``scenario``
-    key), for a process that joins late; returns its TOML text."""
+    """The resolved scenario served on the ``scenario`` key of ``options.swarm``, for a process that
+    joins late; returns its TOML text. With the operator's public key only a scenario the operator
+    signed for this swarm is taken; a signed run (a swarm key) needs that key."""
     keys = Keys(options.swarm)
-    secret = load_key(options.key_file)
+    if options.operator_key is None and load_key(options.key_file) is not None:
+        raise FcswarmError(
+            "swarm: in a signed run needs --operator-key FILE (the operator's public key, "
+            "secrets/operator.pub): a scenario is taken only with the operator's signature"
+        )
+    verifier = operator.load_verifier(options.operator_key) if options.operator_key else None
     conf = options.session_config()
     deadline = time.monotonic() + timeout
+    refused = 0
     with bus.open_session(conf) as session:
         while time.monotonic() < deadline:
             for reply in session.get(keys.scenario, timeout=1.0):
-                if reply.ok is None:
+                if reply.ok is None or len(reply.ok.payload) > bus.MAX_MESSAGE:
                     continue
-                try:
-                    record = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
-                    toml, mac = str(record["toml"]), str(record.get("mac", ""))
-                except (ValueError, KeyError, TypeError, AttributeError, msgpack.UnpackException):
-                    continue  # not a scenario record: ask again
-                if secret is None or hmac.compare_digest(mac, seal(secret, toml)):
-                    return toml  # signed runs take only a scenario sealed with the swarm key
+                toml = operator.accepted(verifier, options.swarm, reply.ok.payload.to_bytes())
+                if toml is not None:
+                    return toml
+                refused += 1  # not a scenario, or not signed by the operator for this swarm
             time.sleep(0.1)
-    raise FcswarmError(f"no process of swarm {options.swarm!r} served its scenario within {timeout:g} s")
+    why = f" ({refused} replies refused: not signed by the operator)" if refused else ""
+    raise FcswarmError(f"no process of swarm {options.swarm!r} served its scenario within {timeout:g} s{why}")
 
 
 def parse_list(values: Iterable[str] | None) -> tuple[str, ...]:

@@ -46,13 +46,6 @@ class Reference:
             self.p = measured + lead * (max_lead / norm)
 
 
-def saturate(u: np.ndarray, limit: float) -> np.ndarray:
-    """u scaled down to ‖u‖ ≤ limit, direction kept."""
-    u = np.asarray(u, float)
-    norm = float(np.linalg.norm(u))
-    return u * (limit / norm) if norm > limit else u
-
-
 def clamp16(x: np.ndarray) -> list[float]:
     """Components inside what cflib's int16 packing can carry (else ``struct.error``)."""
     return [float(c) for c in np.clip(np.asarray(x, float), -INT16_LIMIT, INT16_LIMIT)]

@@ -459,7 +459,13 @@ def test_compose_gives_each_service_only_its_own_secrets(tmp_path, fcswarm):
     for name, svc in doc["services"].items():
         files = {entry["target"] for entry in svc["secrets"]}
         others = {f for f in files if f.split(".")[0] not in (name, "ca", "swarm", "passwords")}
-        assert not others, (name, others)
+        # the operator's public key is every service's; its private key (the scenario's signer) only
+        # the planner's, which serves the scenario to late joiners
+        assert others <= ({"operator.pub", "operator.key"} if name == "planner" else {"operator.pub"}), (
+            name,
+            others,
+        )
+        assert name == "router" or "operator.pub" in files
         if name != "router":
             assert f"{name}.json" in files and f"{name}.key" in files and "passwords.txt" not in files
             assert {"type": "tmpfs", "target": "/run/secrets"} in svc["volumes"]  # hides the others' files

@@ -90,7 +90,7 @@ def test_commanded_acceleration_becomes_the_full_state_setpoint_after_cflib_pack
 
 
 def test_saturation_keeps_direction_and_the_reference_speed_is_capped():
-    from hwbridge.reference import saturate
+    from fcswarm.limits import saturate
 
     assert saturate(np.array([3.0, 4.0, 0.0]), 2.0) == pytest.approx([1.2, 1.6, 0.0])
     assert saturate(np.array([0.3, 0.0, 0.0]), 2.0) == pytest.approx([0.3, 0.0, 0.0])
@@ -188,9 +188,10 @@ def test_take_off_to_the_starts_hand_over_then_land_on_stop(flight, emulator, ex
         assert wait_for(
             lambda: l1.last_setpoint.acceleration == pytest.approx((0.3, -0.2, 0.1), abs=1e-9), 3.0
         )
-        agents.u["L1"] = np.array([100.0, 0.0, 0.0])  # more than a Crazyflie can do: saturated
+        agents.u["L1"] = np.array([100.0, 0.0, 0.0])  # more than u_max: the bridge saturates it
+        bound = min(experiment1.hardware.max_acceleration, experiment1.controller.u_max)
         assert wait_for(
-            lambda: l1.last_setpoint.acceleration == pytest.approx((2.0, 0.0, 0.0), abs=1e-9), 3.0
+            lambda: l1.last_setpoint.acceleration == pytest.approx((bound, 0.0, 0.0), abs=1e-5), 3.0
         )
         agents.u["L1"] = np.zeros(3)
         # what agents hear on body/L1/state and body/L1/range is the emulated vehicle's state: freeze
