@@ -289,6 +289,18 @@ def build_parser() -> argparse.ArgumentParser:
         )
         p.add_argument("--faults", metavar="FILE", help="a fault file to apply to what this process receives")
         p.add_argument(
+            "--operator-key",
+            metavar="FILE",
+            help="the operator's public key (secrets/operator.pub): with 'swarm:', take only a scenario the "
+            "operator signed for this swarm (needed when frames are signed)",
+        )
+        p.add_argument(
+            "--scenario-signer",
+            metavar="FILE",
+            help="the operator's private key (operator.key): this process serves the scenario to late "
+            "joiners, signed (a deployment names one process; 'fcswarm launch' serves it itself)",
+        )
+        p.add_argument(
             "--credentials",
             metavar="FILE",
             help="this process's credentials file (user/password, TLS certificates) for the router's ACL",
@@ -394,11 +406,17 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "router",
         help="a Zenoh router for the router profile (a Python session in router mode; no zenohd needed)",
-        description="Run a Zenoh router until SIGINT/SIGTERM: multicast and gossip scouting off, listening "
-        "on the given endpoint. Every process of a router-profile run is its client.",
+        description="Run a Zenoh router: multicast and gossip scouting off, listening on the given endpoint. "
+        "Every process of a router-profile run is its client. It runs until SIGINT/SIGTERM, until the "
+        "launcher that started it has gone, or, with --swarm, until every process of that swarm it has seen "
+        "has been gone for 10 s.",
     )
     p.add_argument("-l", "--listen", action="append", default=[], help="endpoint, e.g. tcp/127.0.0.1:7447")
-    p.add_argument("--swarm", help="declare the liveliness token alive/router under this swarm's prefix")
+    p.add_argument(
+        "--swarm",
+        help="declare the liveliness token alive/router under this swarm's prefix, and exit once the "
+        "swarm has gone",
+    )
     p.add_argument(
         "--scenario",
         help="the run's scenario: admit only its processes, each with the rights the graph gives it (ACL)",
@@ -446,9 +464,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         }[args.command]
         return int(handler(args))
     except FcswarmError as exc:
-        for line in str(exc).splitlines():
+        for line in str(exc).splitlines() or [type(exc).__name__]:
             print(f"fcswarm: error: {line}", file=sys.stderr)
         return exc.exit_code
+    except RecursionError:  # a backstop: the loaders bound nesting first (fcswarm.tomlio.MAX_NESTING)
+        print("fcswarm: error: input nested too deeply (recursion limit reached)", file=sys.stderr)
+        return FcswarmError.exit_code
     except KeyboardInterrupt:
         print("fcswarm: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
@@ -671,6 +692,10 @@ def _keys(args: argparse.Namespace) -> int:
     try:
         folder.mkdir(parents=True, exist_ok=True, mode=0o700)
         write_key(path, new_key())
+        if scenario is not None:  # the scenario's signer: for the process the operator names to serve it
+            from fcswarm.operator import new_signer, write_signer
+
+            written.append(write_signer(folder, new_signer()))
     except OSError as exc:
         raise FcswarmError(f"{path}: cannot write the key: {exc.strerror or exc}") from None
     print(f"wrote {path}" if len(written) == 1 else f"wrote {len(written)} files into {folder}")
@@ -678,12 +703,16 @@ def _keys(args: argparse.Namespace) -> int:
 
 
 def _router(args: argparse.Namespace) -> int:
+    """Route until SIGINT/SIGTERM, the death of the launcher that started it, or, told its ``--swarm``,
+    until every process of the swarm it has seen has been gone for a while (:mod:`fcswarm.lifetime`)."""
     import signal
     import threading
 
     from fcswarm import bus
     from fcswarm.keys import Keys, valid_swarm_name
+    from fcswarm.lifetime import SwarmWatch, tie
 
+    tie()
     listen = [e for item in args.listen for e in item.split(",") if e] or ["tcp/127.0.0.1:7447"]
     if args.swarm is not None and not valid_swarm_name(args.swarm):
         raise FcswarmError(f"--swarm {args.swarm!r}: use 1-64 letters, digits, '-' or '_'")
@@ -703,12 +732,16 @@ def _router(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     with bus.open_session(bus.config(listen, [], mode="router", entries=entries)) as session:
         token = session.liveliness().declare_token(Keys(args.swarm).alive("router")) if args.swarm else None
+        watch = SwarmWatch(session, args.swarm) if args.swarm else None
         access = "open, no ACL" if args.no_acl else f"ACL of {args.scenario}" + (", mTLS" if args.tls else "")
         print(
             f"fcswarm router listening on {', '.join(listen)} for swarm {args.swarm or '(any)'} ({access})",
             flush=True,
         )
-        stop.wait()
+        if watch is None:
+            stop.wait()
+        elif (why := watch.wait(stop)) is not None:
+            print(f"fcswarm router: {why}; exiting", flush=True)
         if token is not None:
             token.undeclare()  # type: ignore[no-untyped-call]
     return 0
@@ -783,10 +816,11 @@ def _process(args: argparse.Namespace) -> int:
     import logging
     from pathlib import Path
 
-    from fcswarm.keys import AGENT, PLANNER, WORLD, valid_swarm_name
-    from fcswarm.mesh import PLANNER_SYSID, WORLD_SYSID
+    from fcswarm.keys import AGENT, PLANNER, PLANNER_SYSID, WORLD, WORLD_SYSID, valid_swarm_name
+    from fcswarm.lifetime import tie
     from fcswarm.node import Node, NodeOptions, parse_list
 
+    tie()  # started by 'fcswarm launch': end with it
     if not valid_swarm_name(args.swarm):
         raise FcswarmError(f"--swarm {args.swarm!r}: use 1-64 letters, digits, '-' or '_'")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
@@ -805,6 +839,8 @@ def _process(args: argparse.Namespace) -> int:
         key_file=args.key_file,
         faults=args.faults,
         credentials=args.credentials,
+        operator_key=args.operator_key,
+        scenario_signer=args.scenario_signer,
     )
     if args.scenario == "swarm:":  # a late joiner: take the resolved scenario from the running swarm
         from fcswarm.node import fetch_scenario
@@ -865,8 +901,10 @@ def _cfemu(args: argparse.Namespace) -> int:
     import signal
     import threading
 
+    from fcswarm.lifetime import tie
     from simworld.cfemu.server import Emulator
 
+    tie()  # started by 'fcswarm launch --bodies cfemu': end with it
     s = _load(args)
     if not 0 <= args.base_port <= 65535 - len(s.agents):
         raise FcswarmError(f"--base-port {args.base_port}: must leave room for {len(s.agents)} UDP ports")

@@ -42,22 +42,38 @@ A fault file is TOML with one ``[[faults]]`` table per fault (times are mission 
 
 Faults need the wall clock: in lockstep a lost sample would stop the tick. Every fault a receiver applies is
 counted in its receive audit (``links.json``).
+
+A fault file is untrusted input, read within the limits of :mod:`fcswarm.tomlio` (1 MiB, nesting) and
+checked at load: at most :data:`MAX_FAULTS` faults, times at most :data:`MAX_FAULT_TIME`, ``delay`` +
+``jitter`` at most :data:`MAX_FAULT_DELAY`, ``fraction`` a probability.
 """
 
 from __future__ import annotations
 
 import math
 import random
-import tomllib
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Literal
 
 from fcswarm import schema
 from fcswarm.errors import ScenarioError
-from fcswarm.scenario import VIRTUAL_LEADER, Scenario
+from fcswarm.scenario import MAX_DURATION, VIRTUAL_LEADER, Scenario
+from fcswarm.schema import show_number
+from fcswarm.tomlio import one_line, parse_document, read_text
 
 _INF = {"allow_inf": True}
+
+MAX_FAULTS = 256
+"""The most faults in one file: every receiver checks each sample against every fault, and the launcher
+every kill or freeze at every poll. The fault matrix uses one per run."""
+MAX_FAULT_TIME = MAX_DURATION
+"""The latest ``start``, ``end`` or ``restart`` [s] (``end`` and ``restart`` may also be absent, i.e.
+never): no later than the longest mission (:data:`fcswarm.scenario.MAX_DURATION`); the launcher and the
+receivers turn them into waits and timers."""
+MAX_FAULT_DELAY = 5.0
+"""The longest ``delay`` + ``jitter`` [s]: each held sample is a live timer thread in its receiver
+(hundreds a second at a 100 Hz tick), and a sample older than ``links.lost_after`` (1 s by default) only
+counts as lost anyway."""
 
 
 @dataclass(frozen=True)
@@ -95,15 +111,20 @@ class FaultFile:
 
 
 def load_faults(path: str, s: Scenario) -> tuple[Fault, ...]:
-    """Read and check a fault file against the scenario; errors name the offending entry."""
+    """Read and check a fault file against the scenario; errors (one line) name the offending entry."""
     try:
-        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise ScenarioError(f"{path}: cannot read the fault file: {exc.strerror or exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
-    except UnicodeDecodeError:
-        raise ScenarioError(f"{path}: not UTF-8 text") from None
+        return _check_faults(path, s)
+    except ScenarioError as exc:
+        raise ScenarioError(one_line(str(exc))) from None
+    except RecursionError:  # pragma: no cover - parse_document refuses deep nesting first
+        raise ScenarioError(one_line(f"{path}: nested too deeply")) from None
+
+
+def _check_faults(path: str, s: Scenario) -> tuple[Fault, ...]:
+    data = parse_document(read_text(path, "the fault file"), path)
+    entries = data.get("faults")
+    if isinstance(entries, list) and len(entries) > MAX_FAULTS:
+        raise ScenarioError(f"{path}: faults: {len(entries)} entries, more than the limit of {MAX_FAULTS}")
     try:
         faults = schema.build(FaultFile, data).faults
     except ScenarioError as exc:
@@ -147,6 +168,22 @@ def load_faults(path: str, s: Scenario) -> tuple[Fault, ...]:
             raise ScenarioError(f"{where}: fraction must be in (0, 1], got {f.fraction}")
         if f.kind == "delay" and (f.delay <= 0 or f.jitter < 0 or f.jitter > f.delay):
             raise ScenarioError(f"{where}: needs delay > 0 and 0 <= jitter <= delay")
+        for name in ("start", "end", "restart"):
+            value = getattr(f, name)
+            if value != math.inf and value > MAX_FAULT_TIME:
+                never = "" if name == "start" else " (leave it out for never)"
+                most, got = show_number(MAX_FAULT_TIME), show_number(value)
+                raise ScenarioError(f"{where}: {name} must be at most {most} s{never}, got {got}")
+        if not 0 <= f.fraction <= 1:
+            raise ScenarioError(
+                f"{where}: fraction is a probability in [0, 1], got {show_number(f.fraction)}"
+            )
+        if f.delay < 0 or f.jitter < 0 or f.jitter > f.delay or f.delay + f.jitter > MAX_FAULT_DELAY:
+            most = show_number(MAX_FAULT_DELAY)
+            raise ScenarioError(
+                f"{where}: needs 0 <= jitter <= delay and delay + jitter <= {most} s, got delay "
+                f"{show_number(f.delay)}, jitter {show_number(f.jitter)}"
+            )
         if f.kind in ("kill", "freeze") and f.process not in (names - {VIRTUAL_LEADER}) | {
             "planner",
             "world",

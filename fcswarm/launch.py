@@ -26,16 +26,16 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from fcswarm import bus, hwlaunch, metrics
+from fcswarm import bus, hwlaunch, metrics, operator
 from fcswarm.credentials import load as load_credentials
 from fcswarm.credentials import router_entries
 from fcswarm.credentials import write_folder as write_credentials
 from fcswarm.errors import FcswarmError
 from fcswarm.faults import load_faults
-from fcswarm.keys import AGENT, PLANNER, WORLD, Keys, swarm_name
-from fcswarm.mesh import LAUNCHER, ROUTER, command, make_plan, worlds, write_plan
+from fcswarm.keys import AGENT, PLANNER, WORLD, Keys, swarm_name, worlds
+from fcswarm.mesh import LAUNCHER, ROUTER, command, make_plan, write_plan
 from fcswarm.netns import Namespaces, available
-from fcswarm.node import read_records
+from fcswarm.node import read_records, serve
 from fcswarm.progress import Progress
 from fcswarm.runfolder import new_folder, write_json, write_run
 from fcswarm.scenario import Scenario, to_toml
@@ -74,6 +74,12 @@ def launch(
     --scenario``), else fresh ones are written to ``secrets/``. ``tls``: mutual TLS links (with access).
     ``bodies``: ``sim`` (the world process), ``cfemu`` or ``hardware`` (the Crazyflie bridge in the world's
     place, see :mod:`fcswarm.hwlaunch`; ``cfemu_port``: the emulator's first UDP port).
+
+    Ctrl-C, SIGTERM and SIGHUP stop the run alike: every child is stopped, the run folder is written
+    with ``"interrupted": true`` and the exit code is 130, whatever the signal (it says what became of
+    the run, not which signal). A second signal while the children are stopped does not cut the stop
+    short. SIGKILL cannot be handled: the children, tied to the launcher (:mod:`fcswarm.lifetime`),
+    stop by themselves, and ``fcswarm collect`` writes the folder.
     """
     analyse(s)
     check_distributable(s)
@@ -121,6 +127,7 @@ def launch(
         write_key(key_path, secret)
     router = profile == "router" and access
     creds_dir = _credentials(plan.processes, folder, secrets_dir, tls) if router else None
+    signer, operator_pub = _operator(folder, secrets_dir)
     (folder / "logs").mkdir()
     write_plan(folder, plan, swarm, clock)
     usage = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -161,7 +168,12 @@ def launch(
 
     def spawn(name: str, again: bool = False, argv: list[str] | None = None) -> None:
         """Start process ``name`` (``argv``: this command line instead of the plan's); ``again`` (a
-        restart): it appends to its log and records and takes the scenario the running swarm serves."""
+        restart): it appends to its log and records and takes the scenario the running swarm serves.
+        The child is tied to this process (:func:`fcswarm.lifetime.child_options`): it stops when the
+        launcher dies. Only ever called from the thread that runs the whole launch (the parent-death
+        signal fires when the forking *thread* ends), which stops every child before it returns."""
+        from fcswarm.lifetime import child_options
+
         scenario_arg = "swarm:" if again else str(scenario_path)
         with (folder / "logs" / f"{name}.log").open("ab" if again else "wb") as log:  # the child keeps it
             prefix = spaces.prefix(name) if spaces is not None else []
@@ -169,12 +181,23 @@ def launch(
                 argv
                 or prefix
                 + command(
-                    plan, name, scenario_arg, swarm, folder, clock, key_path, fault_path, creds_dir, bodies
+                    plan,
+                    name,
+                    scenario_arg,
+                    swarm,
+                    folder,
+                    clock,
+                    key_path,
+                    fault_path,
+                    creds_dir,
+                    bodies,
+                    operator_key=operator_pub,
                 ),
                 stdout=log,
                 stderr=subprocess.STDOUT,
                 stdin=subprocess.DEVNULL,
                 start_new_session=True,
+                **child_options(),
             )
 
     if profile == "router":  # the launcher is a client too: its open() returns once the router is up
@@ -185,7 +208,10 @@ def launch(
     else:
         conf = bus.config([plan.endpoint(LAUNCHER)], [plan.endpoint(p) for p in plan.dials(LAUNCHER)])
     bar = Progress(f"{s.name} ({len(plan.processes) - 1} processes)", s.run.duration)
+    from fcswarm.lifetime import Terminated, interrupt_on_signals
+
     interrupted = False
+    restore_signals = interrupt_on_signals()  # SIGTERM, SIGHUP: as Ctrl-C, until every child is stopped
     try:
         if spaces is not None:
             spaces.open()
@@ -200,15 +226,19 @@ def launch(
             spawn(ROUTER)
         session = bus.open_session(conf)
     except BaseException:
-        _stop_all(children)
-        if spaces is not None:
-            spaces.close()
+        try:
+            _stop_all(children)
+            if spaces is not None:
+                spaces.close()
+        finally:
+            restore_signals()
         raise
     with session:
         try:
             session.liveliness().declare_subscriber(keys.alive_all, on_token, history=True)
             session.declare_subscriber(keys.tick, on_tick)
             session.declare_subscriber(keys.estop, on_estop)
+            serve(session, keys, operator.served(signer, swarm, s.name, to_toml(s)))  # for late joiners
             for name in plan.processes:
                 if name not in (LAUNCHER, *children):
                     spawn(name)
@@ -237,13 +267,20 @@ def launch(
                     break
                 time.sleep(0.02)
             _wait_all({n: c for n, c in children.items() if n not in (ROUTER, hwlaunch.CFEMU)}, STOP_GRACE)
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM / SIGHUP (Terminated): the same stop
             interrupted = True
+            if isinstance(exc, Terminated):
+                with contextlib.suppress(OSError):  # after SIGHUP the terminal may be gone
+                    print(f"fcswarm: {exc}: stopping the run", file=sys.stderr, flush=True)
         finally:
-            bar.close()
-            _stop_all(children)
-            if spaces is not None:
-                spaces.close()
+            with contextlib.suppress(OSError):
+                bar.close()
+            try:
+                _stop_all(children)
+                if spaces is not None:
+                    spaces.close()
+            finally:
+                restore_signals()
     codes = {n: c.returncode for n, c in children.items() if n not in (ROUTER, hwlaunch.CFEMU)}
     if fault_list:
         write_json(
@@ -280,20 +317,51 @@ def collect(
 ) -> int:
     """Turn the processes' records into the run folder's trajectory, metrics, plots and links.json;
     the exit code: 0, 1 if a process or the mission failed, 130 if interrupted. ``served``: the body
-    servers and their agents (:func:`fcswarm.mesh.worlds`; default the one world)."""
+    servers and their agents (:func:`fcswarm.keys.worlds`; default the one world)."""
     served = served or worlds(s)
     tr, links = assemble(s, folder, processes, interrupted, served)
     write_json(folder / "links.json", {**links, "exit_codes": codes, "swarm": swarm})
+    last = round(s.run.duration / s.bodies.dt)
+    if len(tr.t) == 0:  # name the first records file that gave no usable tick (missing, empty or junk)
+        need = {
+            **{w: {f: len(names) for f in ("p", "v", "u")} for w, names in served.items()},
+            PLANNER: {"p_v": 0, "v_v": 0, "scale": 0},
+            **{AGENT.format(a.name): {"xi": 0, "zeta": 0} for a in s.agents},
+        }
+        for p, fields in need.items():
+            path = folder / "records" / f"{p}.msgpack"
+            if not _by_tick(read_records(path), 1, fields, last):
+                raise FcswarmError(
+                    f"{path}: no tick was recorded (the records are missing, empty or corrupt), so there is "
+                    "nothing to measure"
+                )
+
+    def numbers(values: object) -> list[float]:
+        """The numbers of a recorded list (anything else in it, or a non-list, skipped)."""
+        if not isinstance(values, list):
+            return []
+        return [float(x) for x in values if isinstance(x, int | float) and not isinstance(x, bool)]
+
+    def ticked(r: dict[str, Any]) -> bool:
+        """Whether ``r`` is a world's tick record with its wall-clock time."""
+        k = r.get("k")
+        return (
+            isinstance(k, int)
+            and not isinstance(k, bool)
+            and 0 <= k <= last
+            and bool(numbers([r.get("wall")]))
+        )
+
     m = metrics.compute(s, tr)
-    world = {w: [r for r in read_records(folder / "records" / f"{w}.msgpack") if "wall" in r] for w in served}
+    world = {w: [r for r in read_records(folder / "records" / f"{w}.msgpack") if ticked(r)] for w in served}
     spans = [rs[-1]["wall"] - rs[0]["wall"] for rs in world.values() if len(rs) > 1]
     wall = max(spans) if spans else None
-    latency = [1e3 * x for rs in world.values() for r in rs for x in r.get("latency", [])]
+    latency = [1e3 * x for rs in world.values() for r in rs for x in numbers(r.get("latency", []))]
     ages = [
         1e3 * s.bodies.dt * age
         for a in s.agents
         for r in read_records(folder / "records" / f"{AGENT.format(a.name)}.msgpack")
-        for age in r.get("age", [])
+        for age in numbers(r.get("age", []))
     ]
     counts = [links["processes"].get(w, {}).get("missed_ticks") for w in served]
     missed = None if None in counts else sum(counts)
@@ -325,6 +393,16 @@ def collect(
     return 1 if child_failed or mission_failed or stop else 0
 
 
+def _operator(folder: Path, secrets_dir: str | None) -> tuple[Any, Path]:
+    """The operator's scenario signer of this run (:mod:`fcswarm.operator`): a deployment folder's
+    ``operator.key`` if it has one, else a fresh key that never leaves this process; its public key is
+    written to the run's ``secrets/operator.pub``, which every process gets."""
+    own = Path(secrets_dir) / operator.PRIVATE if secrets_dir else None
+    signer = operator.load_signer(own) if own is not None and own.is_file() else operator.new_signer()
+    (folder / "secrets").mkdir(mode=0o700, exist_ok=True)
+    return signer, operator.write_signer(folder / "secrets", signer, private=False)
+
+
 def _credentials(processes: tuple[str, ...], folder: Path, secrets_dir: str | None, tls: bool) -> Path:
     """The credentials folder of a router-profile run: ``secrets_dir`` if given (the file of each of the
     run's ``processes`` checked now), else fresh credentials in the run's ``secrets/``."""
@@ -341,16 +419,27 @@ def _credentials(processes: tuple[str, ...], folder: Path, secrets_dir: str | No
 
 
 def check_distributable(s: Scenario) -> None:
-    """What a scenario needs to run as processes: ticks of whole milliseconds (times travel in ms on the
-    wire) and no body noise (the world process does not add it yet)."""
+    """What a scenario needs to run as processes: at most ``MAX_LAUNCH_AGENTS`` agents (one process each,
+    on this machine) whose ids are MAVLink system ids, and ticks of whole milliseconds (times travel in ms
+    on the wire). Cheap checks only."""
+    from fcswarm.keys import PLANNER_SYSID
+    from fcswarm.scenario import MAX_LAUNCH_AGENTS
+
+    if len(s.agents) > MAX_LAUNCH_AGENTS:
+        raise FcswarmError(
+            f"agents: a distributed run starts one process per agent, at most {MAX_LAUNCH_AGENTS}; "
+            f"this scenario has {len(s.agents)}"
+        )
+    bad = next((a for a in s.agents if not 1 <= a.id < PLANNER_SYSID), None)
+    if bad is not None:
+        raise FcswarmError(
+            f"agents ({bad.name}): id {bad.id} cannot be a MAVLink system id (1..{PLANNER_SYSID - 1}), "
+            "which a distributed run needs"
+        )
     ms = s.bodies.dt * 1000
     if ms < 1 or abs(ms - round(ms)) > 1e-9:
         raise FcswarmError(
             f"bodies.dt: a distributed run needs a whole number of milliseconds, got {s.bodies.dt} s"
-        )
-    if s.bodies.position_noise > 0 or s.bodies.velocity_noise > 0:
-        raise FcswarmError(
-            "bodies.*_noise: the world process does not add measurement noise yet; set them to 0"
         )
 
 
@@ -425,9 +514,15 @@ def _fault_record(
     event: dict[str, Any], gone_at: dict[str, float], back_at: dict[str, float]
 ) -> dict[str, Any]:
     """An injected fault with how long the swarm took to see the process go (liveliness) and, after a
-    restart, to see it back."""
+    restart, to see it back. A departure counts as the fault's detection only while the fault lasts: a
+    freeze shorter than the lease is never seen, and the process's normal end after it is no detection."""
     seen = gone_at.get(event["process"])
-    detected = None if seen is None or seen < event["wall"] else seen - event["wall"]
+    until = math.inf
+    if event["kind"] == "freeze" and "resumed_after" in event:  # the lease may expire just after a thaw
+        until = event["wall"] + event["resumed_after"] + bus.LEASE_MS / 1000.0
+    if "restarted_wall" in event:
+        until = min(until, event["restarted_wall"])
+    detected = None if seen is None or not event["wall"] <= seen <= until else seen - event["wall"]
     record = {**event, "detected_after": detected}
     restarted = event.get("restarted_wall")
     if restarted is not None:
@@ -453,11 +548,41 @@ def _percentiles(values: list[float]) -> dict[str, float] | None:
     return {"p50": float(p50), "p99": float(p99), "max": float(np.max(values)), "n": len(values)}
 
 
-def _by_tick(entries: list[dict[str, Any]], ticks: int) -> list[dict[str, Any]]:
+def _by_tick(
+    entries: list[dict[str, Any]],
+    ticks: int,
+    need: dict[str, int] | None = None,
+    last_tick: int | None = None,
+) -> list[dict[str, Any]]:
     """Records indexed by tick 0..ticks-1 (on the wall clock a process may skip ticks, and answers its
     first only once every input has arrived): a missing tick takes the last record before it, leading
-    ones the first record. Empty if there is no record at all."""
-    by_k = {int(e["k"]): e for e in entries}
+    ones the first record. Empty if there is no usable record at all.
+
+    Usable: a whole tick number ``k`` >= 0 (at most ``last_tick``) and, for each field of ``need``, a
+    3-vector of numbers (``need[field]`` 0) or a list of that many 3-vectors. Anything else (a summary,
+    an event, junk from a torn or corrupted file) is skipped."""
+
+    def vector(x: object) -> bool:
+        return (
+            isinstance(x, list)
+            and len(x) == 3
+            and all(isinstance(c, int | float) and not isinstance(c, bool) for c in x)
+        )
+
+    def fits(x: object, rows: int) -> bool:
+        if rows == 0:
+            return vector(x)
+        return isinstance(x, list) and len(x) == rows and all(vector(r) for r in x)
+
+    by_k: dict[int, dict[str, Any]] = {}
+    for e in entries:
+        k = e.get("k")
+        if not isinstance(k, int) or isinstance(k, bool) or k < 0:
+            continue
+        if last_tick is not None and k > last_tick:
+            continue
+        if all(fits(e.get(field), rows) for field, rows in (need or {}).items()):
+            by_k[k] = e
     if not by_k:
         return []
     out: list[dict[str, Any]] = []
@@ -476,17 +601,21 @@ def _wait_all(children: dict[str, subprocess.Popen[bytes]], grace: float) -> Non
 
 
 def _stop_all(children: dict[str, subprocess.Popen[bytes]]) -> None:
-    """SIGTERM whatever still runs, then SIGKILL what does not stop within the grace period."""
+    """SIGTERM whatever still runs, then SIGKILL what does not stop within the grace period, or at once
+    if the wait is interrupted (a second Ctrl-C: the interruption goes on once every child is gone)."""
     for c in children.values():
         if c.poll() is None:
             c.send_signal(signal.SIGTERM)
     deadline = time.monotonic() + STOP_GRACE
-    for c in children.values():
-        try:
-            c.wait(max(0.1, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            c.kill()
-            c.wait()
+    try:
+        for c in children.values():
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                c.wait(max(0.1, deadline - time.monotonic()))
+    finally:
+        for c in children.values():
+            if c.poll() is None:
+                c.kill()
+                c.wait()
 
 
 def assemble(
@@ -503,9 +632,15 @@ def assemble(
         p: read_records(folder / "records" / f"{p}.msgpack") for p in processes if p not in (LAUNCHER, ROUTER)
     }
     served = served or worlds(s)
-    # a body server that ended early keeps its last record (as any process does, _by_tick)
-    ticks = max(max((int(r["k"]) + 1 for r in records[w] if "k" in r), default=0) for w in served)
-    bodies = {w: _by_tick([r for r in records[w] if "k" in r], ticks) for w in served}
+    last = round(s.run.duration / s.bodies.dt)  # the last tick a process records
+    # a body server that ended early keeps its last record (as any process does, _by_tick); a record
+    # without the fields used here (junk, a torn file) is skipped
+    full = {
+        w: _by_tick(records.get(w, []), last + 1, {f: len(names) for f in ("p", "v", "u")}, last)
+        for w, names in served.items()
+    }
+    ticks = max((int(rs[-1]["k"]) + 1 for rs in full.values() if rs), default=0)
+    bodies = {w: rs[:ticks] for w, rs in full.items()}
     n = len(s.agents)
     column = {name: (w, j) for w, names in served.items() for j, name in enumerate(names)}
 
@@ -517,9 +652,9 @@ def assemble(
             out[:, i] = np.array([r[field][j] for r in bodies[w][:ticks]]).reshape(ticks, 3)
         return out
 
-    planner = _by_tick([r for r in records[PLANNER] if "k" in r], ticks)
+    planner = _by_tick(records.get(PLANNER, []), ticks, {"p_v": 0, "v_v": 0, "scale": 0})
     agents = {
-        a.name: _by_tick([r for r in records[AGENT.format(a.name)] if "k" in r], ticks) for a in s.agents
+        a.name: _by_tick(records.get(AGENT.format(a.name), []), ticks, {"xi": 0, "zeta": 0}) for a in s.agents
     }
     ticks = min([ticks, len(planner), *(len(v) for v in agents.values())])
     xi = np.zeros((ticks, n, 3))
@@ -528,10 +663,39 @@ def assemble(
         for k in range(ticks):
             xi[k, i] = agents[a.name][k]["xi"]
             zeta[k, i] = agents[a.name][k]["zeta"]
+
+    def plain(value: object) -> bool:
+        """Whether ``value`` is JSON data (str keys; no bytes or msgpack extension types); no recursion."""
+        stack = [value]
+        while stack:
+            v = stack.pop()
+            if isinstance(v, dict):
+                if not all(isinstance(key, str) for key in v):
+                    return False
+                stack.extend(v.values())
+            elif isinstance(v, list):
+                stack.extend(v)
+            elif not (v is None or isinstance(v, bool | int | float | str)):
+                return False
+        return True
+
+    def audit(r: dict[str, Any]) -> bool:
+        """Whether ``r`` is a usable receive audit (what links.json and the metrics read of it)."""
+        counts = [r.get(f, 0) for f in ("missed_ticks", "bytes_received")]
+        whole = all(isinstance(c, int) and not isinstance(c, bool) for c in counts)
+        return r.get("summary") is True and whole and isinstance(r.get("events", []), list) and plain(r)
+
     summaries: dict[str, dict[str, Any]] = {
-        p: next((r for r in reversed(rs) if r.get("summary")), {}) for p, rs in records.items()
+        p: next((r for r in reversed(rs) if audit(r)), {}) for p, rs in records.items()
     }
-    events = summaries[PLANNER].get("events", [])
+    events = [
+        e
+        for e in summaries.get(PLANNER, {}).get("events", [])
+        if isinstance(e, dict)
+        and isinstance(e.get("t"), int | float)
+        and not isinstance(e.get("t"), bool)
+        and isinstance(e.get("mode"), str)
+    ]
     tr = Trajectory(
         names=tuple(a.name for a in s.agents),
         is_leader=tuple(a.role == "leader" for a in s.agents),

@@ -15,7 +15,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
-import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -27,12 +26,58 @@ from fcswarm import hardware as hardware_section
 from fcswarm import schema
 from fcswarm.errors import ScenarioError
 from fcswarm.schema import Vec3
+from fcswarm.tomlio import MAX_TEXT_BYTES, check_nesting, one_line, parse_document, read_text
 
 SCHEMA_VERSION = 1
 MAX_AGENT_ID = 65535
 """Agent ids are positive 16-bit numbers; the wire maps them onto MAVLink (system, component) ids."""
 VIRTUAL_LEADER = "V"
 """The name of the virtual leader, node N+1 of the graph."""
+
+# Input limits: a scenario is untrusted input (a file, ``--set``, or a late joiner's download). Each
+# limit below is checked at load with a one-line error naming the field; the file-level limits (size,
+# nesting) are in :mod:`fcswarm.tomlio`, the magnitude of every number in :mod:`fcswarm.schema`.
+MAX_AGENTS = 1024
+"""The most agents a loaded scenario may have, counted before anything is built from them. ``fcswarm
+check`` (and every run, through :func:`fcswarm.topology.analyse`) factorises the dense Laplacian blocks,
+O(N³): about 0.2 s at 1024 agents, 1.3 s at 2048 and tens of seconds at 4096. The generated swarms of
+``fcswarm bench`` (up to 4096 agents, :mod:`fcswarm.generate`) are built in-process and not loaded, so
+they are not limited by this."""
+MAX_LAUNCH_AGENTS = 128
+"""The most agents ``fcswarm launch`` runs, one process each with its own Zenoh session on this machine
+(:func:`fcswarm.launch.check_distributable`): twice the 64 agent processes of ``fcswarm bench --wall``.
+Their ids must also be MAVLink system ids, 1..250."""
+MAX_DURATION = 3600.0
+"""The longest mission [s] (``run.duration``), and the longest any window, timeout or memory in a
+scenario may be (``controller.T``, ``planner.rearm_T``/``map_expiry``/``stall_time``, ``links.*``,
+``hardware.*`` durations): an hour, many times a Crazyflie's flight time (about 7 min) and the shipped
+missions (at most 60 s). It keeps a run finite and every timer far from what ``time.sleep`` and threading
+timeouts (and MAVLink's uint32 milliseconds) can hold."""
+MIN_DT = 1e-4
+"""The shortest control tick [s] (``bodies.dt``): 10 kHz, ten times the Crazyflie's on-board attitude
+loop (a distributed run needs whole milliseconds anyway)."""
+MAX_TICKS = 1_000_000
+"""The most control ticks (``run.duration / bodies.dt``) in a run: the reference runner keeps every tick
+in memory and the processes record each one. An hour at 3.6 ms; the shipped missions have at most 6000."""
+MAX_AGENT_TICKS = 10_000_000
+"""The most agents × ticks in a loaded scenario: the reference runner records 15 float64 per agent and
+tick (p, v, u, ξ, ζ), so a ``simulate`` trajectory stays under 1.2 GB (paper-sim: 10 agents × 2001 ticks;
+1024 agents fit 97 s at dt = 0.01)."""
+MIN_RATE = 0.01
+"""The slowest rate [Hz] a scenario may set (``sensors.rate``, ``links.health_rate``): one sample per
+100 s; below it the period (1/rate) grows without bound and a tiny rate times dt underflows to zero."""
+MAX_RATE = 1000.0
+"""The fastest rate [Hz] a scenario may set (``sensors.rate``, ``links.health_rate``,
+``hardware.setpoint_rate``): 1 kHz, the Crazyflie's fastest log and control loops; beyond it a process
+spins publishing."""
+MAX_SENSOR_RANGE = 650.0
+"""The longest beam range [m] (``sensors.range``): MAVLink DISTANCE_SENSOR carries ranges as uint16
+centimetres, with max + 1 cm meaning "nothing in range" (655.34 m at most); a multi-ranger reads 4 m."""
+MIN_MAP_CELL = 1e-3
+"""The finest obstacle-map cell [m] (``planner.map_cell``): 1 mm; positions are divided by it."""
+MAX_OBSTACLES = 256
+"""The most obstacle boxes: validation compares every pair (O(K²)) and checks every start against every
+box, and each sensor sample casts every beam against every box. The shipped scenarios have at most 8."""
 
 Role = Literal["leader", "follower"]
 Law = Literal["benchmark", "paper", "paper-printed", "prescribed"]
@@ -105,6 +150,9 @@ class Edge:
                 raise ScenarioError(f"{path}: edge weight {weight_text!r} is not a number") from None
         if not math.isfinite(weight) or weight <= 0:
             raise ScenarioError(f"{path}: edge {src} -> {dst} needs a finite weight > 0, got {weight}")
+        if weight > schema.MAX_MAGNITUDE:
+            most, got = schema.show_number(schema.MAX_MAGNITUDE), schema.show_number(weight)
+            raise ScenarioError(f"{path}: edge {src} -> {dst} needs a weight of at most {most}, got {got}")
         return cls(src, dst, weight, arrow == "<->")
 
     def to_toml(self) -> str:
@@ -125,7 +173,7 @@ class Controller:
     """The outer-loop law of every agent (Sec. III-B/C) and its limits.
 
     ``law``: ``benchmark`` (eq. 15, constant ``kp``, ``kv``); ``paper`` (eq. 23 with μ = (T/(T−t))^h, i.e.
-    gain ``alpha + beta*h/(T−t)``, the reading of ``research/theory.md`` §2.1); ``paper-printed`` (eq. 23 with
+    gain ``alpha + beta*h/(T−t)``, the reading of ``docs/theory.md`` §2.1); ``paper-printed`` (eq. 23 with
     eq. 20 exactly as printed, μ = ((T−t)/T)^h, which diverges); ``prescribed`` (k1 = c1/(T−t)²,
     k2 = c2/(T−t), reaches zero error at T). After the window ``T`` every fixed-time law switches to the
     constant gains ``kp_after``, ``kv_after``. ``k1_max``/``k2_max`` clip the gains (default: k2 ≤ 0.5/dt,
@@ -211,7 +259,7 @@ class Goal:
 
 @dataclass(frozen=True)
 class PlannerConfig:
-    """Algorithms 1 and 2 (Sec. III-D) with fcswarm's readings of their gaps (``research/theory.md`` §4).
+    """Algorithms 1 and 2 (Sec. III-D) with fcswarm's readings of their gaps (``docs/planner.md``).
 
     ``k_a`` [1/s], ``d_goal`` [m]: eqs. (30)–(31); cruise speed k_a·d_goal. ``k_b`` [m³/s], ``Q`` [m]:
     eqs. (33)–(34). ``r_s`` [m]: the safe radius of Assumption 2 (scaled by max(s)); ``Q`` must exceed it.
@@ -384,28 +432,33 @@ def locate(ref: str) -> Path:
 
 
 def load(ref: str, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
-    """Read, override (``KEY=VALUE`` strings as for ``--set``), validate and resolve a scenario."""
-    path = locate(ref)
+    """Read, override (``KEY=VALUE`` strings as for ``--set``), validate and resolve a scenario.
+
+    Every scenario a process uses comes through here (a file, ``--set``, the run folder's copy, a late
+    joiner's download), so every input limit applies to all of them."""
     try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ScenarioError(f"{path}: cannot read scenario: {exc.strerror or exc}") from None
-    except UnicodeDecodeError:
-        raise ScenarioError(f"{path}: cannot read scenario: not UTF-8 text") from None
-    return loads(text, overrides, source=path.name)
+        path = locate(ref)
+        text = read_text(path, "scenario")
+    except ScenarioError as exc:
+        raise ScenarioError(one_line(str(exc))) from None
+    return loads(text, overrides, source=one_line(path.name))
 
 
 def loads(text: str, overrides: list[str] | tuple[str, ...] = (), source: str = "scenario") -> Scenario:
     """Like :func:`load`, from TOML text."""
+    data = parse_document(text, source)
     try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
-    try:
+        if sum(len(item) for item in overrides) > MAX_TEXT_BYTES:
+            raise ScenarioError(
+                f"--set: the overrides are longer than the limit of {MAX_TEXT_BYTES} characters"
+            )
         apply_overrides(data, overrides)
+        check_nesting(data, "--set")
         return resolve(parse(data))
     except ScenarioError as exc:
-        raise ScenarioError(f"{source}: {exc}{_misplaced_key_hint(str(exc))}") from None
+        raise ScenarioError(one_line(f"{source}: {exc}{_misplaced_key_hint(str(exc))}")) from None
+    except RecursionError:  # pragma: no cover - the nesting limits above leave nothing this deep
+        raise ScenarioError(f"{source}: nested too deeply") from None
 
 
 def _misplaced_key_hint(message: str) -> str:
@@ -423,10 +476,22 @@ def parse(data: dict[str, Any]) -> Scenario:
         raise ScenarioError(f"schema: missing required key (this fcswarm reads schema = {SCHEMA_VERSION})")
     if data["schema"] != SCHEMA_VERSION:
         raise ScenarioError(
-            f"schema: this fcswarm reads schema = {SCHEMA_VERSION}, the file has {data['schema']!r}"
+            f"schema: this fcswarm reads schema = {SCHEMA_VERSION}, "
+            f"the file has {schema._show(data['schema'])}"
         )
+    for key, limit in (("agents", MAX_AGENTS), ("obstacles", MAX_OBSTACLES)):  # before building them
+        entries = data.get(key)
+        if isinstance(entries, list) and len(entries) > limit:
+            raise ScenarioError(f"{key}: {len(entries)} entries, more than the limit of {limit}")
     scenario = schema.build(Scenario, data)
     validate(scenario)
+    work = len(scenario.agents) * (round(scenario.run.duration / scenario.bodies.dt) + 1)
+    if work > MAX_AGENT_TICKS:
+        raise ScenarioError(
+            f"run.duration: {len(scenario.agents)} agents x {work // len(scenario.agents)} ticks is "
+            f"{work} agent-ticks, more than the limit of {MAX_AGENT_TICKS}; shorten run.duration or raise "
+            "bodies.dt"
+        )
     return scenario
 
 
@@ -440,7 +505,7 @@ def apply_overrides(data: dict[str, Any], overrides: list[str] | tuple[str, ...]
         key, sep, raw = item.partition("=")
         key = key.strip()
         if not sep or not key:
-            raise ScenarioError(f"--set {item!r}: expected KEY=VALUE, e.g. controller.T=7")
+            raise ScenarioError(f"--set {schema._show(item)}: expected KEY=VALUE, e.g. controller.T=7")
         parts = key.split(".")
         node: Any = data
         for depth, part in enumerate(parts[:-1]):
@@ -456,21 +521,33 @@ def apply_overrides(data: dict[str, Any], overrides: list[str] | tuple[str, ...]
                 raise ScenarioError(f"--set {key}: {here} is a value, not a table")
         if not isinstance(node, dict):
             raise ScenarioError(f"--set {key}: {'.'.join(parts[:-1])} is not a table")
-        node[parts[-1]] = parse_value(raw.strip())
+        try:
+            node[parts[-1]] = parse_value(raw.strip())
+        except ScenarioError as exc:
+            raise ScenarioError(f"--set {key}: {exc}") from None
 
 
 def validate(s: Scenario) -> None:
     """Checks that need more than one field's type. Raises ScenarioError naming the entry."""
     c, b = s.controller, s.bodies
     _positive("run.duration", s.run.duration)
+    _within("run.duration", s.run.duration, 0.0, MAX_DURATION, "s")
     _positive("bodies.dt", b.dt)
+    _within("bodies.dt", b.dt, MIN_DT, MAX_DURATION, "s", closed=True)
     if b.dt > s.run.duration:
         raise ScenarioError(f"bodies.dt: the tick {b.dt} s is longer than run.duration {s.run.duration} s")
+    ticks = s.run.duration / b.dt
+    if ticks > MAX_TICKS:
+        raise ScenarioError(
+            f"bodies.dt: run.duration / bodies.dt is {ticks:.0f} ticks, more than the limit of {MAX_TICKS}; "
+            "raise bodies.dt or shorten run.duration"
+        )
     for name in ("acceleration_lag", "position_noise", "velocity_noise"):
         if getattr(b, name) < 0:
             raise ScenarioError(f"bodies.{name}: must be >= 0, got {getattr(b, name)}")
     for name in ("T", "beta", "h", "kp", "kv", "c1", "kp_after", "kv_after", "u_max", "v_max"):
         _positive(f"controller.{name}", getattr(c, name))
+    _within("controller.T", c.T, 0.0, MAX_DURATION, "s")
     if c.alpha < 0:
         raise ScenarioError(f"controller.alpha: must be >= 0, got {c.alpha}")
     if c.c2 <= -1:
@@ -518,6 +595,7 @@ def validate(s: Scenario) -> None:
     _validate_world(s)
     if s.hardware is not None:
         hardware_section.validate(s.hardware, list(names))
+        _validate_hardware_bounds(s.hardware)
 
     seen: dict[tuple[str, str], int] = {}
     for k, e in enumerate(s.edges):
@@ -557,6 +635,11 @@ def _validate_world(s: Scenario) -> None:
         _positive(f"planner.{name}", getattr(pc, name))
     _positive("planner.margin", pc.margin, allow_zero=True)
     _positive("planner.arrive_tolerance", pc.arrive_tolerance)
+    for name in ("rearm_T", "map_expiry", "stall_time"):
+        _within(f"planner.{name}", getattr(pc, name), 0.0, MAX_DURATION, "s")
+    _within("planner.map_cell", pc.map_cell, MIN_MAP_CELL, schema.MAX_MAGNITUDE, "m", closed=True)
+    if len(s.obstacles) > MAX_OBSTACLES:
+        raise ScenarioError(f"obstacles: {len(s.obstacles)} entries, more than the limit of {MAX_OBSTACLES}")
     if not 0 < pc.s_min <= 1:
         raise ScenarioError(f"planner.s_min: must be in (0, 1], got {pc.s_min}")
     if pc.r_s >= pc.Q:
@@ -574,6 +657,9 @@ def _validate_world(s: Scenario) -> None:
     _positive("links.stale_after", s.links.stale_after)
     _positive("links.planner_timeout", s.links.planner_timeout)
     _positive("links.health_rate", s.links.health_rate)
+    _within("links.health_rate", s.links.health_rate, MIN_RATE, MAX_RATE, "Hz", closed=True)
+    for name in ("stale_after", "planner_timeout", "lost_after"):
+        _within(f"links.{name}", getattr(s.links, name), 0.0, MAX_DURATION, "s")
     if s.links.lost_after <= s.links.stale_after:
         raise ScenarioError(
             f"links.lost_after: must be longer than links.stale_after ({s.links.stale_after} s), "
@@ -590,7 +676,9 @@ def _validate_world(s: Scenario) -> None:
         if outside:
             raise ScenarioError(f"safety.geofence_min: agent {outside[0]} starts outside the geofence")
     _positive("sensors.range", s.sensors.range)
+    _within("sensors.range", s.sensors.range, 0.0, MAX_SENSOR_RANGE, "m")
     _positive("sensors.rate", s.sensors.rate)
+    _within("sensors.rate", s.sensors.rate, MIN_RATE, MAX_RATE, "Hz", closed=True)
     _positive("sensors.noise", s.sensors.noise, allow_zero=True)
     if len(set(s.sensors.beams)) != len(s.sensors.beams):
         raise ScenarioError("sensors.beams: a beam is listed twice")
@@ -671,3 +759,26 @@ def _positive(path: str, value: float, allow_zero: bool = False) -> None:
     if value < 0 or (value == 0 and not allow_zero):
         bound = ">= 0" if allow_zero else "> 0"
         raise ScenarioError(f"{path}: must be {bound}, got {value}")
+
+
+def _within(path: str, value: float, low: float, high: float, unit: str, closed: bool = False) -> None:
+    """``value`` must lie in (low, high] (``closed``: [low, high]); the error names the range."""
+    if not (low <= value if closed else low < value) or not value <= high:
+        bracket = "[" if closed else "("
+        low_text, high_text, got = (schema.show_number(x) for x in (low, high, value))
+        raise ScenarioError(f"{path}: must be in {bracket}{low_text}, {high_text}] {unit}, got {got}")
+
+
+def _validate_hardware_bounds(hw: hardware_section.Hardware) -> None:
+    """Upper bounds on the ``[hardware]`` durations and rates, which the bridge sleeps and waits on."""
+    for name in (
+        "takeoff_duration",
+        "goto_duration",
+        "land_duration",
+        "connect_timeout",
+        "agent_timeout",
+        "agent_land_after",
+        "lost_after",
+    ):
+        _within(f"hardware.{name}", getattr(hw, name), 0.0, MAX_DURATION, "s")
+    _within("hardware.setpoint_rate", hw.setpoint_rate, 0.0, MAX_RATE, "Hz")

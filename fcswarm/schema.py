@@ -7,13 +7,16 @@ always rejected, ±inf only where the field's metadata says ``allow_inf``), ``in
 these. A class may take over its own parsing with a ``from_toml(value, path)`` classmethod.
 
 Errors are :class:`~fcswarm.errors.ScenarioError` with the dotted path of the entry, e.g.
-``controller.T: expected a number, got 'abc'``.
+``controller.T: expected a number, got 'abc'``. Every number is bounded: finite floats by
+:data:`MAX_MAGNITUDE`, integers by :data:`MAX_INT`; fields that size work or set a timer have tighter,
+per-field ranges (:func:`fcswarm.scenario.validate`, :func:`fcswarm.faults.load_faults`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import difflib
+import json
 import math
 import types
 import typing
@@ -25,6 +28,16 @@ Vec3 = tuple[float, float, float]
 """A 3-vector in the world frame (ENU, z up), SI units."""
 
 T = TypeVar("T")
+
+MAX_MAGNITUDE = 1e9
+"""The largest magnitude of any finite number in a scenario or fault file. Scenarios are in SI units
+(metres, seconds, gains in 1/s and 1/s²), where nothing real comes near it (a billion metres); beyond it,
+products such as gain × error, a square or position / map cell overflow to inf and then NaN in the
+middle of a run instead of failing at load."""
+
+MAX_INT = 2**63 - 1
+"""Integers are TOML's signed 64-bit range (``tomllib`` reads longer ones; numpy seeds and MAVLink ids
+would not take them)."""
 
 
 def build(cls: type[T], data: object, path: str = "") -> T:
@@ -100,6 +113,10 @@ def convert(tp: Any, value: object, path: str, meta: dict[str, Any] | None = Non
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ScenarioError(f"{path}: expected a whole number, got {_show(value)}")
+        if not -MAX_INT - 1 <= value <= MAX_INT:
+            raise ScenarioError(
+                f"{path}: must be a 64-bit whole number, got one of {len(str(abs(value)))} digits"
+            )
         return value
     if tp is str:
         if not isinstance(value, str):
@@ -111,11 +128,18 @@ def convert(tp: Any, value: object, path: str, meta: dict[str, Any] | None = Non
 def _number(value: object, path: str, meta: dict[str, Any]) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ScenarioError(f"{path}: expected a number, got {_show(value)}")
-    number = float(value)
+    bounds = f"must be between -{show_number(MAX_MAGNITUDE)} and {show_number(MAX_MAGNITUDE)}"
+    try:
+        number = float(value)
+    except OverflowError:  # an integer beyond the range of a float
+        raise ScenarioError(f"{path}: {bounds}, got an integer of {len(str(abs(value)))} digits") from None
     if math.isnan(number):
         raise ScenarioError(f"{path}: must be a finite number, got nan")
-    if math.isinf(number) and not meta.get("allow_inf", False):
-        raise ScenarioError(f"{path}: must be a finite number, got {number}")
+    if math.isinf(number):
+        if not meta.get("allow_inf", False):
+            raise ScenarioError(f"{path}: must be a finite number, got {number}")
+    elif abs(number) > MAX_MAGNITUDE:
+        raise ScenarioError(f"{path}: {bounds}, got {_show(value)}")
     return number
 
 
@@ -135,8 +159,16 @@ def to_plain(obj: object) -> Any:
     return obj
 
 
+def show_number(x: float) -> str:
+    """A number for a message, short: ``1e9``, ``0.0001``, ``3600``."""
+    return f"{x:g}".replace("e+0", "e").replace("e+", "e").replace("e-0", "e-")
+
+
 def _join(path: str, key: object) -> str:
-    return f"{path}.{key}" if path else str(key)
+    text = str(key)
+    if not text or not text.replace("_", "").replace("-", "").isalnum() or not text.isascii():
+        text = json.dumps(text)  # a quoted key, written so that the message stays on one line
+    return f"{path}.{text}" if path else text
 
 
 def _show(value: object) -> str:

@@ -11,7 +11,7 @@ V's row is zero. Partitioned as in eq. (2)::
          [0,    0,    0   ]]
 
 Lemma 1 reads −L_ll⁻¹ L_lv = 1. The followers' containment targets are p_F* = (W ⊗ I₃) p_L with
-W = −L_ff⁻¹ L_fl ≥ 0 and W 1 = 1 (``research/theory.md`` §3.3).
+W = −L_ff⁻¹ L_fl ≥ 0 and W 1 = 1 (``docs/theory.md`` §3.3).
 """
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ from functools import cached_property
 import numpy as np
 import scipy.sparse as sp
 
-from fcswarm.errors import TopologyError
-from fcswarm.scenario import VIRTUAL_LEADER, Scenario
+from fcswarm.errors import ScenarioError, TopologyError
+from fcswarm.scenario import MAX_AGENTS, VIRTUAL_LEADER, Scenario
 
 
 @dataclass(frozen=True, eq=False)
@@ -185,7 +185,16 @@ class Analysis:
 
 def analyse(s: Scenario, tol: float = 1e-9) -> Analysis:
     """Check Assumption 1, the non-singularity of L_ll and L_ff, Lemma 1, W ≥ 0 with unit row sums and
-    the spacing of the formation targets. Raises :class:`TopologyError` listing every violation."""
+    the spacing of the formation targets. Raises :class:`TopologyError` listing every violation.
+
+    Cheap checks come first: the number of agents (a :class:`~fcswarm.errors.ScenarioError` beyond
+    :data:`~fcswarm.scenario.MAX_AGENTS`, whoever built the scenario), then Assumption 1 (graph searches,
+    O(N + E)); only a graph that passes both reaches the dense O(N³) condition numbers and solves."""
+    if len(s.agents) > MAX_AGENTS:
+        raise ScenarioError(
+            f"agents: {len(s.agents)} agents, more than the {MAX_AGENTS} whose graph can be checked "
+            "(dense O(N^3) factorisations)"
+        )
     topo = Topology.from_scenario(s)
     violations = assumption1_violations(topo)
     if violations:
@@ -193,8 +202,9 @@ def analyse(s: Scenario, tol: float = 1e-9) -> Analysis:
     part = topo.partition()
     problems: list[str] = []
     for block, label in ((part.L_ll, "L_ll"), (part.L_ff, "L_ff")):
-        if block.size and np.linalg.cond(block) > 1e12:
-            problems.append(f"{label} is singular (condition number {np.linalg.cond(block):.3g})")
+        cond = np.linalg.cond(block) if block.size else 1.0
+        if not cond <= 1e12:  # NaN too
+            problems.append(f"{label} is singular (condition number {cond:.3g})")
     if problems:
         raise TopologyError(problems)
     lemma1 = -np.linalg.solve(part.L_ll, part.L_lv)

@@ -49,8 +49,8 @@ def test_distributed_runs_refuse_what_they_cannot_carry(fcswarm, tmp_path):
         "whole number of milliseconds",
     )
     _one_line(
-        fcswarm("launch", "paper-sim", "--set", "bodies.position_noise=0.01", "--out", str(tmp_path / "b")),
-        "does not add measurement noise",
+        fcswarm("launch", "paper-sim", "--set", "agents.L1.id=300", "--out", str(tmp_path / "b")),
+        "cannot be a MAVLink system id",
     )
 
 
