@@ -2,7 +2,7 @@
 # fcswarm's developer entry point. Needs only python3 (3.11+); creates ./.venv on first use.
 #
 #   ./dev.sh run     set up, then run the main job: experiment1 as separate processes (writes runs/...)
-#   ./dev.sh test    set up, then lint (ruff), format check, type check (mypy on fcswarm/) and pytest
+#   ./dev.sh test    set up, then lint (ruff), format check, type check (mypy, strict, on every package) and pytest
 #   ./dev.sh bench   set up, then print the reference runner's throughput table
 #
 # FCSWARM_VENV=DIR chooses another virtual environment folder.

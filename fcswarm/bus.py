@@ -1,6 +1,6 @@
 """Zenoh sessions for fcswarm processes, and the mailbox their callbacks fill.
 
-Profiles (DESIGN §4):
+Profiles (docs/design.md §4):
 
 ``mesh``    every process is a peer listening on its own loopback endpoint, with multicast and gossip
             scouting off; it dials only the processes it shares a link with (a graph edge, a leader and

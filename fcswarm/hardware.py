@@ -11,7 +11,7 @@ them (rates, take-off and landing, watchdogs, arm checks, what to do when a vehi
 Each ``bridge`` group is one ``fcswarm hwbridge`` process (by default one per Crazyradio).
 URIs are cflib's: ``radio://DONGLE/CHANNEL/RATE/ADDRESS`` (a Crazyradio), ``udp://HOST:PORT`` (an
 emulated Crazyflie or a SITL firmware), ``usb://N``. The Crazyflies that share a dongle share its
-packet budget (research/crazyflie.md §5: about 500 packets per second each way).
+packet budget (docs/crazyflie.md §5: about 500 packets per second each way).
 """
 
 from __future__ import annotations
@@ -68,7 +68,7 @@ class Hardware:
     and peaking above u_i between 1 and 5 Hz). Eqs. (15)/(23) feed the neighbours' accelerations
     forward with weights that sum to one, so the leaders' cycles echo that peak: with ``"estimate"``
     experiment1 through the emulated Crazyflies grew a vertical oscillation of the whole team to 0.6 m
-    and counted 2 contacts (README, Hardware).
+    and counted 2 contacts (docs/crazyflie.md §3.4).
     """
 
     vehicles: tuple[Crazyflie, ...] = ()

@@ -26,6 +26,12 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+from fcswarm.hardware import bridge_groups
+
+if TYPE_CHECKING:
+    from fcswarm.scenario import Scenario
 
 _SWARM = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
@@ -116,3 +122,27 @@ WORLD = "world"
 LAUNCHER = "launcher"
 """The operator's process: ``fcswarm launch`` (and ``status``/``estop``, which log in as it)."""
 ROUTER = "router"
+
+PLANNER_SYSID = 251
+"""MAVLink system id of the planner (agents use their scenario ids, 1..250)."""
+WORLD_SYSID = 252
+"""MAVLink system id of every body server: the world, or each hardware bridge in its place."""
+LAUNCHER_SYSID = 253
+"""MAVLink system id of the operator: the launcher, ``fcswarm status`` and ``fcswarm estop``."""
+
+
+def is_world(process: str) -> bool:
+    """Whether a process name is a body server (the world, or one of several bridges, ``world-<group>``)."""
+    return process == WORLD or process.startswith(f"{WORLD}-")
+
+
+def worlds(s: Scenario, bodies: str = "sim") -> dict[str, tuple[str, ...]]:
+    """The processes that serve the agents' bodies, each with the agents it serves: simworld's one
+    ``world``; for Crazyflies (``bodies`` cfemu or hardware) one bridge per group of the ``[hardware]``
+    section (:func:`fcswarm.hardware.bridge_groups`), named ``world-<group>`` when there are several."""
+    names = tuple(a.name for a in s.agents)
+    groups = bridge_groups(s.hardware) if bodies != "sim" and s.hardware is not None else {}
+    if len(groups) <= 1:
+        return {WORLD: names}
+    # each bridge's agents in the scenario's order: the order its records list their bodies in
+    return {f"{WORLD}-{g}": tuple(n for n in names if n in agents) for g, agents in groups.items()}

@@ -24,8 +24,8 @@ from fcswarm import bus
 from fcswarm.credentials import load as load_credentials
 from fcswarm.errors import FcswarmError
 from fcswarm.health import format_tables, valid_table
-from fcswarm.keys import Keys
-from fcswarm.mesh import LAUNCHER, LAUNCHER_SYSID, ROUTER, read_plan
+from fcswarm.keys import LAUNCHER, LAUNCHER_SYSID, ROUTER, Keys
+from fcswarm.mesh import read_plan
 from fcswarm.wire import ESTOP_REASONS, Encoder, load_key
 
 

@@ -7,7 +7,7 @@ so every value crosses the wire rounded to float32 (:func:`quantise`); ranges tr
 (DISTANCE_SENSOR).
 
 :class:`Encoder` stamps frames with the process's system id and keeps one sequence counter per published
-key (pymavlink's ``pack()`` does not advance it; research/mavlink.md §1.2). :class:`Decoder` never raises:
+key (pymavlink's ``pack()`` does not advance it; docs/wire.md §1.2). :class:`Decoder` never raises:
 a frame that does not decode, has the wrong message type for its key or carries non-finite values is
 dropped and counted, and gaps in a key's sequence numbers are counted as lost frames.
 
@@ -41,6 +41,7 @@ import numpy as np
 
 from fcswarm.dialect import fcswarm_v20 as mav
 from fcswarm.errors import FcswarmError
+from fcswarm.scenario import BEAM_DIRECTIONS
 
 KEY_ENV = "FCSWARM_SWARM_KEY"
 """Environment variable that may hold the swarm key (64 hex digits)."""
@@ -112,18 +113,26 @@ def _now_10us() -> int:
     return int((time.time() - _EPOCH_2015) * 1e5)
 
 
-BEAMS = ("front", "back", "left", "right", "up", "down")
-"""Beam order of FCSWARM_LEADER_REPORT.ranges."""
+BEAMS: tuple[str, ...] = tuple(BEAM_DIRECTIONS)
+"""Beam order of FCSWARM_LEADER_REPORT.ranges: the scenario's beams (:data:`fcswarm.scenario.Beam`)."""
 ORIENTATION = {"front": 0, "right": 2, "back": 4, "left": 6, "up": 24, "down": 25}
 """DISTANCE_SENSOR orientation per beam (MAV_SENSOR_ORIENTATION as ArduPilot and PX4 use it; the text
-of common.xml swaps left and right, research/mavlink.md §3.1)."""
+of common.xml swaps left and right, docs/wire.md §3.1)."""
 _BEAM_OF = {v: k for k, v in ORIENTATION.items()}
 COMPONENT = mav.MAV_COMP_ID_ONBOARD_COMPUTER
 ACCEL_ONLY = 3135
 """SET_POSITION_TARGET_LOCAL_NED type_mask: use the acceleration, ignore position, velocity, yaw."""
 
-MODES = ("constant", "seek", "avoid", "escape", "choke-stop", "shrink", "pass", "restore", "arrived")
-"""FCSWARM_PLANNER_MODE values, in enum order."""
+UNKNOWN_ERROR = 1e6
+"""The formation error a leader reports before it has computed one (tick 0) [m]."""
+
+MODES: tuple[str, ...] = tuple(
+    entry.name.removeprefix("FCSWARM_MODE_").lower().replace("_", "-")
+    for value, entry in sorted(mav.enums["FCSWARM_PLANNER_MODE"].items())
+    if not entry.name.endswith("_ENUM_END")
+)
+"""The planner's modes, defined once by the dialect's FCSWARM_PLANNER_MODE enum (in its order):
+``constant`` (a virtual leader at constant velocity, no planner) and the planner's modes."""
 
 
 def enu_to_ned(v: Any) -> tuple[float, float, float]:
@@ -289,8 +298,10 @@ class Encoder:
         return self._pack(key, msg)
 
     def scale(self, key: str, t: float, tick: int, s: Any, rate: Any, mode: str) -> bytes:
+        if mode not in MODES:
+            raise ValueError(f"planner mode {mode!r} is not one of {', '.join(MODES)}")
         msg = mav.MAVLink_fcswarm_scale_message(
-            usec(t), tick, list(_swap(s)), list(_swap(rate)), MODES.index(mode) if mode in MODES else 0
+            usec(t), tick, list(_swap(s)), list(_swap(rate)), MODES.index(mode)
         )
         return self._pack(key, msg)
 

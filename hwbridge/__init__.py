@@ -1,5 +1,5 @@
 """The hardware role: a bridge that stands in for simworld on the same keys, driving Crazyflies through
-cflib (DESIGN §10).
+cflib (docs/design.md §10).
 
 * :mod:`hwbridge.convert` — log values in the firmware's units → fcswarm's SI world frame (pure);
 * :mod:`hwbridge.reference` — u_i → the full-state setpoint's references (pure);

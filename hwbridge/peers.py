@@ -1,4 +1,4 @@
-"""The other bridges of a run with several Crazyradios (one bridge each, :func:`fcswarm.mesh.worlds`).
+"""The other bridges of a run with several Crazyradios (one bridge each, :func:`fcswarm.keys.worlds`).
 
 Each bridge says on its ``<bridge>/ready`` key (msgpack, sealed with the swarm key and the swarm's key
 prefix when the run signs) ``ready``: when its vehicles stood at their starts; ``done``: its mission

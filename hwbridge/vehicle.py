@@ -2,7 +2,7 @@
 commands the mission sends (high-level take-off/go-to/land, full-state setpoints, emergency stop).
 
 cflib's ``SyncCrazyflie.open_link`` waits without a timeout and blocks forever on a silent peer
-(research/crazyflie.md §1.1), so this uses the asynchronous ``Crazyflie.open_link`` and waits for
+(docs/crazyflie.md §1.1), so this uses the asynchronous ``Crazyflie.open_link`` and waits for
 ``fully_connected`` on its own event, with the scenario's ``hardware.connect_timeout``.
 """
 

@@ -1,7 +1,7 @@
 """The motion planner of Sec. III-D: Algorithm 2 (choke points), then Algorithm 1 (goal seeking and group
 obstacle avoidance), driving the virtual leader from the leaders' range readings only.
 
-fcswarm's readings of the paper's gaps (``research/theory.md`` §4, DESIGN §8):
+fcswarm's readings of the paper's gaps (``docs/planner.md``, docs/design.md §8):
 
 - ρ of eq. (37) is the signed xy-angle from the goal direction to the obstacle direction (the direction
   of ∇U_b, which points at the obstacles), counter-clockwise positive.
@@ -45,8 +45,6 @@ from planner.virtual_leader import LeaderReport, Reference
 BEAMS = BEAM_DIRECTIONS
 
 LATERAL_BEAMS = {0: ("front", "back"), 1: ("left", "right"), 2: ("up", "down")}
-
-MODES = ("seek", "avoid", "escape", "choke-stop", "shrink", "pass", "restore", "arrived")
 
 
 def detections(report: LeaderReport) -> tuple[np.ndarray, np.ndarray]:

@@ -41,8 +41,8 @@ def repulsive_potential(p: np.ndarray, points: np.ndarray, k_b: float, Q: float)
 
 def repulsive_gradients(p: np.ndarray, points: np.ndarray, k_b: float, Q: float) -> np.ndarray:
     """∇U_b of eq. (34) for each obstacle point (n, 3): f k_b ∇D / D², f = 1/Q* − 1/D, ∇D = (p − p_o)/D;
-    zero beyond Q*. f < 0 inside Q*, so ∇U_b points at the obstacle and −∇U_b pushes away (theory.md §4.1).
-    """
+    zero beyond Q*. f < 0 inside Q*, so ∇U_b points at the obstacle and −∇U_b pushes away
+    (docs/theory.md §4.1)."""
     diff = np.asarray(p, float) - np.asarray(points, float).reshape(-1, 3)
     D = np.linalg.norm(diff, axis=1, keepdims=True)
     near = (D <= Q) & (D > 1e-9)

@@ -26,10 +26,6 @@ class Reference:
         return self.p + self.v * dt + 0.5 * self.a * dt * dt, self.v + self.a * dt, self.a
 
 
-UNKNOWN_ERROR = 1e6
-"""The formation error a leader reports before it has computed one (tick 0) [m]."""
-
-
 @dataclass(frozen=True)
 class LeaderReport:
     """What a leader tells the planner each sensor sample: where it is, what its beams read (metres, or

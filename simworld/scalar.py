@@ -1,7 +1,7 @@
 """The one-dimensional closed loop every agent obeys: ξ̈ = −k1(t) ξ − k2(t) ξ̇ (eqs. 18, 24).
 
 With exact acceleration feed-forward each ξ_i of the swarm follows this scalar ODE, whatever the graph
-(``research/theory.md`` §3.4), so the swarm's fixed-time claims reduce to it. This module integrates it
+(``docs/theory.md`` §3.4), so the swarm's fixed-time claims reduce to it. This module integrates it
 to high accuracy (stiff Radau, pieces that shrink toward the window's end T) as the reference that tests
 and the Fig. 4 comparison hold the swarm simulations against.
 """

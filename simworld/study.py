@@ -1,9 +1,9 @@
 """The Fig. 4 reproduction: one scenario flown with several laws, side by side.
 
-For each law the reference runner writes a full run folder; the study adds ``comparison.md`` (the table
-the README carries), ``comparison.json`` and ``fig4_comparison.png``. Each row also gives the 1-D loop's
-prediction |ξ(T)| from ξ(0) = 1 at rest (:mod:`simworld.scalar`), which with exact acceleration
-feed-forward every agent's error follows.
+For each law the reference runner writes a full run folder; the study adds ``comparison.md`` (the
+table docs/theory.md §5 carries), ``comparison.json`` and ``fig4_comparison.png``. Each row also gives
+the 1-D loop's prediction |ξ(T)| from ξ(0) = 1 at rest (:mod:`simworld.scalar`), which with exact
+acceleration feed-forward every agent's error follows.
 """
 
 from __future__ import annotations

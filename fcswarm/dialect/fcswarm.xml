@@ -1,6 +1,6 @@
 <?xml version="1.0"?>
 <!-- fcswarm's MAVLink 2 dialect: what common.xml lacks for distributed formation-containment control.
-     Ids 61400-61409 lie in the unallocated private range 60100-65535 (research/mavlink.md sec. 3.2).
+     Ids 61400-61409 lie in the unallocated private range 60100-65535 (docs/wire.md §3.2).
      All positions, velocities and accelerations are in the local NED frame (converted at the codec). -->
 <mavlink>
   <include>common.xml</include>

@@ -1,5 +1,5 @@
 """An emulated Crazyflie 2.1 that speaks CRTP over UDP, so that the real cflib (``udp://`` driver) can
-connect to it and fly it like a vehicle (research/crazyflie.md §2).
+connect to it and fly it like a vehicle (docs/crazyflie.md §2).
 
 Layers, from the wire inwards:
 

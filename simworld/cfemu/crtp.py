@@ -1,4 +1,4 @@
-"""CRTP as cflib 0.1.34 and the Crazyflie firmware frame it (research/crazyflie.md §2). Pure functions.
+"""CRTP as cflib 0.1.34 and the Crazyflie firmware frame it (docs/crazyflie.md §2). Pure functions.
 
 A datagram is one CRTP packet: byte 0 the header ``port << 4 | link bits | channel`` (the link bits 3–2
 are ignored on receive), then 0–30 bytes of payload.

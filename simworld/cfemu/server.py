@@ -23,7 +23,7 @@ from dataclasses import replace
 import numpy as np
 
 from fcswarm.errors import FcswarmError
-from fcswarm.scenario import Beam, Scenario
+from fcswarm.scenario import BEAM_DIRECTIONS, Beam, Scenario
 from simworld.cfemu import crtp
 from simworld.cfemu.firmware import INVALID_RANGE, Firmware
 from simworld.sensors import MultiRanger
@@ -32,7 +32,7 @@ from simworld.world import World
 log = logging.getLogger(__name__)
 
 DEFAULT_BASE_PORT = 19850
-RANGER_BEAMS: tuple[Beam, ...] = ("front", "back", "left", "right", "up", "down")
+RANGER_BEAMS: tuple[Beam, ...] = tuple(BEAM_DIRECTIONS)  # type: ignore[arg-type]
 RANGER_MAX = 4.0
 """VL53L1x range [m]; beyond it the deck reports an invalid reading."""
 

@@ -1,5 +1,5 @@
 """The log and parameter tables of contents of the emulated Crazyflie (a subset of a real firmware
-build: what the bridge and cflib's helpers use; names, types and units of research/crazyflie.md §1.4–1.5).
+build: what the bridge and cflib's helpers use; names, types and units of docs/crazyflie.md §1.4–1.5).
 
 Entries are answered in the V2 form (protocol ≥ 4): ``[cmd, id u16, type, group\\0, name\\0]``, no
 padding, no "extended" flag. The CRC is a CRC32 of the table's content, so a cached TOC is reused only

@@ -3,7 +3,7 @@ processes with one fault injected, and a pass criterion. Every row prints one li
 
     MATRIX | scenario | fault | goal | collisions | max error after recovery | detection | verdict
 
-and the session's terminal summary collects them into the table the README quotes. Reproduce with
+and the session's terminal summary collects them into the table docs/runtime.md §4.4 quotes. Reproduce with
 ``./dev.sh test tests/faults/test_matrix.py -s``.
 
 experiment1 runs its whole mission (given 75 s) unless the row says otherwise; paper-sim is shortened to 16 s
@@ -31,16 +31,16 @@ from fcswarm.node import read_records
 from fcswarm.scenario import load
 from fcswarm.topology import Topology
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.matrix]
 
 EXP1 = ["bodies.dt=0.02", "run.duration=75"]
 """experiment1 at 50 Hz: its nine processes then take about 0.6 of a core, so two rows run at once. 75 s
 instead of the scenario's 60: on the wall clock the planner's escape around the obstacle sometimes
 chatters (one CI run: V wandered for 14 s in front of it and reached the goal after the 60 s), and the
-matrix asks whether the faults are survived, not how fast the obstacle is passed (README)."""
+matrix asks whether the faults are survived, not how fast the obstacle is passed (docs/runtime.md §4.4)."""
 PAPER = ["run.duration=16", "controller.T=2.5", "controller.law=prescribed", "bodies.dt=0.04"]
-"""paper-sim's 18 processes at 25 Hz: at 50 Hz they need about all of a 2-core machine (README,
-Performance), and a row must not fail because the machine is busy."""
+"""paper-sim's 18 processes at 25 Hz: at 50 Hz they need about all of a 2-core machine (docs/runtime.md §5.3),
+and a row must not fail because the machine is busy."""
 MATRIX: list[str] = []
 """The rows printed so far (the terminal summary of tests/conftest.py shows them)."""
 
@@ -287,7 +287,7 @@ ROWS = [
     Row("experiment1", "5 % loss everywhere", _loss(0.05), _lossy(0.05, True)),
     Row("experiment1", "20 % loss everywhere", _loss(0.2), _lossy(0.2, True)),
     # half of every link's samples lost: the team still reaches the goal and re-converges, but two CI runs
-    # in five touched a choke wall (clearance 0.043 m, under the 0.05 m body radius): reported (README)
+    # in five touched a choke wall (clearance 0.043 m, under the 0.05 m body radius): reported (docs/runtime.md §4.4)
     Row("experiment1", "50 % loss everywhere", _loss(0.5), _lossy(0.5, False, contacts=True)),
     Row("experiment1", "50 ms delay, 10 ms jitter", DELAY, _delayed),
     Row("experiment1", "F1 killed at 10 s, restarted at 12 s", _kill("F1", 10, 12), _killed_and_back),
@@ -313,7 +313,7 @@ ROWS = [
         "paper-sim", "50 % loss everywhere", _loss(0.5), _lossy(0.5, False), recovered_from=12, max_error=None
     ),
     # 16 agents at 25 Hz under 50 ms of delay do not re-converge within the 16 s (about 0.4 m is left on
-    # an idle machine): the row asks for no collision and reports the error (README, fault matrix)
+    # an idle machine): the row asks for no collision and reports the error (docs/runtime.md §4.4)
     Row("paper-sim", "50 ms delay, 10 ms jitter", DELAY, _delayed, recovered_from=12, max_error=None),
     Row(
         "paper-sim",

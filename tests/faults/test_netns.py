@@ -29,6 +29,7 @@ def test_a_cut_needs_namespaces(tmp_path, fcswarm):
 
 
 @pytest.mark.slow
+@pytest.mark.netns
 @pytest.mark.skipif(WHY is not None, reason=f"no network namespaces here: {WHY}")
 def test_cutting_the_real_link_between_two_namespaces_degrades_exactly_its_ends(tmp_path):
     faults = tmp_path / "faults.toml"

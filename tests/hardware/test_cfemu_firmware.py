@@ -191,7 +191,7 @@ def _acceleration_gain(axis: int, hz: float, lag: float) -> float:
 def test_the_estimators_acceleration_peaks_above_the_command_in_the_bridges_loop():
     """Why the bridge publishes the command it integrated as a_i (hardware.acceleration = "reference"):
     eqs. (15)/(23) feed the neighbours' accelerations forward with weights summing to one, so a gain
-    above 1 here is echoed around the leaders' cycles (README, Hardware)."""
+    above 1 here is echoed around the leaders' cycles (docs/crazyflie.md §3.4)."""
     gains = {
         (axis, lag): max(_acceleration_gain(axis, hz, lag) for hz in (1, 2, 3, 5))
         for axis in (0, 2)

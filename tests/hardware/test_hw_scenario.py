@@ -11,9 +11,9 @@ import pytest
 from fcswarm.errors import ScenarioError
 from fcswarm.hardware import bridge_groups, budget_warnings, packet_rates, radio_of, validate
 from fcswarm.hwlaunch import prepare
-from fcswarm.keys import WORLD
+from fcswarm.keys import WORLD, worlds
 from fcswarm.launch import assemble
-from fcswarm.mesh import command, make_plan, worlds
+from fcswarm.mesh import command, make_plan
 from fcswarm.node import Records
 from fcswarm.scenario import load, loads, to_toml
 from tests.hardware.conftest import with_uris

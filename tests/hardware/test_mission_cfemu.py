@@ -39,7 +39,7 @@ def test_cfemu_bodies_point_every_agent_at_its_own_emulated_port():
 
 @pytest.mark.slow
 def test_experiment1_with_emulated_crazyflies_completes_the_mission(tmp_path):
-    """The same mission, clearances and hull as simworld's (README, Hardware). It was flaky (1 contact in
+    """The same mission, clearances and hull as simworld's (docs/crazyflie.md §3.4). It was flaky (1 contact in
     about half the runs, a vertical oscillation of the whole team) while the bridge published the
     estimator's acceleration; it publishes the reference's (``Hardware.acceleration``)."""
     from fcswarm.launch import launch

@@ -47,7 +47,7 @@ def test_distributed_experiment1_equals_the_reference_tick_for_tick(experiment1_
     assert distributed.p.shape == reference.p.shape
     gap = float(np.abs(distributed.p - reference.p).max())
     print(f"experiment1: max position difference distributed vs reference = {gap:.3g} m")
-    assert gap <= 1e-9  # README: 1.2e-15 m
+    assert gap <= 1e-9  # docs/runtime.md §5.3: 1.2e-15 m
     assert np.abs(distributed.u - reference.u).max() <= 1e-9
     assert np.abs(distributed.xi - reference.xi).max() <= 1e-9
     assert [e["mode"] for e in distributed.events] == [e["mode"] for e in reference.events]

@@ -1,5 +1,5 @@
 """Closed-loop runs of paper-sim (Sec. IV): every agent obeys the scalar loop; the laws' claims hold or
-fail as research/theory.md says."""
+fail as docs/theory.md says."""
 
 from __future__ import annotations
 
@@ -30,7 +30,7 @@ pytestmark = pytest.mark.slow
     ],
 )
 def test_solve_mode_every_agent_follows_the_scalar_transition(overrides):
-    """theory.md §3.4: with exact feed-forward ξ_i(T) = Φ(T, 0) (ξ_i(0), ζ_i(0)) per axis, any graph."""
+    """docs/theory.md §3.4: with exact feed-forward ξ_i(T) = Φ(T, 0) (ξ_i(0), ζ_i(0)) per axis, any graph."""
     s = load("paper-sim", overrides)
     s = load("paper-sim", [*overrides, f"run.duration={s.controller.T}"])
     tr = simulate(s)

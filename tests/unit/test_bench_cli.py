@@ -1,4 +1,4 @@
-"""The benchmark command prints a table (its figures are for the README, not asserted as speeds)."""
+"""The benchmark command prints a table (its figures are for docs/results.md, not asserted as speeds)."""
 
 from __future__ import annotations
 

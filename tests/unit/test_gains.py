@@ -1,4 +1,4 @@
-"""The laws' gains and the 1-D closed loop, pinned to research/theory.md §2 (continuous time)."""
+"""The laws' gains and the 1-D closed loop, pinned to docs/theory.md §2 (continuous time)."""
 
 from __future__ import annotations
 
@@ -100,7 +100,7 @@ def _zoh_spectral_radius(k1: float, k2: float, dt: float) -> float:
 
 @pytest.mark.parametrize("dt", [0.002, 0.01, 0.02])
 def test_default_clips_keep_the_sampled_loop_stable(dt):
-    """theory.md §2.7: a sampled loop goes unstable near k·dt ≈ 2; the default clips stay well inside."""
+    """docs/theory.md §2.7: a sampled loop goes unstable near k·dt ≈ 2; the default clips stay well inside."""
     k1_max, k2_max = default_clips(dt)
     assert k2_max * dt == pytest.approx(0.5)
     assert _zoh_spectral_radius(k1_max, k2_max, dt) < 1.0

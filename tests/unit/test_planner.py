@@ -184,7 +184,7 @@ def test_roles_never_import_the_world_or_the_hardware(package):
 def test_a_level_beam_pushes_the_virtual_leader_only_sideways_whatever_the_leaders_height(exp1):
     """A leader 0.3 m above V sees a wall 0.5 m to its left: V is pushed right, not down. Taken at the
     leader's height, the point would push V down, the team following V would stay above it, and the push
-    would grow (a whole team driven to the floor through the bridge, README Hardware)."""
+    would grow (a whole team driven to the floor through the bridge, docs/planner.md §1.3)."""
     planner = Planner(exp1)
     p0 = planner.reference.p.copy()
     above = p0 + np.array([0.0, 0.0, 0.3])

@@ -58,7 +58,7 @@ def test_local_protocol_equals_vectorised_on_random_inputs(s, seed, k1, k2):
 @settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(assumption1_graphs(), st.integers(0, 2**32 - 1))
 def test_solved_commands_are_a_fixed_point_of_the_local_law(s, seed):
-    """theory.md §3.4: with v̇_j = u_j of the same instant, every agent's eq. (23) holds at once."""
+    """docs/theory.md §3.4: with v̇_j = u_j of the same instant, every agent's eq. (23) holds at once."""
     topo = Topology.from_scenario(s)
     rng = np.random.default_rng(seed)
     n = topo.n

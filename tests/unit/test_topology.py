@@ -78,7 +78,7 @@ def test_paper_sim_partition_W_and_targets(paper_sim):
     result = analyse(paper_sim)
     assert result.partition.L_ll.shape == (8, 8) and result.partition.L_fl.shape == (8, 8)
     assert not result.partition.L_lf.any() and not result.partition.L_fv.any()
-    # F_k <- 2 L_k + 1 L_opp(k): target h_k / 3, an inner cube 1/3 m across (theory.md §3.3)
+    # F_k <- 2 L_k + 1 L_opp(k): target h_k / 3, an inner cube 1/3 m across (docs/theory.md §3.3)
     h = np.array([a.offset for a in paper_sim.leaders])
     np.testing.assert_allclose(result.follower_targets, h / 3, atol=1e-12)
     assert result.min_target_spacing == pytest.approx(1 / 3)
