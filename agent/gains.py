@@ -2,21 +2,21 @@
 variant. Pure functions of time, no I/O.
 
 Every law here reduces, per agent and per axis, to the error dynamics ξ̈ = −k1(t) ξ − k2(t) ξ̇
-(eqs. 18, 24; ``research/theory.md`` §3.4). The laws differ only in (k1, k2):
+(eqs. 18, 24; ``docs/theory.md`` §3.4). The laws differ only in (k1, k2):
 
 ``benchmark``  Theorem 1, eq. (15): k1 = kp, k2 = kv, for all t.
 ``paper``      Theorem 2, eq. (23): k1 = k2 = α + β μ̇/μ with the blow-up function μ = (T/(T−t))^h,
                so μ̇/μ = h/(T−t). Eq. (20) prints μ = ((T−t)/T)^h; that sign makes the gain negative
-               (theory.md §2.1), so fcswarm reads eq. (20) as its reciprocal. Even so the error at T
+               (docs/theory.md §2.1), so fcswarm reads eq. (20) as its reciprocal. Even so the error at T
                is not zero: 0.73 % of ξ(0) remains with α = 0.05, β = 0.4, h = 5, T = 20 s (§2.2-2.3),
                because the proof step (26) does not hold.
 ``paper-printed``  eq. (23) with eq. (20) exactly as printed: k = α − βh/(T−t) < 0. Kept only to show
                that it diverges.
-``prescribed`` fcswarm's variant (theory.md §2.6): k1 = c1/(T−t)², k2 = c2/(T−t). From rest the error
+``prescribed`` fcswarm's variant (docs/theory.md §2.6): k1 = c1/(T−t)², k2 = c2/(T−t). From rest the error
                is ξ0 [4(s/T)³ − 3(s/T)⁴], s = T−t, for c1 = 12, c2 = 6: zero, with zero velocity and zero
                command, at t = T.
 
-For t ≥ T the fixed-time laws switch to constant gains (kp_after, kv_after) (theory.md §2.7). A window
+For t ≥ T the fixed-time laws switch to constant gains (kp_after, kv_after) (docs/theory.md §2.7). A window
 can be re-armed at a later time t0 (a formation-scale change): the law then restarts at t − t0, and
 while re-armed the gains never fall below the constant ones. Gains are clipped at (k1_max, k2_max) so a
 loop sampled every dt stays stable; ``paper`` and ``paper-printed`` keep k1 = k2 and clip their one
@@ -35,9 +35,24 @@ from fcswarm.scenario import Controller
 _TINY = 1e-12
 
 
+SCALE_JUMP = 1e-3
+"""A change of the scaling vector s larger than its announced rate explains, by more than this (per
+axis, in units of s), is a jump (:func:`scale_jumped`). A smaller residue moves a leader's offset by at
+most 1e-3·|h| (under a millimetre for the shipped formations), which the law absorbs as an error."""
+
+
+def scale_jumped(previous: Any, scale: Any, rate: Any, gap: float) -> bool:
+    """Whether s went from ``previous`` to ``scale`` over ``gap`` seconds by a jump rather than smoothly
+    at its announced rate ṡ (``rate``, the planner's ds/dt of the step that reached ``scale``). A smooth
+    change is what the offset-rate feed-forward δ̂̇ of eqs. (3)-(6) is for, and the fixed-time law stays the
+    law through it; only a jump (the leaders' offsets step) re-arms the window (docs/theory.md §2.7)."""
+    step = [float(s) - float(p) - float(r) * gap for p, s, r in zip(previous, scale, rate, strict=True)]
+    return max(abs(x) for x in step) > SCALE_JUMP
+
+
 def default_clips(dt: float) -> tuple[float, float]:
     """(k1_max, k2_max) for a loop sampled every ``dt`` seconds: k2·dt ≤ 0.5 and k1 ≤ k2²/4
-    (theory.md §2.7; a zero-order-hold loop goes unstable near k·dt ≈ 2)."""
+    (docs/theory.md §2.7; a zero-order-hold loop goes unstable near k·dt ≈ 2)."""
     k2_max = 0.5 / dt
     return k2_max**2 / 4.0, k2_max
 
@@ -46,7 +61,7 @@ def delay_clip(k1: float, k2: float, dt: float, latency: float) -> tuple[float, 
     """The clip of :func:`default_clips` for a loop whose neighbour information is also ``latency``
     seconds old (measured by the agent: the age of the samples it used): k2·(dt + latency) ≤ 0.5 and
     k1 ≤ k2²/4. With 50 ms of link delay the prescribed law's gains near T otherwise destabilise the
-    coupled loop (fault matrix, README)."""
+    coupled loop (the fault matrix, docs/runtime.md §4.4)."""
     if latency <= 0:
         return k1, k2
     k2_cap = 0.5 / (dt + latency)

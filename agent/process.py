@@ -1,4 +1,4 @@
-"""The agent process: one UAV's outer loop, hearing only its in-neighbours (Sec. III, DESIGN §3).
+"""The agent process: one UAV's outer loop, hearing only its in-neighbours (Sec. III, docs/design.md §3).
 
 Each tick k of the lockstep clock:
 
@@ -10,29 +10,31 @@ Each tick k of the lockstep clock:
    accelerations of tick k (their bodies' measured accelerations: one sample late, Remark 2) and sends
    u_i to its body.
 
-The window of the fixed-time law re-arms, for a leader, whenever s changes (its offsets jump). A follower
-has no offsets and does not re-arm for s. Any agent re-arms its own window when it joins late (a restart)
-or its body samples resume after a gap of more than LATE_JOIN (a freeze, or a stalled machine): it has
-then fallen behind and converges again within the window. The agent cannot tell a simulated body from a
-Crazyflie.
+The window of the fixed-time law re-arms, for a leader, when s jumps (its offsets step); a smooth change
+of s, at the rate the planner announces, is fed forward through ds/dt and the law stays the law. A
+follower has no offsets and does not re-arm for s. Any agent re-arms its own window when it joins late
+(a restart) or its body samples resume after a gap of more than LATE_JOIN (a freeze, or a stalled
+machine): it has then fallen behind and converges again within the window. The agent cannot tell a
+simulated body from a Crazyflie.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from agent.gains import GainSchedule, delay_clip
+from agent.gains import GainSchedule, delay_clip, scale_jumped
 from agent.protocol import fence_command, limit_command, local_command, local_errors
 from fcswarm import health
-from fcswarm.keys import AGENT, PLANNER
+from fcswarm.keys import AGENT, PLANNER, PLANNER_SYSID, WORLD_SYSID
 from fcswarm.node import Node
 from fcswarm.scenario import VIRTUAL_LEADER
 from fcswarm.topology import Topology
-from planner.virtual_leader import UNKNOWN_ERROR
+from fcswarm.wire import UNKNOWN_ERROR
 
 TIMEOUT = 30.0
 """How long a lockstep tick may wait for its inputs [s] before the agent gives up."""
@@ -43,185 +45,334 @@ LATE_JOIN = 1.0
 body samples resume after a gap this long (a frozen process) is back: either re-arms its own window."""
 
 
+@dataclass(frozen=True)
+class Wiring:
+    """What an agent knows before its first tick: its place in the graph, its gains and its keys."""
+
+    name: str
+    leader: bool
+    names: list[str]
+    """Its in-neighbours, the virtual leader among them when it anchors this agent."""
+    weights: np.ndarray
+    offsets: dict[str, np.ndarray]
+    schedule: GainSchedule
+    sensing: bool
+    """A leader of a mission with a goal: it reports its beam readings to the planner."""
+    beams: int
+    sensor_every: int
+    body: str
+    range: str
+    state: str
+    report: str
+    command: str
+    neighbours: dict[str, str]
+    """The state key of each in-neighbour agent."""
+    reference: str | None
+    scale: str | None
+
+    @classmethod
+    def of(cls, node: Node, name: str) -> Wiring:
+        s, keys = node.scenario, node.keys
+        topo = Topology.from_scenario(s)
+        me = topo.names.index(name)
+        leader = s.agents[me].role == "leader"
+        neighbours = topo.in_neighbours(me)
+        names = [topo.name(j) for j, _ in neighbours]
+        offsets = {a.name: np.array(a.offset if a.offset is not None else (0.0, 0.0, 0.0)) for a in s.agents}
+        offsets[VIRTUAL_LEADER] = np.zeros(3)
+        return cls(
+            name=name,
+            leader=leader,
+            names=names,
+            weights=np.array([w for _, w in neighbours]),
+            offsets=offsets,
+            schedule=GainSchedule.from_controller(s.controller, s.bodies.dt, s.planner.rearm_T),
+            sensing=leader and s.goal is not None,
+            beams=len(s.sensors.beams),
+            sensor_every=max(1, round(1.0 / (s.sensors.rate * s.bodies.dt))),
+            body=keys.body_state(name),
+            range=keys.body_range(name),
+            state=keys.agent_state(name),
+            report=keys.leader_report(name),
+            command=keys.agent_command(name),
+            neighbours={n: keys.agent_state(n) for n in names if n != VIRTUAL_LEADER},
+            reference=keys.reference if VIRTUAL_LEADER in names else None,
+            scale=keys.scale if leader else None,
+        )
+
+    @property
+    def sources(self) -> dict[str, tuple[str, str]]:
+        """Each input's (key, publishing process), for the link table."""
+        out = {n: (key, AGENT.format(n)) for n, key in self.neighbours.items()}
+        if self.reference is not None:
+            out[VIRTUAL_LEADER] = (self.reference, PLANNER)
+        return out
+
+
+@dataclass
+class Inputs:
+    """What one tick's law uses: the body's sample, the in-neighbours' states, V's reference and s
+    (``None`` for what has not arrived, on the wall clock)."""
+
+    body: Any
+    states: dict[str, Any]
+    reference: Any
+    scale: Any
+
+
 def run(node: Node, name: str) -> int:
-    s = node.scenario
-    c = s.controller
-    dt = s.bodies.dt
-    keys = node.keys
-    topo = Topology.from_scenario(s)
-    me = topo.names.index(name)
-    agent = s.agents[me]
-    leader = agent.role == "leader"
-    neighbours = topo.in_neighbours(me)
-    names = [topo.name(j) for j, _ in neighbours]
-    weights = np.array([w for _, w in neighbours])
-    hears_v = VIRTUAL_LEADER in names
-    offsets = {a.name: np.array(a.offset if a.offset is not None else (0.0, 0.0, 0.0)) for a in s.agents}
-    offsets[VIRTUAL_LEADER] = np.zeros(3)
-    schedule = GainSchedule.from_controller(c, dt, s.planner.rearm_T)
-    fence = s.safety.geofence_min, s.safety.geofence_max
+    return Agent(node, name).run()
 
-    def fenced(u: np.ndarray, body: Any, mode: str) -> tuple[np.ndarray, str]:
-        """Safety limits in every mode: the geofence, then the bounds on |u| and |v|."""
-        u, acted = fence_command(u, body.p, body.v, *fence, c.kp_after, c.kv_after)
-        mode = "geofence" if acted else mode
-        return limit_command(u, body.v, dt, c.u_max, c.v_max), mode
 
-    sensing = leader and s.goal is not None
-    beams = len(s.sensors.beams)
-    sensor_every = max(1, round(1.0 / (s.sensors.rate * dt)))
+class Agent:
+    """One agent's loop. Each tick is the same sequence of named steps: :meth:`_body` → :meth:`_share`
+    → :meth:`_inputs` → :meth:`_rearm` → :meth:`_degraded` → :meth:`_law` (or :meth:`_held`) →
+    :meth:`_limits` → :meth:`_send`."""
 
-    body_key, range_key = keys.body_state(name), keys.body_range(name)
-    node.subscribe(body_key, "body_state")
-    if sensing:
-        node.subscribe(range_key, "body_range", multi=True)
-    nb_keys = {n: keys.agent_state(n) for n in names if n != VIRTUAL_LEADER}
-    for n, key in nb_keys.items():
-        node.subscribe(key, "agent_state", source=n)
-    if hears_v:
-        node.subscribe(keys.reference, "reference", source=VIRTUAL_LEADER)
-    if leader:
-        node.subscribe(keys.scale, "scale")
-    node.announce()
+    def __init__(self, node: Node, name: str) -> None:
+        self.node = node
+        self.s = node.scenario
+        self.dt = self.s.bodies.dt
+        self.wall = node.options.clock == "wall"
+        self.w = Wiring.of(node, name)
+        # across ticks
+        self.t0, self.rearmed = 0.0, False  # the fixed-time window: its start, and whether re-armed
+        self.scale = np.ones(3)
+        self.scale_t = 0.0  # the tick at which s was last followed
+        self.last_error = UNKNOWN_ERROR
+        self.started = False  # wall clock: every input heard at least once
+        self.hold: np.ndarray | None = None  # where the agent hovers while no in-neighbour is live
+        self.latency = 0.0  # the age of the neighbour samples used, smoothed over LATENCY_TAU
+        self.alarms = Alarms(node, self.s.safety.min_separation)
 
-    sources = {n: (key, AGENT.format(n)) for n, key in nb_keys.items()}
-    if hears_v:
-        sources[VIRTUAL_LEADER] = (keys.reference, PLANNER)
-    node.watch_heartbeats({process for _, process in sources.values()})
-    alarms = Alarms(node, s.safety.min_separation)
+    def _subscribe(self) -> None:
+        node, w = self.node, self.w
+        node.subscribe(w.body, "body_state", sender=WORLD_SYSID)  # the world, or the body's bridge
+        if w.sensing:
+            node.subscribe(w.range, "body_range", multi=True, sender=WORLD_SYSID)
+        for n, key in w.neighbours.items():
+            node.subscribe(key, "agent_state", source=n)
+        if w.reference is not None:
+            node.subscribe(w.reference, "reference", source=VIRTUAL_LEADER)
+        if w.scale is not None:
+            node.subscribe(w.scale, "scale", sender=PLANNER_SYSID)
 
-    def publish_health(t: float, mode: str) -> None:
-        if node.health_due():
-            record = health.table(name, t, mode, node.link_rows(sources, t), alarms.active())
-            node.publish_record(keys.agent_health(name), record)
-            node.records.write({"health": record})
-
-    ticks = round(s.run.duration / dt)
-    wall = node.options.clock == "wall"
-    t0, rearmed = 0.0, False
-    scale = np.ones(3)
-    last_error = UNKNOWN_ERROR
-    box, latest = node.mail.by_tick, node.mail.latest
-    k = -1
-    started = False  # every input heard at least once (wall clock)
-    hold: np.ndarray | None = None  # where the agent hovers while no in-neighbour is live
-    latency = 0.0  # the age of the neighbour samples used, smoothed over LATENCY_TAU
-    while k < ticks:
-        if wall:  # answer the newest body sample, whatever came before it
-            if not _next_body_sample(node, body_key, k, lambda mode, k=k: publish_health(k * dt, mode)):
+    def run(self) -> int:
+        node, dt = self.node, self.dt
+        self._subscribe()
+        node.announce()
+        node.watch_heartbeats({process for _, process in self.w.sources.values()})
+        ticks = round(self.s.run.duration / dt)
+        k = -1
+        while k < ticks:
+            following = self._next_tick(k)
+            if following is None:
                 return _stopped(node, k)
-            previous = k
-            with node.mail.cond:
-                k = node.mail.tick_of(latest[body_key].t)
-            if started and (k - previous) * dt > LATE_JOIN:  # back after a freeze: re-arm its own window
-                t0, rearmed = k * dt, True
-                node.log.warning(
-                    "t = %.2f s: back after %.2f s; the fixed-time window re-arms", t0, (k - previous) * dt
-                )
-        else:
-            k += 1
-        t = k * dt
-        sensor_tick = sensing and k % sensor_every == 0
-        if not wall and not node.wait(
-            lambda k=k, st=sensor_tick: (
-                k in box[body_key] and (not st or len(box[range_key].get(k, [])) >= beams)
-            ),
+            k, t = following, following * dt
+            sample = self._body(k)
+            if sample is None:  # lockstep: the body's sample did not arrive
+                return _stopped(node, k)
+            self._share(k, *sample)
+            got = self._inputs(k, sample[0])
+            if got is None:  # lockstep: the in-neighbours' inputs did not arrive
+                return _stopped(node, k)
+            if not self._ready(t, got):
+                continue  # the body holds its last command
+            rate = self._rearm(t, got)
+            live, planner_lost = self._degraded(t, got)
+            if not live or planner_lost:  # hover where it is (docs/runtime.md §4.2)
+                u, mode = self._held(t, got.body, "planner-lost" if planner_lost else "hold")
+                record = {"k": k, "xi": [0.0] * 3, "zeta": [0.0] * 3, "age": []}
+            else:
+                self.hold = None
+                xi, zeta, u, mode, ages = self._law(t, got, live, rate)
+                u, mode = self._limits(u, got.body, mode)
+                self.last_error = float(np.linalg.norm(xi))
+                record = {"k": k, "xi": xi.tolist(), "zeta": zeta.tolist(), "age": ages}
+            self._send(t, u, {**record, "u": u.tolist(), "mode": mode}, mode)
+            if k % 100 == 0:
+                node.mail.forget_before(k - 2)
+        node.records.write(node.summary())
+        return 0
+
+    # -- the steps of a tick ---------------------------------------------------------------------------
+
+    def _next_tick(self, previous: int) -> int | None:
+        """Lockstep: the next tick. Wall clock: the tick of the newest body sample, whatever came before
+        it; a body back after a freeze re-arms the agent's own window. ``None`` on stop or timeout."""
+        if not self.wall:
+            return previous + 1
+        node, dt = self.node, self.dt
+        if not _next_body_sample(node, self.w.body, previous, lambda mode: self._health(previous * dt, mode)):
+            return None
+        with node.mail.cond:
+            k = node.mail.tick_of(node.mail.latest[self.w.body].t)
+        if self.started and (k - previous) * dt > LATE_JOIN:
+            self.t0, self.rearmed = k * dt, True
+            node.log.warning(
+                "t = %.2f s: back after %.2f s; the fixed-time window re-arms", self.t0, (k - previous) * dt
+            )
+        return k
+
+    def _body(self, k: int) -> tuple[Any, dict[str, float | None] | None] | None:
+        """The body's sample of tick k and, at sensor ticks, its beam readings (lockstep: waited for;
+        ``None`` if they did not arrive)."""
+        node, w = self.node, self.w
+        box = node.mail.by_tick
+        sensor_tick = w.sensing and k % w.sensor_every == 0
+        if not self.wall and not node.wait(
+            lambda: k in box[w.body] and (not sensor_tick or len(box[w.range].get(k, [])) >= w.beams),
             TIMEOUT,
         ):
-            return _stopped(node, k)
+            return None
         with node.mail.cond:
-            body = box[body_key][k]
-            sample = box[range_key].get(k, []) if sensor_tick else []
-            readings = {r.beam: r.distance for r in sample} if sensor_tick and len(sample) >= beams else None
-        state_key = keys.agent_state(name)
-        node.publish(state_key, node.encoder.state(state_key, t, body.p, body.v, body.a))
-        if leader:
-            report_key = keys.leader_report(name)
-            node.publish(report_key, node.encoder.report(report_key, t, k, body.p, readings, last_error))
-        got = _inputs(
-            node, k, wall, nb_keys, keys.reference if hears_v else None, keys.scale if leader else None
-        )
-        if got is None:  # lockstep: the tick's inputs did not arrive
-            return _stopped(node, k)
-        states, ref, sc = got
-        if not started:  # wall clock: wait until every input has been heard once
-            if (
-                any(x is None for x in states.values())
-                or (hears_v and ref is None)
-                or (leader and sc is None)
-            ):
-                continue  # the body holds its last command
-            started = True
-            if t > LATE_JOIN:  # a late joiner or a restarted process: its own window re-arms now
-                t0, rearmed = t, True
-                node.log.info("t = %.2f s: joined late; the fixed-time window re-arms", t)
-        if sc is not None:
-            if not np.array_equal(sc.scale, scale):
-                scale = sc.scale
-                t0, rearmed = t, True
-            rate = sc.rate
-        else:
-            rate = np.zeros(3)
-        # link health (wall clock): leave out in-neighbours whose newest state is stale (eqs. 3-6 over the
-        # live ones, gamma_i renormalised); the virtual leader is extrapolated for a while first
-        live = [j for j, n in enumerate(names) if _fresh(n, states, ref, t, s.links)]
-        alarms.check(t, {names[j]: states[names[j]].p for j in live if names[j] != VIRTUAL_LEADER}, body.p)
-        # the planner is lost when its scaling vector (every leader hears it) or, for a leader it anchors,
-        # the virtual leader's reference is older than the extrapolation allows: hold, do not drift
-        planner_lost = any(
-            x is not None and t - x.t > s.links.planner_timeout + 1e-9 for x in (sc, ref if hears_v else None)
-        )
-        if not live or planner_lost:  # hover where it is (DESIGN: degraded modes)
-            why = "planner-lost" if planner_lost else "hold"
-            if hold is None:
-                hold = body.p.copy()
-                node.log.warning(
-                    "t = %.2f s: %s; holding position",
-                    t,
-                    "the planner is lost" if planner_lost else "no live in-neighbour",
-                )
-            u, mode = fenced(-c.kp_after * (body.p - hold) - c.kv_after * body.v, body, why)
-            cmd_key = keys.agent_command(name)
-            node.publish(cmd_key, node.encoder.command(cmd_key, t, u, node.encoder.sysid))
-            node.records.write(
-                {"k": k, "xi": [0.0] * 3, "zeta": [0.0] * 3, "u": u.tolist(), "age": [], "mode": mode}
+            body = box[w.body][k]
+            sample = box[w.range].get(k, []) if sensor_tick else []
+            readings = (
+                {r.beam: r.distance for r in sample} if sensor_tick and len(sample) >= w.beams else None
             )
-            publish_health(t, mode)
-            continue
-        hold = None
-        use = [names[j] for j in live]
-        received = [ref if n == VIRTUAL_LEADER else states[n] for n in use]
+        return body, readings
+
+    def _share(self, k: int, body: Any, readings: dict[str, float | None] | None) -> None:
+        """Publish the body's sample as this agent's shared state and, for a leader, its report to the
+        planner (position, readings, ‖ξ_i‖ of the tick before), before waiting for the neighbours."""
+        node, w, t = self.node, self.w, k * self.dt
+        node.publish(w.state, node.encoder.state(w.state, t, body.p, body.v, body.a))
+        if w.leader:
+            node.publish(w.report, node.encoder.report(w.report, t, k, body.p, readings, self.last_error))
+
+    def _inputs(self, k: int, body: Any) -> Inputs | None:
+        """The in-neighbours' states, V's reference and s for tick k: in lockstep those of tick k (waited
+        for; ``None`` if they did not arrive), on the wall clock the newest that have arrived."""
+        node, w = self.node, self.w
+        box, latest = node.mail.by_tick, node.mail.latest
+        needed = [*w.neighbours.values(), *(key for key in (w.reference, w.scale) if key is not None)]
+        if self.wall:
+            with node.mail.cond:
+                pick = {key: latest.get(key) for key in needed}
+        else:
+            if not node.wait(lambda: all(k in box[key] for key in needed), TIMEOUT):
+                return None
+            with node.mail.cond:
+                pick = {key: box[key][k] for key in needed}
+        return Inputs(
+            body=body,
+            states={n: pick[key] for n, key in w.neighbours.items()},
+            reference=pick[w.reference] if w.reference else None,
+            scale=pick[w.scale] if w.scale else None,
+        )
+
+    def _ready(self, t: float, got: Inputs) -> bool:
+        """Wall clock: whether every input has been heard once (a late joiner then re-arms its window)."""
+        if self.started:
+            return True
+        w = self.w
+        if (
+            any(x is None for x in got.states.values())
+            or (w.reference is not None and got.reference is None)
+            or (w.scale is not None and got.scale is None)
+        ):
+            return False
+        self.started = True
+        if t > LATE_JOIN:  # a late joiner or a restarted process: its own window re-arms now
+            self.t0, self.rearmed = t, True
+            self.node.log.info("t = %.2f s: joined late; the fixed-time window re-arms", t)
+        return True
+
+    def _rearm(self, t: float, got: Inputs) -> np.ndarray:
+        """Follow s: a jump of s (a leader's offsets step) re-arms the fixed-time window; a smooth change
+        is fed forward through ds/dt, which this returns (:func:`agent.gains.scale_jumped`)."""
+        sc = got.scale
+        if sc is None:
+            return np.zeros(3)
+        if not np.array_equal(sc.scale, self.scale):
+            if scale_jumped(self.scale, sc.scale, sc.rate, t - self.scale_t):
+                self.t0, self.rearmed = t, True
+            self.scale = sc.scale
+        self.scale_t = t
+        return sc.rate  # type: ignore[no-any-return]
+
+    def _degraded(self, t: float, got: Inputs) -> tuple[list[int], bool]:
+        """Link health (wall clock): the in-neighbours whose newest state is fresh (eqs. 3-6 then run over
+        the live ones, γ_i renormalised; V is extrapolated for a while first), and whether the planner is
+        lost: its s (every leader hears it) or, for a leader it anchors, V's reference is older than the
+        extrapolation allows. Also checks the separation alarm."""
+        w, links = self.w, self.s.links
+        live = [j for j, n in enumerate(w.names) if _fresh(n, got.states, got.reference, t, links)]
+        nearby = {w.names[j]: got.states[w.names[j]].p for j in live if w.names[j] != VIRTUAL_LEADER}
+        self.alarms.check(t, nearby, got.body.p)
+        planner_lost = any(
+            x is not None and t - x.t > links.planner_timeout + 1e-9
+            for x in (got.scale, got.reference if w.reference is not None else None)
+        )
+        return live, planner_lost
+
+    def _held(self, t: float, body: Any, why: str) -> tuple[np.ndarray, str]:
+        """Hover where the agent was when it lost its inputs."""
+        c = self.s.controller
+        if self.hold is None:
+            self.hold = body.p.copy()
+            self.node.log.warning(
+                "t = %.2f s: %s; holding position",
+                t,
+                "the planner is lost" if why == "planner-lost" else "no live in-neighbour",
+            )
+        return self._limits(-c.kp_after * (body.p - self.hold) - c.kv_after * body.v, body, why)
+
+    def _law(
+        self, t: float, got: Inputs, live: list[int], rate: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, str, list[int]]:
+        """ξ_i, ζ_i (eqs. 3-6) and u_i (eq. 15/23 or the prescribed-time law) over the live in-neighbours,
+        with their accelerations fed forward (Remark 2); the gains clipped for the neighbours' sample
+        age on the wall clock. Returns (ξ, ζ, u, mode, ages in ticks)."""
+        w, body, dt = self.w, got.body, self.dt
+        use = [w.names[j] for j in live]
+        received = [got.reference if n == VIRTUAL_LEADER else got.states[n] for n in use]
         age_s = [t - x.t for x in received]  # of what arrived, before the reference is extrapolated
         used = [_extrapolated(x, t) if n == VIRTUAL_LEADER else x for n, x in zip(use, received, strict=True)]
         p_nb = np.array([x.p for x in used])
         v_nb = np.array([x.v for x in used])
         a_nb = np.array([x.a for x in used])
-        w = weights[live]
-        if leader:
-            delta = np.array([scale * (offsets[name] - offsets[n]) for n in use])
-            delta_dot = np.array([rate * (offsets[name] - offsets[n]) for n in use]) if np.any(rate) else None
+        weights = w.weights[live]
+        if w.leader:
+            delta = np.array([self.scale * (w.offsets[w.name] - w.offsets[n]) for n in use])
+            delta_dot = (
+                np.array([rate * (w.offsets[w.name] - w.offsets[n]) for n in use]) if np.any(rate) else None
+            )
         else:
             delta, delta_dot = None, None
-        xi, zeta = local_errors(body.p, body.v, p_nb, v_nb, w, delta, delta_dot)
-        k1, k2 = schedule.gains(t, t0, rearmed)
-        if wall:  # the neighbours' information is this old on top of the tick: clip for it
+        xi, zeta = local_errors(body.p, body.v, p_nb, v_nb, weights, delta, delta_dot)
+        k1, k2 = w.schedule.gains(t, self.t0, self.rearmed)
+        if self.wall:  # the neighbours' information is this old on top of the tick: clip for it
             age = float(np.mean(age_s))
-            latency += min(1.0, dt / LATENCY_TAU) * (age - latency)
-            k1, k2 = delay_clip(k1, k2, dt, latency)
-        mode = "normal" if len(live) == len(names) else "degraded"
-        u, mode = fenced(local_command(xi, zeta, w, a_nb, k1, k2), body, mode)
-        cmd_key = keys.agent_command(name)
-        node.publish(cmd_key, node.encoder.command(cmd_key, t, u, node.encoder.sysid))
-        last_error = float(np.linalg.norm(xi))
-        ages = [round(a / dt) for a in age_s]
-        node.records.write(
-            {"k": k, "xi": xi.tolist(), "zeta": zeta.tolist(), "u": u.tolist(), "age": ages, "mode": mode}
+            self.latency += min(1.0, dt / LATENCY_TAU) * (age - self.latency)
+            k1, k2 = delay_clip(k1, k2, dt, self.latency)
+        mode = "normal" if len(live) == len(w.names) else "degraded"
+        u = local_command(xi, zeta, weights, a_nb, k1, k2)
+        return xi, zeta, u, mode, [round(a / dt) for a in age_s]
+
+    def _limits(self, u: np.ndarray, body: Any, mode: str) -> tuple[np.ndarray, str]:
+        """Safety limits in every mode: the geofence, then the bounds on |u| and |v|."""
+        c, safety = self.s.controller, self.s.safety
+        u, acted = fence_command(
+            u, body.p, body.v, safety.geofence_min, safety.geofence_max, c.kp_after, c.kv_after
         )
-        publish_health(t, mode)
-        if k % 100 == 0:
-            node.mail.forget_before(k - 2)
-    node.records.write(node.summary())
-    return 0
+        return limit_command(u, body.v, self.dt, c.u_max, c.v_max), "geofence" if acted else mode
+
+    def _send(self, t: float, u: np.ndarray, record: dict[str, Any], mode: str) -> None:
+        """u_i to the body; the tick's record; the link table when it is due."""
+        node, w = self.node, self.w
+        node.publish(w.command, node.encoder.command(w.command, t, u, node.encoder.sysid))
+        node.records.write(record)
+        self._health(t, mode)
+
+    def _health(self, t: float, mode: str) -> None:
+        node = self.node
+        if node.health_due():
+            rows = node.link_rows(self.w.sources, t)
+            record = health.table(self.w.name, t, mode, rows, self.alarms.active())
+            node.publish_record(node.keys.agent_health(self.w.name), record)
+            node.records.write({"health": record})
 
 
 class Alarms:
@@ -286,26 +437,6 @@ def _extrapolated(ref: Any, t: float) -> Any:
     return dataclasses.replace(
         ref, t=t, p=ref.p + ref.v * gap + 0.5 * ref.a * gap * gap, v=ref.v + ref.a * gap
     )
-
-
-def _inputs(
-    node: Node, k: int, wall: bool, nb_keys: dict[str, str], ref_key: str | None, scale_key: str | None
-) -> tuple[dict[str, Any], Any, Any] | None:
-    """The in-neighbours' states, the reference and s for tick k: in lockstep those of tick k (waited
-    for; ``None`` if they did not arrive); on the wall clock the newest that have arrived (``None`` for
-    what has not arrived yet)."""
-    box, latest = node.mail.by_tick, node.mail.latest
-    needed = [*nb_keys.values(), *(key for key in (ref_key, scale_key) if key is not None)]
-    if wall:
-        with node.mail.cond:
-            pick = {key: latest.get(key) for key in needed}
-    else:
-        if not node.wait(lambda: all(k in box[key] for key in needed), TIMEOUT):
-            return None
-        with node.mail.cond:
-            pick = {key: box[key][k] for key in needed}
-    states = {n: pick[key] for n, key in nb_keys.items()}
-    return states, pick.get(ref_key) if ref_key else None, pick.get(scale_key) if scale_key else None
 
 
 def _stopped(node: Node, k: int) -> int:

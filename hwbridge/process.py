@@ -37,12 +37,12 @@ import numpy as np
 
 from fcswarm.errors import FcswarmError
 from fcswarm.hardware import budget_warnings
-from fcswarm.mesh import worlds
+from fcswarm.keys import worlds
+from fcswarm.limits import accepted
 from fcswarm.node import Node
 from hwbridge import convert
 from hwbridge.bridge import Bridge, health
 from hwbridge.peers import SYNC_TIMEOUT, PeerBridges
-from hwbridge.reference import saturate
 
 START_MARGIN = 0.5
 """Tick 0 of every bridge is this long [s] after the last of them was ready."""
@@ -61,7 +61,7 @@ def run(node: Node) -> int:
     bridge = Bridge(s, names)
     hw = bridge.hw
     for name in bridge.vehicles:
-        node.subscribe(node.keys.agent_command(name), "agent_command")
+        node.subscribe(node.keys.agent_command(name), "agent_command", sender=s.agent(name).id)
     mine = dataclasses.replace(hw, vehicles=tuple(v for v in hw.vehicles if v.agent in bridge.vehicles))
     for line in budget_warnings(mine, {a.name for a in s.leaders}):
         node.log.warning("radio budget: %s", line)
@@ -118,40 +118,91 @@ def agree_start(node: Node, peers: PeerBridges, timeout: float = SYNC_TIMEOUT) -
     return time.monotonic() - (time.time() - start)
 
 
+STALL = 0.2
+"""A loop iteration of the bridge this much later [s] than the one before (a loaded machine): nobody is
+judged lost or quiet on that tick."""
+
+
 def _fly(node: Node, bridge: Bridge, start: float, peers: PeerBridges | None, ticking: bool) -> int:
-    """The formation phase from the monotonic instant ``start`` of tick 0. ``peers``: the other bridges;
-    with ``on_vehicle_lost = "land-all"`` one of them landing everything, or going away before it said
-    it was done, lands this one's vehicles too. ``ticking``: this bridge publishes the tick key (one
-    sender per key: the first body server of the plan)."""
-    s, hw, keys = node.scenario, bridge.hw, node.keys
-    dt = s.bodies.dt
-    names = list(bridge.vehicles)
-    leaders = [a.name for a in s.leaders if a.name in bridge.vehicles]
-    cmd_keys = {n: keys.agent_command(n) for n in names}
-    ticks = round(s.run.duration / dt)
-    setpoint_every = max(1, round(1.0 / (hw.setpoint_rate * dt)))
-    sensor_every = max(1, round(1.0 / (s.sensors.rate * dt)))
-    health_every = max(1, round(1.0 / dt))
-    sensing = s.goal is not None
-    u = {n: np.zeros(3) for n in names}
-    holding: set[str] = set()
-    events: list[dict[str, Any]] = []
-    missed = 0
-    first_deadline = start + FIRST_COMMAND_TIMEOUT
-    code = 0
-    last_tick = time.monotonic()
-    STALL = 0.2
+    """The formation phase from the monotonic instant ``start`` of tick 0 (:class:`Flight`)."""
+    return Flight(node, bridge, start, peers, ticking).run()
 
-    def event(t: float, name: str, text: str) -> None:
-        events.append({"t": t, "agent": name, "event": text})
 
-    for k in range(ticks + 1):
-        t = k * dt
-        published = time.monotonic()
-        samples = {n: v.snapshot() for n, v in bridge.vehicles.items()}
-        stalled = published - last_tick > STALL  # this process was late: judge nobody on this tick
-        last_tick = published
-        for n, v in bridge.vehicles.items():  # lost vehicles
+class Flight:
+    """The formation phase. Each tick is the same sequence of named steps: :meth:`_lost` →
+    :meth:`_publish` → wait for the tick's end → :meth:`_stopped` (emergency stop, Ctrl-C) →
+    :meth:`_steer` → :meth:`_record`.
+
+    ``peers``: the other bridges; with ``on_vehicle_lost = "land-all"`` one of them landing everything,
+    or going away before it said it was done, lands this one's vehicles too. ``ticking``: this bridge
+    publishes the tick key (one sender per key: the first body server of the plan)."""
+
+    def __init__(self, node: Node, bridge: Bridge, start: float, peers: PeerBridges | None, ticking: bool):
+        self.node, self.bridge, self.start, self.peers, self.ticking = node, bridge, start, peers, ticking
+        self.s, self.hw, self.keys = node.scenario, bridge.hw, node.keys
+        self.dt = self.s.bodies.dt
+        self.names = list(bridge.vehicles)
+        self.leaders = [a.name for a in self.s.leaders if a.name in bridge.vehicles]
+        self.cmd_keys = {n: self.keys.agent_command(n) for n in self.names}
+        self.setpoint_every = max(1, round(1.0 / (self.hw.setpoint_rate * self.dt)))
+        self.sensor_every = max(1, round(1.0 / (self.s.sensors.rate * self.dt)))
+        self.health_every = max(1, round(1.0 / self.dt))
+        self.bound = min(self.hw.max_acceleration, self.s.controller.u_max)  # on every command applied
+        self.u = {n: np.zeros(3) for n in self.names}
+        self.holding: set[str] = set()
+        self.events: list[dict[str, Any]] = []
+        self.missed = 0
+        self.first_deadline = start + FIRST_COMMAND_TIMEOUT
+        self.last_tick = time.monotonic()
+
+    def event(self, t: float, name: str, text: str) -> None:
+        self.events.append({"t": t, "agent": name, "event": text})
+
+    def run(self) -> int:
+        node, bridge, dt = self.node, self.bridge, self.dt
+        code = 0
+        for k in range(round(self.s.run.duration / dt) + 1):
+            t = k * dt
+            published = time.monotonic()
+            samples = {n: v.snapshot() for n, v in bridge.vehicles.items()}
+            stalled = published - self.last_tick > STALL  # this process was late: judge nobody now
+            self.last_tick = published
+            code = self._lost(t, published, samples, stalled)
+            if code:
+                break
+            self._publish(t, k, published, samples)
+            late = self.start + (k + 1) * dt - time.monotonic()
+            if late > 0:
+                node.stop.wait(late)
+            stopped = self._stopped(t)
+            if stopped is not None:  # Ctrl-C (0) or an emergency stop
+                code = stopped
+                break
+            with node.mail.cond:
+                newest = {n: node.mail.latest.get(key) for n, key in self.cmd_keys.items()}
+                arrival = node.mail.arrival
+                latency = [arrival[key][k] - published for key in self.cmd_keys.values() if k in arrival[key]]
+            self._steer(t, k, newest, samples, stalled)
+            self._record(k, samples, latency)
+            if k % 100 == 0:
+                node.mail.forget_before(k - 2)
+            if all(v.phase in ("landing", "landed", "lost", "stopped") for v in bridge.vehicles.values()):
+                self.event(t, "*", "no vehicle left in formation")
+                break
+        else:  # the mission's last tick: a normal end, which the others must not take for a failure
+            if self.peers is not None:
+                self.peers.say("done")
+        node.records.write({**node.summary(), "missed_ticks": self.missed, "events": self.events})
+        return code
+
+    # -- the steps of a tick ---------------------------------------------------------------------------
+
+    def _lost(self, t: float, published: float, samples: dict[str, Any], stalled: bool) -> int:
+        """Vehicles whose log stream stopped are lost; with ``land-all`` that (or another bridge landing
+        everything, or going away) lands every vehicle: returns EXIT_VEHICLE_LOST, else 0."""
+        node, bridge, hw, peers = self.node, self.bridge, self.hw, self.peers
+        code = 0
+        for n, v in bridge.vehicles.items():
             if v.phase == "lost" or (stalled and v.lost is None):
                 continue
             silent = published - samples[n].state_at
@@ -159,7 +210,7 @@ def _fly(node: Node, bridge: Bridge, start: float, peers: PeerBridges | None, ti
                 v.lost = v.lost or f"no log data for {silent:.1f} s"
                 v.phase, v.reference = "lost", None
                 node.log.error("%s (%s) lost: %s", n, v.uri, v.lost)
-                event(t, n, f"lost: {v.lost}")
+                self.event(t, n, f"lost: {v.lost}")
                 _publish_health(node, v, published)
                 if hw.on_vehicle_lost == "land-all":
                     node.log.error("hardware.on_vehicle_lost = land-all: landing every vehicle")
@@ -173,104 +224,103 @@ def _fly(node: Node, bridge: Bridge, start: float, peers: PeerBridges | None, ti
             ]
             if why:
                 node.log.error("bridge %s; hardware.on_vehicle_lost = land-all: landing", ", ".join(why))
-                event(t, "*", f"bridge {', '.join(why)}: landing")
+                self.event(t, "*", f"bridge {', '.join(why)}: landing")
                 bridge.land()
                 code = EXIT_VEHICLE_LOST
-        if code:
-            break
-        for n in names:
-            if bridge.vehicles[n].phase != "lost":
+        return code
+
+    def _publish(self, t: float, k: int, published: float, samples: dict[str, Any]) -> None:
+        """Each vehicle's state on its body key (the acceleration per ``Hardware.acceleration``), the
+        leaders' ranges at sensor ticks, the tick, and once a second each vehicle's link health."""
+        node, s, hw, keys, vehicles = self.node, self.s, self.hw, self.keys, self.bridge.vehicles
+        for n in self.names:
+            if vehicles[n].phase != "lost":
                 key = keys.body_state(n)
                 smp = samples[n]
-                flown = hw.acceleration == "reference" and bridge.vehicles[n].phase == "formation"
-                a = u[n] if flown else smp.a  # Hardware.acceleration; off formation the HL commander flies
+                flown = hw.acceleration == "reference" and vehicles[n].phase == "formation"
+                a = self.u[n] if flown else smp.a  # off formation the HL commander flies
                 node.publish(key, node.encoder.state(key, t, smp.p, smp.v, a))
-        if sensing and k % sensor_every == 0:
-            for n in leaders:
+        if s.goal is not None and k % self.sensor_every == 0:
+            for n in self.leaders:
                 smp = samples[n]
-                if bridge.vehicles[n].phase == "lost" or smp.range_count == 0:
+                if vehicles[n].phase == "lost" or smp.range_count == 0:
                     continue
                 key = keys.body_range(n)
                 for beam, distance in convert.ranges(smp.ranges, s.sensors.beams, s.sensors.range).items():
                     node.publish(key, node.encoder.range(key, t, beam, distance, s.sensors.range))
-        if ticking:
+        if self.ticking:
             node.publish(keys.tick, node.encoder.tick(keys.tick, t, k))
-        if k % health_every == 0:
-            for v in bridge.vehicles.values():
+        if k % self.health_every == 0:
+            for v in vehicles.values():
                 _publish_health(node, v, published)
-        late = start + (k + 1) * dt - time.monotonic()
-        if late > 0:
-            node.stop.wait(late)
-        stop_frame = node.estop  # set by the node on a valid frame on the estop key (it also sets stop)
+
+    def _stopped(self, t: float) -> int | None:
+        """An emergency stop (a valid frame on the estop key; the node also sets its stop flag) stops
+        every motor: EXIT_ESTOP. Ctrl-C / SIGTERM ends the flight: 0 (every vehicle then lands). ``None``
+        to fly on."""
+        node = self.node
+        stop_frame = node.estop
         if stop_frame is None and node.stop.is_set():
-            event(t, "*", "interrupted: landing")
-            break
-        with node.mail.cond:
-            newest = {n: node.mail.latest.get(cmd_keys[n]) for n in names}
-            latency = [
-                node.mail.arrival[cmd_keys[n]][k] - published
-                for n in names
-                if k in node.mail.arrival[cmd_keys[n]]
-            ]
+            self.event(t, "*", "interrupted: landing")
+            return 0
         if stop_frame is not None:
             node.log.error("emergency stop (reason %d): stopping every motor", stop_frame.reason)
-            bridge.emergency_stop()
-            event(t, "*", "emergency stop")
-            code = EXIT_ESTOP
-            break
+            self.bridge.emergency_stop()
+            self.event(t, "*", "emergency stop")
+            return EXIT_ESTOP
+        return None
+
+    def _steer(
+        self, t: float, k: int, newest: dict[str, Any], samples: dict[str, Any], stalled: bool
+    ) -> None:
+        """Each vehicle in formation: its agent's newest command, bounded, into its reference and, at the
+        setpoint rate, a full-state setpoint; the watchdogs hold or land a vehicle whose agent is quiet."""
+        node, hw, dt = self.node, self.hw, self.dt
         now = time.monotonic()
-        for n in names:
-            v = bridge.vehicles[n]
+        for n in self.names:
+            v = self.bridge.vehicles[n]
             if v.phase != "formation" or v.reference is None:
                 continue
             cmd = newest[n]
             if cmd is None:
-                if now > first_deadline:
+                if now > self.first_deadline:
                     node.log.warning("%s: no command from its agent; landing", n)
-                    event(t, n, "watchdog: no command")
+                    self.event(t, n, "watchdog: no command")
                     v.land(hw.land_duration)
                     continue
-                u[n] = np.zeros(3)
+                self.u[n] = np.zeros(3)
             elif t - cmd.t > hw.agent_land_after and not stalled:
                 node.log.warning("%s: agent quiet for %.2f s; landing", n, t - cmd.t)
-                event(t, n, f"watchdog: agent quiet for {t - cmd.t:.2f} s, landing")
+                self.event(t, n, f"watchdog: agent quiet for {t - cmd.t:.2f} s, landing")
                 v.land(hw.land_duration)
                 continue
             elif t - cmd.t > hw.agent_timeout:
-                if n not in holding:
+                if n not in self.holding:
                     node.log.warning("%s: agent quiet for %.2f s; holding position", n, t - cmd.t)
-                    event(t, n, f"watchdog: agent quiet for {t - cmd.t:.2f} s, holding")
-                    holding.add(n)
+                    self.event(t, n, f"watchdog: agent quiet for {t - cmd.t:.2f} s, holding")
+                    self.holding.add(n)
                     v.reference.v = np.zeros(3)
-                u[n] = np.zeros(3)
+                self.u[n] = np.zeros(3)
             else:
-                holding.discard(n)
+                self.holding.discard(n)
                 if round(cmd.t / dt) < k:
-                    missed += 1
-                u[n] = saturate(cmd.u, hw.max_acceleration)
-            v.reference.advance(u[n], dt, samples[n].p, hw.max_lead, hw.max_speed)
-            if k % setpoint_every == 0:
-                v.send(u[n])
-        node.records.write(
+                    self.missed += 1
+                self.u[n] = accepted(cmd.u, self.bound)
+            v.reference.advance(self.u[n], dt, samples[n].p, hw.max_lead, hw.max_speed)
+            if k % self.setpoint_every == 0:
+                v.send(self.u[n])
+
+    def _record(self, k: int, samples: dict[str, Any], latency: list[float]) -> None:
+        self.node.records.write(
             {
                 "k": k,
-                "p": [samples[n].p.tolist() for n in names],
-                "v": [samples[n].v.tolist() for n in names],
-                "u": [u[n].tolist() for n in names],
+                "p": [samples[n].p.tolist() for n in self.names],
+                "v": [samples[n].v.tolist() for n in self.names],
+                "u": [self.u[n].tolist() for n in self.names],
                 "wall": time.monotonic(),
                 "latency": latency,
             }
         )
-        if k % 100 == 0:
-            node.mail.forget_before(k - 2)
-        if all(v.phase in ("landing", "landed", "lost", "stopped") for v in bridge.vehicles.values()):
-            event(t, "*", "no vehicle left in formation")
-            break
-    else:  # the mission's last tick: a normal end, which the others must not take for a failure
-        if peers is not None:
-            peers.say("done")
-    node.records.write({**node.summary(), "missed_ticks": missed, "events": events})
-    return code
 
 
 def _publish_health(node: Node, v: Any, now: float) -> None:

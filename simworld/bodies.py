@@ -3,11 +3,18 @@
 With τ = 0 the body is the paper's double integrator (a = u). Commands are held over a tick (zero-order
 hold), and the step below is the exact solution over the tick, so no integration error enters the
 sampled loop however large the gains.
+
+:class:`Bodies` is the one body model of every simulated world: the world process, the reference runner
+and the emulated Crazyflie all hold their bodies in it, step them with :meth:`Bodies.step` and read what
+a positioning system would report with :meth:`Bodies.measure`, so a distributed run draws the same noise
+as the reference runner, draw for draw.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -36,3 +43,56 @@ def cap_speed(v: np.ndarray, v_max: float) -> np.ndarray:
     speed = np.linalg.norm(v, axis=-1, keepdims=True)
     capped: np.ndarray = v * np.minimum(1.0, v_max / np.maximum(speed, 1e-300))
     return capped
+
+
+@dataclass
+class Bodies:
+    """N bodies: their true state (p, v, a), each (N, 3), the inner-loop lag τ, and the measurement
+    noise of their estimate (white, Gaussian, std ``position_noise`` [m] and ``velocity_noise`` [m/s],
+    drawn from a generator seeded with ``seed``)."""
+
+    p: np.ndarray
+    v: np.ndarray
+    a: np.ndarray
+    lag: float = 0.0
+    position_noise: float = 0.0
+    velocity_noise: float = 0.0
+    seed: int = 0
+    noise: tuple[np.ndarray, np.ndarray] = field(init=False)
+    """The (position, velocity) noise of the last :meth:`measure` (zero before the first)."""
+    _rng: np.random.Generator = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.p, self.v, self.a = (np.array(x, float) for x in (self.p, self.v, self.a))
+        self.noise = (np.zeros_like(self.p), np.zeros_like(self.p))
+        self._rng = np.random.default_rng(self.seed)
+
+    @classmethod
+    def of(cls, s: Any, names: list[str] | None = None) -> Bodies:
+        """The bodies of scenario ``s`` (of the agents ``names``, default all) at their starts."""
+        agents = [a for a in s.agents if names is None or a.name in names]
+        b = s.bodies
+        p = np.array([a.position for a in agents], float).reshape(-1, 3)
+        v = np.array([a.velocity for a in agents], float).reshape(-1, 3)
+        return cls(p, v, np.zeros_like(p), b.acceleration_lag, b.position_noise, b.velocity_noise, b.seed)
+
+    @property
+    def noisy(self) -> bool:
+        return self.position_noise > 0 or self.velocity_noise > 0
+
+    def measure(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What the bodies' positioning system reports now: (p + noise, v + noise, a). Draws this tick's
+        noise (position first, then velocity, one (N, 3) draw each)."""
+        if self.noisy:
+            n = self.p.shape
+            self.noise = (
+                self._rng.normal(0.0, self.position_noise, n),
+                self._rng.normal(0.0, self.velocity_noise, n),
+            )
+        return self.p + self.noise[0], self.v + self.noise[1], self.a
+
+    def step(self, u: np.ndarray, dt: float, lag: float | None = None) -> None:
+        """Advance every body by ``dt`` under the commands ``u`` (N, 3), held (:func:`hold_step`);
+        ``lag``: another inner-loop lag for this step (0: the command acts at once, as gravity on a
+        body whose motors are off)."""
+        self.p, self.v, self.a = hold_step(self.p, self.v, self.a, u, dt, self.lag if lag is None else lag)

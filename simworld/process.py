@@ -1,5 +1,9 @@
 """The world process: integrates the bodies and casts the leaders' beams; it takes no part in control.
 
+It holds the bodies in :class:`simworld.bodies.Bodies`, the reference runner's model: each body's state
+goes out as its positioning system would report it (with the scenario's measurement noise, drawn as the
+reference runner draws it), the beams are cast from the truth, and the truth is what it records.
+
 ``lockstep``: it publishes every body's state for tick k (and, at sensor ticks, each leader's beam
 readings), waits for every agent's command for tick k, holds each command for one tick (exact step of
 eq. 1) and moves on. A command that does not arrive within the timeout is counted and the previous one
@@ -18,8 +22,9 @@ import time
 
 import numpy as np
 
+from fcswarm.limits import accepted
 from fcswarm.node import Node
-from simworld.bodies import hold_step
+from simworld.bodies import Bodies
 from simworld.sensors import MultiRanger
 from simworld.world import World
 
@@ -38,15 +43,14 @@ def run(node: Node) -> int:
     leader_idx = [k for k, a in enumerate(s.agents) if a.role == "leader"]
     ranger = MultiRanger(s.sensors, World.from_obstacles(s.obstacles), dt) if s.goal is not None else None
     cmd_keys = [keys.agent_command(n) for n in names]
-    for key in cmd_keys:
-        node.subscribe(key, "agent_command")
+    for agent, key in zip(s.agents, cmd_keys, strict=True):
+        node.subscribe(key, "agent_command", sender=agent.id)
     node.announce()
-    p = np.array([a.position for a in s.agents], float)
-    v = np.array([a.velocity for a in s.agents], float)
-    a = np.zeros_like(p)
-    u = np.zeros_like(p)
+    bodies = Bodies.of(s)
+    u = np.zeros_like(bodies.p)
     box = node.mail.by_tick
     ticks = round(s.run.duration / dt)
+    u_max = s.controller.u_max  # a bound on every command applied, whoever sent it
 
     def arrived(k: int) -> bool:
         with node.mail.cond:  # re-entrant: also called from inside node.wait
@@ -57,9 +61,11 @@ def run(node: Node) -> int:
     for k in range(ticks + 1):
         t = k * dt
         published = time.monotonic()
+        p, v = bodies.p, bodies.v  # the truth: beams are cast from it, and it is recorded
+        measured = bodies.measure()  # what each body's positioning system reports: what agents hear
         for i, name in enumerate(names):
             key = keys.body_state(name)
-            node.publish(key, node.encoder.state(key, t, p[i], v[i], a[i]))
+            node.publish(key, node.encoder.state(key, t, *(x[i] for x in measured)))
         if ranger is not None and ranger.due(k):
             readings = ranger.read(p[leader_idx])
             for i, ranges in zip(leader_idx, readings, strict=True):
@@ -101,18 +107,18 @@ def run(node: Node) -> int:
                     if k in node.mail.arrival[key]:
                         latency.append(node.mail.arrival[key][k] - published)
                     if newest is not None and t - newest.t <= WATCHDOG:
-                        u[i] = newest.u
+                        u[i] = accepted(newest.u, u_max)
                     elif newest is not None:  # the agent has gone quiet: brake, as a setpoint watchdog does
                         u[i] = -2.0 * v[i]
                 elif k in box[key]:
-                    u[i] = box[key][k].u
+                    u[i] = accepted(box[key][k].u, u_max)
         entry = {"k": k, "p": p.tolist(), "v": v.tolist(), "u": u.tolist(), "wall": time.monotonic()}
         if wall:
             entry["latency"] = latency
         node.records.write(entry)
         if k == ticks:
             break
-        p, v, a = hold_step(p, v, a, u, dt, s.bodies.acceleration_lag)
+        bodies.step(u, dt)
         if k % 100 == 0:
             node.mail.forget_before(k - 2)
     node.records.write({**node.summary(), "missed_ticks": missed})

@@ -6,7 +6,7 @@ in one of two modes chosen by the scenario's ``controller.acceleration_feedback`
 
 ``solve``    the paper's continuous-time closed loop. The neighbours' accelerations v̇_j of eqs. (15)/(23)
              are the commands of the same instant, found by solving the algebraic loop exactly
-             (``research/theory.md`` §3.4). The state is integrated with classical Runge–Kutta steps no
+             (``docs/theory.md`` §3.4). The state is integrated with classical Runge–Kutta steps no
              longer than :meth:`GainSchedule.step_bound`, which shrink with 1/k and with the time left
              in the window, and a step always ends on the window's end, so the integration stays
              accurate as the gains grow.
@@ -16,7 +16,7 @@ in one of two modes chosen by the scenario's ``controller.acceleration_feedback`
 
 Each tick: the leaders' beams are sampled (at the sensor rate) and reported to the planner with their
 formation errors; the planner advances the virtual leader and may change the scale s of eq. (39); a
-change of s re-arms the fixed-time window (theory.md §2.7); then every agent's command is computed and
+change of s re-arms the fixed-time window (docs/theory.md §2.7); then every agent's command is computed and
 the bodies move.
 """
 
@@ -27,15 +27,15 @@ from typing import Any
 
 import numpy as np
 
-from agent.gains import GainSchedule
+from agent.gains import GainSchedule, scale_jumped
 from agent.protocol import SwarmOperator, limit_command, scaled_offsets
 from fcswarm.scenario import Scenario
 from fcswarm.topology import Topology
 from fcswarm.trajectory import Trajectory
-from fcswarm.wire import quantise, quantise_range
+from fcswarm.wire import UNKNOWN_ERROR, quantise, quantise_range
 from planner.planner import Planner
-from planner.virtual_leader import UNKNOWN_ERROR, ConstantVelocity, LeaderReport
-from simworld.bodies import hold_step
+from planner.virtual_leader import ConstantVelocity, LeaderReport
+from simworld.bodies import Bodies
 from simworld.sensors import MultiRanger
 from simworld.world import World
 
@@ -70,21 +70,24 @@ class ReferenceRunner:
         self.t0 = 0.0
         self.rearmed = False
         self._scale = np.ones(3)
+        self._scale_t = 0.0  # the tick at which s was last followed
         self.h_hat = scaled_offsets(self.offsets, self._scale)
         self.h_hat_dot: np.ndarray | None = None
-        self.rng = np.random.default_rng(s.bodies.seed)
 
     # -- the laws ----------------------------------------------------------------------------------
 
     def _follow_scale(self, t: float) -> None:
-        """Take s and ṡ from the virtual leader; re-arm the leaders' fixed-time window when s changed (their
-        offsets jump; followers have none and keep their window)."""
+        """Take s and ṡ from the virtual leader; re-arm the leaders' fixed-time window when s jumped (their
+        offsets step; followers have none and keep their window), as an agent does
+        (:func:`agent.gains.scale_jumped`)."""
         scale = self.q(self.virtual.scale)
+        rate = self.q(self.virtual.scale_rate)
         if not np.array_equal(scale, self._scale):
+            if scale_jumped(self._scale, scale, rate, t - self._scale_t):
+                self.t0, self.rearmed = t, True
             self._scale = np.array(scale, float)
             self.h_hat = scaled_offsets(self.offsets, scale)
-            self.t0, self.rearmed = t, True
-        rate = self.q(self.virtual.scale_rate)
+        self._scale_t = t
         self.h_hat_dot = scaled_offsets(self.offsets, rate) if np.any(rate) else None
 
     def _errors(self, t: float, p: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -125,15 +128,16 @@ class ReferenceRunner:
     def _solved_command(self, t: float, p_meas: np.ndarray, v_meas: np.ndarray) -> np.ndarray:
         return self._command(t, self._errors(t, p_meas, v_meas), v_meas, None)
 
-    def _reports(self, p: np.ndarray, errors: np.ndarray) -> list[LeaderReport]:
-        """What each leader tells the planner: position, beam readings, ‖ξ_i‖ of the previous tick."""
+    def _reports(self, p: np.ndarray, p_meas: np.ndarray, errors: np.ndarray) -> list[LeaderReport]:
+        """What each leader tells the planner: its measured position (``p_meas``), the readings of beams
+        cast from where it truly is (``p``), ‖ξ_i‖ of the previous tick."""
         assert self.ranger is not None
         idx = self.topology.leader_index
         readings = self.ranger.read(p[idx])
         return [
             LeaderReport(
                 name,
-                self.q(p[i]),
+                self.q(p_meas[i]),
                 {b: None if r is None else float(self.q(self.q_range(r))) for b, r in ranges.items()},
                 float(self.q(errors[i])),
             )
@@ -203,12 +207,8 @@ class ReferenceRunner:
         n = self.topology.n
         dt = b.dt
         ticks = round(s.run.duration / dt)
-        p = np.array([a.position for a in s.agents], float)
-        v = np.array([a.velocity for a in s.agents], float)
-        accel = np.zeros((n, 3))
+        bodies = Bodies.of(s)
         solve = s.controller.acceleration_feedback == "solve"
-        noisy = b.position_noise > 0 or b.velocity_noise > 0
-        zero = np.zeros((n, 3))
 
         samples = ticks + 1 if record else 1
         rec = {name: np.zeros((samples, n, 3)) for name in ("p", "v", "u", "xi", "zeta")}
@@ -221,17 +221,17 @@ class ReferenceRunner:
         try:
             for k in range(ticks + 1):
                 t = k * dt
+                p, v = bodies.p, bodies.v
+                p_meas, v_meas, accel = bodies.measure()
+                p_meas, v_meas = self.q(p_meas), self.q(v_meas)
                 if self.ranger is not None and self.ranger.due(k):
-                    self.virtual.step(t, dt, self._reports(p, errors))
+                    self.virtual.step(t, dt, self._reports(p, p_meas, errors))
                 else:
                     self.virtual.step(t, dt, None)
                 self._follow_scale(t)
-                n_p = self.rng.normal(0.0, b.position_noise, (n, 3)) if noisy else zero
-                n_v = self.rng.normal(0.0, b.velocity_noise, (n, 3)) if noisy else zero
-                p_meas, v_meas = self.q(p + n_p), self.q(v + n_v)
                 measured = self._errors(t, p_meas, v_meas)
                 u = self.q(self._command(t, measured, v_meas, None if solve else self.q(accel)))
-                xi, zeta = self._errors(t, p, v) if noisy else measured
+                xi, zeta = self._errors(t, p, v) if bodies.noisy else measured
                 errors = np.linalg.norm(measured[0], axis=1)
                 row = k if record else 0
                 p_v, v_v, _ = self.virtual.reference.at(t)
@@ -243,9 +243,10 @@ class ReferenceRunner:
                 if k == ticks:
                     break
                 if solve:
-                    p, v, accel = self._continuous_tick(t, dt, (p, v, accel), u, (n_p, n_v))
+                    state = (bodies.p, bodies.v, bodies.a)
+                    bodies.p, bodies.v, bodies.a = self._continuous_tick(t, dt, state, u, bodies.noise)
                 else:
-                    p, v, accel = hold_step(p, v, accel, u, dt, b.acceleration_lag)
+                    bodies.step(u, dt)
                 if progress is not None and k % every == 0:
                     worst = float(np.linalg.norm(xi, axis=1).max())
                     progress(t, f"max |xi| {worst:.3g} m, {self.virtual.mode}")

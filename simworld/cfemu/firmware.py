@@ -1,6 +1,6 @@
 """One emulated Crazyflie's firmware: CRTP packets in → packets out, and its flight, without any I/O.
 
-What it reproduces (research/crazyflie.md; firmware module in brackets):
+What it reproduces (docs/crazyflie.md; firmware module in brackets):
 
 * the connect sequence cflib needs answered: link source string, protocol version 12, log reset, log and
   parameter TOCs (V2), memory count 0, parameter reads, echo pings [crtpservice, platformservice];
@@ -17,7 +17,7 @@ What it reproduces (research/crazyflie.md; firmware module in brackets):
 * the commander watchdog: 0.5 s without a low-level setpoint → level out (x/y released, height held),
   2 s → motors off and locked; the emergency stop (supervisor port, legacy localization packet, the
   1 s emergency-stop watchdog) → motors off and locked [supervisor.c];
-* its flight: the body of :func:`simworld.bodies.hold_step` at ``dt`` (double integrator + inner lag)
+* its flight: :class:`simworld.bodies.Bodies` at ``dt`` (double integrator + inner lag)
   driven by a Mellinger-like tracking law a = a_ref + kp (p_ref − p) + kd (v_ref − v); with the PID
   controller selected (``stabilizer.controller`` 0 or 1) the velocity and acceleration references are
   ignored, as the firmware's position PID does; with motors off it falls and rests on the floor (z = 0).
@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from simworld.bodies import hold_step
+from simworld.bodies import Bodies
 from simworld.cfemu import crtp
 from simworld.cfemu.toc import LOG_TOC, PARAM_DEFAULTS, PARAM_INDEX, PARAM_TOC, crc
 
@@ -141,10 +141,9 @@ class Firmware:
         vbat: float = 4.1,
         boot: float = 0.0,
     ) -> None:
-        self.p = np.array(position, float)
-        self.v = np.zeros(3)
-        self.a = np.zeros(3)
-        self.dt, self.lag, self.boot = dt, lag, boot
+        self.body = Bodies(np.array([position], float), np.zeros((1, 3)), np.zeros((1, 3)), lag)
+        """Its flight: the one body model of every simulated world (:class:`simworld.bodies.Bodies`)."""
+        self.dt, self.boot = dt, boot
         self.params: dict[str, float] = dict(PARAM_DEFAULTS)
         self.params["deck.bcMultiranger"] = 1 if multiranger else 0
         self.vbat = vbat
@@ -513,6 +512,31 @@ class Firmware:
         return bits
 
     @property
+    def p(self) -> np.ndarray:
+        """Its true position [m] (a view into :attr:`body`: writable in place)."""
+        return self.body.p[0]  # type: ignore[no-any-return]
+
+    @p.setter
+    def p(self, value: np.ndarray) -> None:
+        self.body.p[0] = value
+
+    @property
+    def v(self) -> np.ndarray:
+        return self.body.v[0]  # type: ignore[no-any-return]
+
+    @v.setter
+    def v(self, value: np.ndarray) -> None:
+        self.body.v[0] = value
+
+    @property
+    def a(self) -> np.ndarray:
+        return self.body.a[0]  # type: ignore[no-any-return]
+
+    @a.setter
+    def a(self, value: np.ndarray) -> None:
+        self.body.a[0] = value
+
+    @property
     def flying(self) -> bool:
         return self.motors and self.p[2] > LANDED_HEIGHT
 
@@ -528,13 +552,12 @@ class Firmware:
             self.variance = max(1e-4, self.variance * math.exp(-dt / 0.3))
         u = self._command(now)
         if u is None:  # motors off: it falls
-            u = np.array([0.0, 0.0, -GRAVITY])
-            self.p, self.v, self.a = hold_step(self.p, self.v, self.a, u, dt, 0.0)
+            self.body.step(np.array([[0.0, 0.0, -GRAVITY]]), dt, lag=0.0)
         else:
             norm = float(np.linalg.norm(u))
             if norm > A_MAX:
                 u = u * (A_MAX / norm)
-            self.p, self.v, self.a = hold_step(self.p, self.v, self.a, u, dt, self.lag)
+            self.body.step(u[None], dt)
         if self.p[2] <= 0.0:  # the floor
             self.p[2] = 0.0
             if self.v[2] < 0 or not self.motors:
