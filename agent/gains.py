@@ -30,7 +30,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from fcswarm.scenario import Controller
+from fcswarm.config.scenario import Controller
 
 _TINY = 1e-12
 

@@ -29,12 +29,12 @@ import numpy as np
 
 from agent.gains import GainSchedule, delay_clip, scale_jumped
 from agent.protocol import fence_command, limit_command, local_command, local_errors
-from fcswarm import health
-from fcswarm.keys import AGENT, PLANNER, PLANNER_SYSID, WORLD_SYSID
-from fcswarm.node import Node
-from fcswarm.scenario import VIRTUAL_LEADER
-from fcswarm.topology import Topology
-from fcswarm.wire import UNKNOWN_ERROR
+from fcswarm.config.scenario import VIRTUAL_LEADER
+from fcswarm.graph.topology import Topology
+from fcswarm.protocol.keys import AGENT, PLANNER, PLANNER_SYSID, WORLD_SYSID
+from fcswarm.protocol.wire import UNKNOWN_ERROR
+from fcswarm.runtime import health
+from fcswarm.runtime.node import Node
 
 TIMEOUT = 30.0
 """How long a lockstep tick may wait for its inputs [s] before the agent gives up."""

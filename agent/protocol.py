@@ -27,7 +27,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from fcswarm.topology import Topology
+from fcswarm.graph.topology import Topology
 
 
 def local_errors(

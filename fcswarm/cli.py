@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from fcswarm.config.scenario import LAWS, Scenario, load, shipped
 from fcswarm.errors import FcswarmError
-from fcswarm.scenario import LAWS, Scenario, load, shipped
 
 EXIT_INTERRUPTED = 130
 
@@ -191,7 +191,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--faults",
         metavar="FILE",
         help="inject the faults of a TOML file (dropped edges, loss, delay, partitions, link cuts, kill, "
-        "freeze, restart: fcswarm/faults.py); wall clock",
+        "freeze, restart: fcswarm/runtime/faults.py); wall clock",
     )
     p.add_argument(
         "--netns",
@@ -467,7 +467,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         for line in str(exc).splitlines() or [type(exc).__name__]:
             print(f"fcswarm: error: {line}", file=sys.stderr)
         return exc.exit_code
-    except RecursionError:  # a backstop: the loaders bound nesting first (fcswarm.tomlio.MAX_NESTING)
+    except RecursionError:  # a backstop: the loaders bound nesting first (fcswarm.config.tomlio.MAX_NESTING)
         print("fcswarm: error: input nested too deeply (recursion limit reached)", file=sys.stderr)
         return FcswarmError.exit_code
     except KeyboardInterrupt:
@@ -487,7 +487,7 @@ def _scenarios(args: argparse.Namespace) -> int:
 
 
 def _check(args: argparse.Namespace) -> int:
-    from fcswarm.topology import Topology, analyse
+    from fcswarm.graph.topology import Topology, analyse
 
     s = _load(args)
     topo = Topology.from_scenario(s)
@@ -537,15 +537,15 @@ def _matrix(title: str, m: np.ndarray, rows: list[str], cols: list[str]) -> None
 
 
 def _require_assumption1(s: Scenario) -> None:
-    from fcswarm.topology import analyse
+    from fcswarm.graph.topology import analyse
 
     analyse(s)
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    from fcswarm import metrics
-    from fcswarm.progress import Progress
-    from fcswarm.runfolder import new_folder, write_run
+    from fcswarm.results import metrics
+    from fcswarm.results.progress import Progress
+    from fcswarm.results.runfolder import new_folder, write_run
     from simworld.reference import ReferenceRunner
 
     extra = []
@@ -596,8 +596,8 @@ def _summary(m: dict[str, Any], folder: object) -> None:
 
 
 def _compare(args: argparse.Namespace) -> int:
-    from fcswarm.progress import Progress
-    from fcswarm.runfolder import new_folder
+    from fcswarm.results.progress import Progress
+    from fcswarm.results.runfolder import new_folder
     from simworld import study
 
     laws = tuple(dict.fromkeys(x.strip() for x in args.laws.split(",") if x.strip()))  # each law once
@@ -629,7 +629,7 @@ def _compare(args: argparse.Namespace) -> int:
 
 
 def _launch(args: argparse.Namespace) -> int:
-    from fcswarm.launch import launch
+    from fcswarm.launcher.launch import launch
 
     s = _load(args, [f"controller.law={args.law}"] if args.law else [])
     clock = args.clock or ("lockstep" if args.bodies == "sim" else "wall")
@@ -656,7 +656,7 @@ def _launch(args: argparse.Namespace) -> int:
 def _compose(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from fcswarm.compose import compose
+    from fcswarm.launcher.compose import compose
 
     if args.tls and not args.access:
         raise FcswarmError("--tls needs access control (drop --no-acl)")
@@ -670,7 +670,7 @@ def _keys(args: argparse.Namespace) -> int:
     import re
     from pathlib import Path
 
-    from fcswarm.wire import new_key, write_key
+    from fcswarm.protocol.wire import new_key, write_key
 
     folder = Path(args.out)
     path = folder / "swarm.key"
@@ -681,8 +681,8 @@ def _keys(args: argparse.Namespace) -> int:
         raise FcswarmError(f"{path}: already exists; refusing to overwrite a swarm key (use --force)")
     written = [path]
     if scenario is not None:
-        from fcswarm.acl import processes
-        from fcswarm.credentials import DEFAULT_HOSTS, write_folder
+        from fcswarm.security.acl import processes
+        from fcswarm.security.credentials import DEFAULT_HOSTS, write_folder
 
         hosts = tuple(args.host) or DEFAULT_HOSTS
         bad = [h for h in hosts if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9.\-:]*", h)]
@@ -693,7 +693,7 @@ def _keys(args: argparse.Namespace) -> int:
         folder.mkdir(parents=True, exist_ok=True, mode=0o700)
         write_key(path, new_key())
         if scenario is not None:  # the scenario's signer: for the process the operator names to serve it
-            from fcswarm.operator import new_signer, write_signer
+            from fcswarm.security.operator import new_signer, write_signer
 
             written.append(write_signer(folder, new_signer()))
     except OSError as exc:
@@ -704,13 +704,14 @@ def _keys(args: argparse.Namespace) -> int:
 
 def _router(args: argparse.Namespace) -> int:
     """Route until SIGINT/SIGTERM, the death of the launcher that started it, or, told its ``--swarm``,
-    until every process of the swarm it has seen has been gone for a while (:mod:`fcswarm.lifetime`)."""
+    until every process of the swarm it has seen has been gone for a while
+    (:mod:`fcswarm.runtime.lifetime`)."""
     import signal
     import threading
 
-    from fcswarm import bus
-    from fcswarm.keys import Keys, valid_swarm_name
-    from fcswarm.lifetime import SwarmWatch, tie
+    from fcswarm.protocol.keys import Keys, valid_swarm_name
+    from fcswarm.runtime import bus
+    from fcswarm.runtime.lifetime import SwarmWatch, tie
 
     tie()
     listen = [e for item in args.listen for e in item.split(",") if e] or ["tcp/127.0.0.1:7447"]
@@ -718,8 +719,8 @@ def _router(args: argparse.Namespace) -> int:
         raise FcswarmError(f"--swarm {args.swarm!r}: use 1-64 letters, digits, '-' or '_'")
     entries: list[str] = []
     if not args.no_acl:
-        from fcswarm.acl import access_control
-        from fcswarm.credentials import router_entries
+        from fcswarm.security.acl import access_control
+        from fcswarm.security.credentials import router_entries
 
         if not (args.scenario and args.secrets and args.swarm):
             raise FcswarmError(
@@ -751,12 +752,12 @@ def _plan(args: argparse.Namespace) -> int:
     import shlex
     from pathlib import Path
 
-    from fcswarm.hwlaunch import prepare
-    from fcswarm.keys import swarm_name, valid_swarm_name
-    from fcswarm.mesh import command, make_plan, write_plan
-    from fcswarm.runfolder import new_folder
-    from fcswarm.scenario import to_toml
-    from fcswarm.topology import analyse
+    from fcswarm.config.scenario import to_toml
+    from fcswarm.graph.topology import analyse
+    from fcswarm.launcher.hwlaunch import prepare
+    from fcswarm.launcher.mesh import command, make_plan, write_plan
+    from fcswarm.protocol.keys import swarm_name, valid_swarm_name
+    from fcswarm.results.runfolder import new_folder
 
     s = _load(args).with_controller(acceleration_feedback="delayed")
     analyse(s)
@@ -780,7 +781,7 @@ def _plan(args: argparse.Namespace) -> int:
 def _status(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from fcswarm.monitor import status
+    from fcswarm.launcher.monitor import status
 
     return status(Path(args.run_dir), args.connect, args.once, args.timeout, login=args.credentials)
 
@@ -788,7 +789,7 @@ def _status(args: argparse.Namespace) -> int:
 def _estop(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from fcswarm.monitor import estop
+    from fcswarm.launcher.monitor import estop
 
     return estop(
         Path(args.run_dir), args.reason, args.connect, args.key_file, args.timeout, login=args.credentials
@@ -798,8 +799,8 @@ def _estop(args: argparse.Namespace) -> int:
 def _collect(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from fcswarm.launch import collect
-    from fcswarm.mesh import read_plan
+    from fcswarm.launcher.launch import collect
+    from fcswarm.launcher.mesh import read_plan
 
     folder = Path(args.run_dir)
     plan = read_plan(folder)
@@ -816,9 +817,9 @@ def _process(args: argparse.Namespace) -> int:
     import logging
     from pathlib import Path
 
-    from fcswarm.keys import AGENT, PLANNER, PLANNER_SYSID, WORLD, WORLD_SYSID, valid_swarm_name
-    from fcswarm.lifetime import tie
-    from fcswarm.node import Node, NodeOptions, parse_list
+    from fcswarm.protocol.keys import AGENT, PLANNER, PLANNER_SYSID, WORLD, WORLD_SYSID, valid_swarm_name
+    from fcswarm.runtime.lifetime import tie
+    from fcswarm.runtime.node import Node, NodeOptions, parse_list
 
     tie()  # started by 'fcswarm launch': end with it
     if not valid_swarm_name(args.swarm):
@@ -843,7 +844,7 @@ def _process(args: argparse.Namespace) -> int:
         scenario_signer=args.scenario_signer,
     )
     if args.scenario == "swarm:":  # a late joiner: take the resolved scenario from the running swarm
-        from fcswarm.node import fetch_scenario
+        from fcswarm.runtime.node import fetch_scenario
 
         path = options.run_dir / f"scenario-{args.command}-{args.name or args.id or ''}.toml"
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -861,7 +862,7 @@ def _process(args: argparse.Namespace) -> int:
     else:
         name, sysid = (PLANNER, PLANNER_SYSID) if args.command == "planner" else (WORLD, WORLD_SYSID)
     if args.command == "hwbridge" and args.bridge is not None:
-        from fcswarm.hardware import bridge_groups
+        from fcswarm.config.hardware import bridge_groups
 
         hardware = load(args.scenario).hardware
         groups = bridge_groups(hardware) if hardware is not None else {}
@@ -901,7 +902,7 @@ def _cfemu(args: argparse.Namespace) -> int:
     import signal
     import threading
 
-    from fcswarm.lifetime import tie
+    from fcswarm.runtime.lifetime import tie
     from simworld.cfemu.server import Emulator
 
     tie()  # started by 'fcswarm launch --bodies cfemu': end with it

@@ -23,8 +23,8 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from fcswarm.hardware import Crazyflie
-from fcswarm.scenario import load
+from fcswarm.config.hardware import Crazyflie
+from fcswarm.config.scenario import load
 from hwbridge.bridge import Bridge
 from hwbridge.reference import Reference
 from simworld.cfemu.firmware import Setpoint

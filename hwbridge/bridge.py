@@ -20,9 +20,9 @@ from typing import Any
 
 import numpy as np
 
+from fcswarm.config.hardware import require_vehicles
+from fcswarm.config.scenario import Scenario
 from fcswarm.errors import FcswarmError
-from fcswarm.hardware import require_vehicles
-from fcswarm.scenario import Scenario
 from hwbridge.vehicle import Vehicle
 
 log = logging.getLogger(__name__)

@@ -1,4 +1,5 @@
-"""The other bridges of a run with several Crazyradios (one bridge each, :func:`fcswarm.keys.worlds`).
+"""The other bridges of a run with several Crazyradios (one bridge each,
+:func:`fcswarm.protocol.keys.worlds`).
 
 Each bridge says on its ``<bridge>/ready`` key (msgpack, sealed with the swarm key and the swarm's key
 prefix when the run signs) ``ready``: when its vehicles stood at their starts; ``done``: its mission
@@ -17,8 +18,8 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from fcswarm.node import Node
-from fcswarm.wire import seal
+from fcswarm.protocol.wire import seal
+from fcswarm.runtime.node import Node
 
 STATES = ("ready", "done", "land-all")
 SYNC_TIMEOUT = 30.0

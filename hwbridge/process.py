@@ -35,11 +35,11 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from fcswarm.config.hardware import budget_warnings
 from fcswarm.errors import FcswarmError
-from fcswarm.hardware import budget_warnings
-from fcswarm.keys import worlds
-from fcswarm.limits import accepted
-from fcswarm.node import Node
+from fcswarm.protocol.keys import worlds
+from fcswarm.protocol.limits import accepted
+from fcswarm.runtime.node import Node
 from hwbridge import convert
 from hwbridge.bridge import Bridge, health
 from hwbridge.peers import SYNC_TIMEOUT, PeerBridges

@@ -19,8 +19,8 @@ from typing import Any
 
 import numpy as np
 
+from fcswarm.config.hardware import Hardware
 from fcswarm.errors import FcswarmError
-from fcswarm.hardware import Hardware
 from hwbridge import convert
 from hwbridge.reference import Reference, full_state
 

@@ -37,7 +37,7 @@ from collections import deque
 
 import numpy as np
 
-from fcswarm.scenario import BEAM_DIRECTIONS, Scenario
+from fcswarm.config.scenario import BEAM_DIRECTIONS, Scenario
 from planner import potentials
 from planner.obstacle_map import ObstacleMap
 from planner.virtual_leader import LeaderReport, Reference

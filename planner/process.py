@@ -12,7 +12,7 @@ It never sees a follower's state, nor the world.
 
 from __future__ import annotations
 
-from fcswarm.node import Node
+from fcswarm.runtime.node import Node
 from planner.planner import Planner
 from planner.virtual_leader import ConstantVelocity, LeaderReport
 

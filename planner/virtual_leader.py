@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fcswarm.scenario import VirtualLeader
+from fcswarm.config.scenario import VirtualLeader
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
 """Throughput of the reference runner: agent-steps per second against swarm size and edge count.
 
 An agent-step is one agent advanced by one control tick. Scenarios come from
-:func:`fcswarm.generate.sphere_swarm` (leaders on a sphere, followers inside), run away from T so the
+:func:`fcswarm.config.generate.sphere_swarm` (leaders on a sphere, followers inside), run away from T so the
 figures measure the steady cost per tick, with nothing recorded but the last sample.
 """
 
@@ -13,7 +13,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 
-from fcswarm.generate import sphere_swarm
+from fcswarm.config.generate import sphere_swarm
 from simworld.reference import ReferenceRunner
 
 
@@ -83,8 +83,8 @@ def table(sizes: tuple[int, ...], neighbour_sweep: tuple[int, ...], sweep_agents
 def distributed_table(scenarios: tuple[str, ...], out_root: str) -> Iterator[str]:
     """Lines of the distributed benchmark: each scenario launched as processes (lockstep, mesh) and run
     in the reference runner (delayed feedback, wire rounding) for the baseline."""
-    from fcswarm.launch import launch
-    from fcswarm.scenario import load
+    from fcswarm.config.scenario import load
+    from fcswarm.launcher.launch import launch
 
     yield (
         f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; "
@@ -120,7 +120,7 @@ def wall_table(
     import json
     import resource
 
-    from fcswarm.launch import launch
+    from fcswarm.launcher.launch import launch
 
     yield (
         f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; "

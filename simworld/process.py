@@ -22,8 +22,8 @@ import time
 
 import numpy as np
 
-from fcswarm.limits import accepted
-from fcswarm.node import Node
+from fcswarm.protocol.limits import accepted
+from fcswarm.runtime.node import Node
 from simworld.bodies import Bodies
 from simworld.sensors import MultiRanger
 from simworld.world import World

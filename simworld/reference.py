@@ -29,10 +29,10 @@ import numpy as np
 
 from agent.gains import GainSchedule, scale_jumped
 from agent.protocol import SwarmOperator, limit_command, scaled_offsets
-from fcswarm.scenario import Scenario
-from fcswarm.topology import Topology
-from fcswarm.trajectory import Trajectory
-from fcswarm.wire import UNKNOWN_ERROR, quantise, quantise_range
+from fcswarm.config.scenario import Scenario
+from fcswarm.graph.topology import Topology
+from fcswarm.protocol.wire import UNKNOWN_ERROR, quantise, quantise_range
+from fcswarm.results.trajectory import Trajectory
 from planner.planner import Planner
 from planner.virtual_leader import ConstantVelocity, LeaderReport
 from simworld.bodies import Bodies
@@ -48,7 +48,8 @@ class ReferenceRunner:
 
     def __init__(self, s: Scenario, wire: bool = False) -> None:
         """``wire``: pass every exchanged value through the wire's float32 and centimetre rounding, as a
-        distributed run does (:func:`fcswarm.wire.quantise`), so the two can be compared tick for tick."""
+        distributed run does (:func:`fcswarm.protocol.wire.quantise`), so the two can be compared tick for
+        tick."""
         self.scenario = s
         self.q: Callable[[Any], Any] = quantise if wire else _same
         self.q_range: Callable[[float | None], float | None] = quantise_range if wire else _same

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fcswarm.scenario import BEAM_DIRECTIONS, Sensors
+from fcswarm.config.scenario import BEAM_DIRECTIONS, Sensors
 from simworld.world import World
 
 

@@ -16,10 +16,10 @@ from typing import Any
 import numpy as np
 
 from agent.gains import GainSchedule
-from fcswarm import metrics, plots
-from fcswarm.runfolder import write_json, write_run
-from fcswarm.scenario import Scenario
-from fcswarm.trajectory import Trajectory
+from fcswarm.config.scenario import Scenario
+from fcswarm.results import metrics, plots
+from fcswarm.results.runfolder import write_json, write_run
+from fcswarm.results.trajectory import Trajectory
 from simworld import scalar
 from simworld.reference import Progress, ReferenceRunner
 

@@ -10,8 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fcswarm.geometry import box_distances
-from fcswarm.scenario import Obstacle
+from fcswarm.config.scenario import Obstacle
+from fcswarm.graph.geometry import box_distances
 
 
 @dataclass(frozen=True, eq=False)

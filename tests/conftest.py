@@ -9,7 +9,7 @@ from typing import Any
 import pytest
 
 from fcswarm import cli
-from fcswarm.scenario import Scenario, load
+from fcswarm.config.scenario import Scenario, load
 
 
 @dataclasses.dataclass

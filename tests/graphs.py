@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from hypothesis import strategies as st
 
-from fcswarm.scenario import Agent, Checks, Edge, Run, Scenario, validate
+from fcswarm.config.scenario import Agent, Checks, Edge, Run, Scenario, validate
 
 
 def make(agents: list[Agent], edges: list[Edge]) -> Scenario:

@@ -22,8 +22,8 @@ from dataclasses import replace
 
 import numpy as np
 
+from fcswarm.config.scenario import BEAM_DIRECTIONS, Beam, Scenario
 from fcswarm.errors import FcswarmError
-from fcswarm.scenario import BEAM_DIRECTIONS, Beam, Scenario
 from simworld.cfemu import crtp
 from simworld.cfemu.firmware import INVALID_RANGE, Firmware
 from simworld.sensors import MultiRanger

@@ -7,11 +7,11 @@ import json
 import numpy as np
 import pytest
 
+from fcswarm.config.scenario import load
 from fcswarm.errors import ScenarioError
-from fcswarm.faults import Fault, Injector, load_faults
-from fcswarm.launch import launch
-from fcswarm.node import read_records
-from fcswarm.scenario import load
+from fcswarm.launcher.launch import launch
+from fcswarm.runtime.faults import Fault, Injector, load_faults
+from fcswarm.runtime.node import read_records
 
 BAD_FAULTS = {
     "unknown kind": ('[[faults]]\nkind = "meteor"\n', "expected one of 'drop-edge', 'loss', 'delay'"),

@@ -25,11 +25,11 @@ import numpy as np
 import pytest
 
 from agent.protocol import SwarmOperator, scaled_offsets
-from fcswarm.launch import launch
-from fcswarm.metrics import contacts
-from fcswarm.node import read_records
-from fcswarm.scenario import load
-from fcswarm.topology import Topology
+from fcswarm.config.scenario import load
+from fcswarm.graph.topology import Topology
+from fcswarm.launcher.launch import launch
+from fcswarm.results.metrics import contacts
+from fcswarm.runtime.node import read_records
 
 pytestmark = [pytest.mark.slow, pytest.mark.matrix]
 

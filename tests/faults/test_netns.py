@@ -10,10 +10,10 @@ import subprocess
 import numpy as np
 import pytest
 
-from fcswarm.launch import launch
-from fcswarm.netns import available
-from fcswarm.node import read_records
-from fcswarm.scenario import load
+from fcswarm.config.scenario import load
+from fcswarm.launcher.launch import launch
+from fcswarm.launcher.netns import available
+from fcswarm.runtime.node import read_records
 
 WHY = available()
 

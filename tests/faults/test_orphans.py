@@ -1,4 +1,4 @@
-"""No process outlives its launcher (fcswarm/lifetime.py): a real ``fcswarm launch`` killed with SIGKILL
+"""No process outlives its launcher (fcswarm/runtime/lifetime.py): a real ``fcswarm launch`` killed with SIGKILL
 leaves nothing running, one sent SIGTERM or SIGHUP stops its run as Ctrl-C does, a standalone router
 leaves once its swarm has gone, and a process started by hand is tied to nothing.
 
@@ -22,8 +22,8 @@ from typing import Any
 
 import pytest
 
-from fcswarm import bus
-from fcswarm.lifetime import ENV, SWARM_GRACE
+from fcswarm.runtime import bus
+from fcswarm.runtime.lifetime import ENV, SWARM_GRACE
 
 SCENARIO = "experiment1"
 UP_TIMEOUT = 60.0
@@ -35,13 +35,13 @@ pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="sc
 
 FAKE_LAUNCHER = """
 import subprocess, sys, time
-from fcswarm.lifetime import child_options
+from fcswarm.runtime.lifetime import child_options
 subprocess.Popen(sys.argv[1:], start_new_session=True, **child_options())
 time.sleep(120)
 """
 TIED_CHILD = """
 import os, sys, time
-from fcswarm.lifetime import ENV, tie
+from fcswarm.runtime.lifetime import ENV, tie
 if sys.argv[2] == "no-pipe":  # the parent-death signal alone
     os.close(int(os.environ[ENV].split(":")[1]))
 tie()
@@ -195,7 +195,7 @@ def test_a_standalone_router_leaves_once_its_swarm_has_gone(reaper):
     last one has gone, saying why."""
     import zenoh
 
-    from fcswarm.keys import Keys
+    from fcswarm.protocol.keys import Keys
 
     endpoint = bus.endpoint(bus.free_port())
     swarm = f"orphans-{os.getpid()}"
@@ -282,7 +282,7 @@ def test_a_child_whose_launcher_died_before_it_was_tied_stops_at_once(tmp_path):
     read, write = os.pipe()
     try:
         env = {**os.environ, ENV: f"{gone.pid}:{read}"}
-        code = "from fcswarm.lifetime import tie; tie(); import time; time.sleep(30)"
+        code = "from fcswarm.runtime.lifetime import tie; tie(); import time; time.sleep(30)"
         child = subprocess.run(
             [sys.executable, "-c", code], env=env, pass_fds=(read,), timeout=20, capture_output=True
         )

@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 import zenoh
 
-from fcswarm import bus
-from fcswarm.keys import Keys
-from fcswarm.scenario import load
-from fcswarm.trajectory import Trajectory
+from fcswarm.config.scenario import load
+from fcswarm.protocol.keys import Keys
+from fcswarm.results.trajectory import Trajectory
+from fcswarm.runtime import bus
 from simworld.reference import ReferenceRunner
 
 pytestmark = pytest.mark.slow

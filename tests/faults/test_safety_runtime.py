@@ -11,10 +11,10 @@ import time
 import numpy as np
 import pytest
 
-from fcswarm.launch import launch
-from fcswarm.node import read_records
-from fcswarm.scenario import load
-from fcswarm.wire import new_key, write_key
+from fcswarm.config.scenario import load
+from fcswarm.launcher.launch import launch
+from fcswarm.protocol.wire import new_key, write_key
+from fcswarm.runtime.node import read_records
 
 pytestmark = pytest.mark.slow
 

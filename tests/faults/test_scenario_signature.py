@@ -1,5 +1,5 @@
 """Scenario poisoning: a process that joins late (``swarm:``) takes only a scenario the operator signed
-for its swarm (:mod:`fcswarm.operator`), and under the router's ACL no login but the operator's may even
+for its swarm (:mod:`fcswarm.security.operator`), and under the router's ACL no login but the operator's may even
 serve one. Each refusal is paired with its positive control (the operator's scenario is taken)."""
 
 from __future__ import annotations
@@ -9,12 +9,13 @@ import time
 import msgpack
 import pytest
 
-from fcswarm import bus, operator
+from fcswarm.config.scenario import load, to_toml
 from fcswarm.errors import FcswarmError
-from fcswarm.keys import Keys
-from fcswarm.node import NodeOptions, fetch_scenario, serve
-from fcswarm.scenario import load, to_toml
-from fcswarm.wire import new_key, seal, write_key
+from fcswarm.protocol.keys import Keys
+from fcswarm.protocol.wire import new_key, seal, write_key
+from fcswarm.runtime import bus
+from fcswarm.runtime.node import NodeOptions, fetch_scenario, serve
+from fcswarm.security import operator
 from tests.faults.test_security import SCENARIO, client, new_swarm, router
 from tests.faults.test_security import deployment as deployment  # the fixture: keys --scenario --tls
 

@@ -26,10 +26,11 @@ import numpy as np
 import pytest
 import zenoh
 
-from fcswarm import acl, bus, credentials
+from fcswarm.config.scenario import load
 from fcswarm.errors import FcswarmError
-from fcswarm.keys import Keys, swarm_name
-from fcswarm.scenario import load
+from fcswarm.protocol.keys import Keys, swarm_name
+from fcswarm.runtime import bus
+from fcswarm.security import acl, credentials
 
 SCENARIO = "experiment1"
 SENT = 100
@@ -402,8 +403,8 @@ def test_keys_refuses_bad_input_in_one_line(tmp_path, fcswarm):
 def test_a_router_run_with_acl_and_credentials_equals_the_reference(tmp_path, deployment, tls):
     """The ACL blocks no legitimate traffic: the run is the reference run tick for tick, and every
     process heard what the graph gives it."""
-    from fcswarm.launch import launch
-    from fcswarm.trajectory import Trajectory
+    from fcswarm.launcher.launch import launch
+    from fcswarm.results.trajectory import Trajectory
     from simworld.reference import ReferenceRunner
 
     s = load(SCENARIO, ["run.duration=3"])
@@ -434,7 +435,7 @@ def test_a_router_run_with_acl_and_credentials_equals_the_reference(tmp_path, de
             k.agent_state(src) for src, dst, _ in run.directed_edges() if dst == a.name and src != "V"
         } <= heard
         # the link table's inputs pass too: each source's heartbeat and liveliness token were seen
-        from fcswarm.node import read_records
+        from fcswarm.runtime.node import read_records
 
         rows = [
             row
@@ -587,7 +588,7 @@ def test_only_the_operator_can_stop_a_router_run_under_the_acl(tmp_path, fcswarm
     status shows every agent's table, and an estop sent with an agent's credentials is dropped by the
     router (the swarm keeps flying) while the operator's stops every process."""
 
-    from fcswarm.launch import launch
+    from fcswarm.launcher.launch import launch
 
     out = tmp_path / "run"
     result: dict[str, object] = {}
@@ -668,7 +669,7 @@ def test_under_mtls_a_password_is_no_use_without_the_same_processs_certificate(d
 
 
 def test_acl_names_the_processes_as_the_plan_does():
-    from fcswarm import mesh
+    from fcswarm.launcher import mesh
 
     s = load(SCENARIO)
     assert acl.LAUNCHER == mesh.LAUNCHER

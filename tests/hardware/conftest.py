@@ -16,12 +16,12 @@ import pytest
 
 pytest.importorskip("cflib")
 
-from fcswarm import bus
-from fcswarm.hardware import Crazyflie, Hardware
-from fcswarm.keys import WORLD, Keys
-from fcswarm.node import Node, NodeOptions
-from fcswarm.scenario import Scenario, load, to_toml
-from fcswarm.wire import Decoder, Encoder
+from fcswarm.config.hardware import Crazyflie, Hardware
+from fcswarm.config.scenario import Scenario, load, to_toml
+from fcswarm.protocol.keys import WORLD, Keys
+from fcswarm.protocol.wire import Decoder, Encoder
+from fcswarm.runtime import bus
+from fcswarm.runtime.node import Node, NodeOptions
 from simworld.cfemu.server import Emulator
 
 

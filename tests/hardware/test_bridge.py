@@ -11,8 +11,8 @@ import time
 import numpy as np
 import pytest
 
+from fcswarm.config.hardware import Hardware
 from fcswarm.errors import FcswarmError
-from fcswarm.hardware import Hardware
 from hwbridge import convert
 from hwbridge.reference import Reference
 from hwbridge.vehicle import Vehicle
@@ -90,7 +90,7 @@ def test_commanded_acceleration_becomes_the_full_state_setpoint_after_cflib_pack
 
 
 def test_saturation_keeps_direction_and_the_reference_speed_is_capped():
-    from fcswarm.limits import saturate
+    from fcswarm.protocol.limits import saturate
 
     assert saturate(np.array([3.0, 4.0, 0.0]), 2.0) == pytest.approx([1.2, 1.6, 0.0])
     assert saturate(np.array([0.3, 0.0, 0.0]), 2.0) == pytest.approx([0.3, 0.0, 0.0])

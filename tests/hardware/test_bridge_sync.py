@@ -14,10 +14,10 @@ from pathlib import Path
 import msgpack
 import pytest
 
-from fcswarm import bus
-from fcswarm.node import Node, NodeOptions
-from fcswarm.scenario import load, to_toml
-from fcswarm.wire import new_key, write_key
+from fcswarm.config.scenario import load, to_toml
+from fcswarm.protocol.wire import new_key, write_key
+from fcswarm.runtime import bus
+from fcswarm.runtime.node import Node, NodeOptions
 from hwbridge.peers import PeerBridges
 from hwbridge.process import START_MARGIN, agree_start
 

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from fcswarm.scenario import load, to_toml
+from fcswarm.config.scenario import load, to_toml
 from tests.hardware.conftest import with_uris
 
 
@@ -125,7 +125,7 @@ def test_cfemu_command_serves_until_sigterm(tmp_path):
     import subprocess
     import sys
 
-    from fcswarm.hwlaunch import free_udp_base, wait_ready
+    from fcswarm.launcher.hwlaunch import free_udp_base, wait_ready
 
     base = free_udp_base(6, None)
     proc = subprocess.Popen(

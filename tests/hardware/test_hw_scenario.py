@@ -8,14 +8,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from fcswarm.config.hardware import bridge_groups, budget_warnings, packet_rates, radio_of, validate
+from fcswarm.config.scenario import load, loads, to_toml
 from fcswarm.errors import ScenarioError
-from fcswarm.hardware import bridge_groups, budget_warnings, packet_rates, radio_of, validate
-from fcswarm.hwlaunch import prepare
-from fcswarm.keys import WORLD, worlds
-from fcswarm.launch import assemble
-from fcswarm.mesh import command, make_plan
-from fcswarm.node import Records
-from fcswarm.scenario import load, loads, to_toml
+from fcswarm.launcher.hwlaunch import prepare
+from fcswarm.launcher.launch import assemble
+from fcswarm.launcher.mesh import command, make_plan
+from fcswarm.protocol.keys import WORLD, worlds
+from fcswarm.runtime.node import Records
 from tests.hardware.conftest import with_uris
 
 

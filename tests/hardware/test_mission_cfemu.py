@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fcswarm.hwlaunch import prepare
-from fcswarm.mesh import WORLD, command, make_plan
-from fcswarm.node import read_records
-from fcswarm.scenario import load
+from fcswarm.config.scenario import load
+from fcswarm.launcher.hwlaunch import prepare
+from fcswarm.launcher.mesh import WORLD, command, make_plan
+from fcswarm.runtime.node import read_records
 
 
 def test_agents_start_with_the_same_command_lines_as_in_simulation(tmp_path):
@@ -42,7 +42,7 @@ def test_experiment1_with_emulated_crazyflies_completes_the_mission(tmp_path):
     """The same mission, clearances and hull as simworld's (docs/crazyflie.md §3.4). It was flaky (1 contact in
     about half the runs, a vertical oscillation of the whole team) while the bridge published the
     estimator's acceleration; it publishes the reference's (``Hardware.acceleration``)."""
-    from fcswarm.launch import launch
+    from fcswarm.launcher.launch import launch
 
     # This runs on a shared 2-core box where other runs stall whole processes for over a second (all six
     # links "lost" at once): give the watchdogs room; their own behaviour is tested in test_bridge.py.

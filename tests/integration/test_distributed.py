@@ -12,10 +12,10 @@ import sys
 import numpy as np
 import pytest
 
-from fcswarm.keys import AGENT, Keys
-from fcswarm.launch import launch
-from fcswarm.scenario import VIRTUAL_LEADER, load
-from fcswarm.trajectory import Trajectory
+from fcswarm.config.scenario import VIRTUAL_LEADER, load
+from fcswarm.launcher.launch import launch
+from fcswarm.protocol.keys import AGENT, Keys
+from fcswarm.results.trajectory import Trajectory
 from simworld.reference import ReferenceRunner
 
 pytestmark = pytest.mark.slow
@@ -206,8 +206,8 @@ def test_every_command_of_the_generated_compose_file_runs_as_a_local_process(tmp
     password dictionary the services log in against)."""
     import importlib.metadata
 
-    from fcswarm import bus
-    from fcswarm.compose import ZENOH_IMAGE
+    from fcswarm.launcher.compose import ZENOH_IMAGE
+    from fcswarm.runtime import bus
 
     out = tmp_path / "compose"
     r = fcswarm("compose", "paper-sim", "--set", "run.duration=1", "--out", str(out))
@@ -267,8 +267,8 @@ def test_rogue_frames_are_rejected_by_signature_and_never_change_a_command(tmp_p
 
     import zenoh
 
-    from fcswarm import bus
-    from fcswarm.wire import Encoder, new_key
+    from fcswarm.protocol.wire import Encoder, new_key
+    from fcswarm.runtime import bus
 
     out = tmp_path / "signed"
     result = {}

@@ -9,9 +9,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from fcswarm.launch import launch
-from fcswarm.scenario import load
-from fcswarm.trajectory import Trajectory
+from fcswarm.config.scenario import load
+from fcswarm.launcher.launch import launch
+from fcswarm.results.trajectory import Trajectory
 from simworld.bodies import Bodies
 from simworld.reference import ReferenceRunner
 

@@ -3,7 +3,7 @@ fresh virtual environment without this one's site-packages and run the shipped c
 outside the checkout, so nothing can come from the source tree.
 
 This is the check an editable install (``pip install -e``, what ``dev.sh`` and the rest of the suite
-use) cannot make: a subpackage or data file left out of the wheel (once ``fcswarm.dialect`` and
+use) cannot make: a subpackage or data file left out of the wheel (once ``fcswarm.protocol.dialect`` and
 ``simworld.cfemu``) still imports from the checkout there.
 """
 
@@ -131,8 +131,8 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Installed]:
 def test_the_wheel_holds_every_package_and_data_file_and_no_tests(installed: Installed) -> None:
     names = set(zipfile.ZipFile(installed.wheel).namelist())
     assert not [n for n in names if n.split("/")[0] == "tests"]
-    assert "fcswarm/dialect/fcswarm.xml" in names
-    assert "fcswarm/dialect/fcswarm_v20.py" in names
+    assert "fcswarm/protocol/dialect/fcswarm.xml" in names
+    assert "fcswarm/protocol/dialect/fcswarm_v20.py" in names
     assert {"experiment1", "experiment2", "paper-sim", "pillars"} <= {
         Path(n).stem for n in names if n.startswith("fcswarm/scenarios/") and n.endswith(".toml")
     }
@@ -149,11 +149,11 @@ def test_the_wheel_holds_every_package_and_data_file_and_no_tests(installed: Ins
 
 def test_the_installed_package_comes_from_the_fresh_environment(installed: Installed) -> None:
     code = (
-        "import json, fcswarm, fcswarm.wire, fcswarm.dialect, simworld.cfemu, agent, planner, hwbridge\n"
+        "import json, fcswarm, fcswarm.protocol.wire, fcswarm.protocol.dialect, simworld.cfemu, agent, planner, hwbridge\n"
         "from importlib import metadata, util\n"
-        "mods = [fcswarm, fcswarm.wire, fcswarm.dialect, simworld.cfemu, agent, planner, hwbridge]\n"
-        "print(json.dumps({'files': [m.__file__ for m in mods], 'xml': str(fcswarm.dialect.XML),\n"
-        "    'xml_ok': fcswarm.dialect.XML.is_file(), 'tests': util.find_spec('tests') is not None,\n"
+        "mods = [fcswarm, fcswarm.protocol.wire, fcswarm.protocol.dialect, simworld.cfemu, agent, planner, hwbridge]\n"
+        "print(json.dumps({'files': [m.__file__ for m in mods], 'xml': str(fcswarm.protocol.dialect.XML),\n"
+        "    'xml_ok': fcswarm.protocol.dialect.XML.is_file(), 'tests': util.find_spec('tests') is not None,\n"
         "    'direct_url': metadata.distribution('fcswarm').read_text('direct_url.json') or '{}'}))\n"
     )
     info = json.loads(_check(installed.run(installed.python, "-c", code)).stdout)

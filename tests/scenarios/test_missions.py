@@ -8,8 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from fcswarm import metrics
-from fcswarm.scenario import load
+from fcswarm.config.scenario import load
+from fcswarm.results import metrics
 from simworld.reference import simulate
 
 pytestmark = pytest.mark.slow

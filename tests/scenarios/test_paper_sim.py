@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from agent.gains import GainSchedule
-from fcswarm import metrics
-from fcswarm.scenario import load
-from fcswarm.topology import analyse
-from fcswarm.trajectory import Trajectory
+from fcswarm.config.scenario import load
+from fcswarm.graph.topology import analyse
+from fcswarm.results import metrics
+from fcswarm.results.trajectory import Trajectory
 from simworld import scalar
 from simworld.reference import ReferenceRunner, simulate
 

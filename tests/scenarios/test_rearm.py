@@ -9,7 +9,7 @@ import pytest
 
 import simworld.reference as reference
 from agent.gains import SCALE_JUMP, scale_jumped
-from fcswarm.scenario import load
+from fcswarm.config.scenario import load
 from simworld.reference import ReferenceRunner
 
 

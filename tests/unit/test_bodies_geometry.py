@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from fcswarm.geometry import hull_distance, min_pairwise_distance
+from fcswarm.graph.geometry import hull_distance, min_pairwise_distance
 from simworld.bodies import cap_speed, hold_step
 
 

@@ -21,10 +21,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from fcswarm.errors import FcswarmError
-from fcswarm.faults import MAX_FAULT_DELAY, MAX_FAULTS, load_faults
-from fcswarm.node import Records, read_records
-from fcswarm.scenario import (
+from fcswarm.config.scenario import (
     MAX_AGENT_TICKS,
     MAX_AGENTS,
     MAX_DURATION,
@@ -35,8 +32,11 @@ from fcswarm.scenario import (
     loads,
     shipped,
 )
-from fcswarm.tomlio import MAX_NESTING, MAX_TEXT_BYTES
-from fcswarm.trajectory import Trajectory
+from fcswarm.config.tomlio import MAX_NESTING, MAX_TEXT_BYTES
+from fcswarm.errors import FcswarmError
+from fcswarm.results.trajectory import Trajectory
+from fcswarm.runtime.faults import MAX_FAULT_DELAY, MAX_FAULTS, load_faults
+from fcswarm.runtime.node import Records, read_records
 from simworld.reference import ReferenceRunner
 
 PAPER = shipped()["paper-sim"].read_text(encoding="utf-8")

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from fcswarm.launch import _fault_record
+from fcswarm.launcher.launch import _fault_record
 
 
 def _freeze(resumed_after: float) -> dict:

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from agent.protocol import fence_command
+from fcswarm.config.scenario import Links, load
 from fcswarm.errors import ScenarioError
-from fcswarm.faults import Fault, Injector
-from fcswarm.health import LinkRow, format_tables, link_state, table, valid_table
-from fcswarm.scenario import Links, load
+from fcswarm.runtime.faults import Fault, Injector
+from fcswarm.runtime.health import LinkRow, format_tables, link_state, table, valid_table
 
 LINKS = Links(stale_after=0.25, lost_after=1.0)
 

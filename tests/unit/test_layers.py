@@ -1,22 +1,24 @@
-"""Imports point one way. The core package ``fcswarm`` is layered, and the role packages sit on it:
+"""Imports point one way. The core package ``fcswarm`` is grouped into layers, one subpackage each, and
+the role packages sit on it:
 
-======================  ===========================================================================
-layer                   modules of ``fcswarm``
-======================  ===========================================================================
-0 contract              what every process agrees on: the scenario and its loaders, the graph, keys
-                        and system ids, the wire and its dialect, limits, link health, fault files,
-                        credentials and the operator's signature
-1 results               metrics, trajectories, plots, run folders
-2 runtime               a process's Zenoh session and mailbox (``bus``, ``node``, ``lifetime``)
-3 plan and access       the launcher's plan (``mesh``), the router's ACL, namespaces, hardware launch
-4 launch                ``launch``, ``compose``, ``monitor``
-5 command               ``cli`` and ``__main__``
-======================  ===========================================================================
+=====  ==============  ================================================================================
+layer  package         what it holds
+=====  ==============  ================================================================================
+0      ``errors``      the one-line errors every layer raises
+1      ``config``      the scenario: schema, TOML, validation, generated swarms, the [hardware] section
+2      ``graph``       eq. (2), Assumption 1, Lemma 1, W, hull geometry
+3      ``protocol``    keys and system ids, the MAVLink codec and dialect, the bodies' command bound
+4      ``security``    credentials, the router's ACL, the operator's scenario signature
+5      ``results``     trajectories, metrics, plots, run folders, the progress line
+6      ``runtime``     one process on the swarm: session, mailbox, records, link health, faults, lifetime
+7      ``launcher``    whole runs: the plan, launch and collect, hardware start-up, compose, status
+8      ``cli``         the ``fcswarm`` command
+=====  ==============  ================================================================================
 
 A module imports only from its own layer or lower ones. The roles (``agent``, ``planner``, ``simworld``,
-``hwbridge``) may import the contract, results and runtime, never the launcher's layers; they never import
-each other, except that ``simworld`` (whose reference runner composes the agent's and the planner's code
-to compare a distributed run with) may import ``agent`` and ``planner``. Only ``fcswarm.cli`` starts the
+``hwbridge``) may import up to the runtime, never the launcher or the command; they never import each
+other, except that ``simworld`` (whose reference runner composes the agent's and the planner's code to
+compare a distributed run with) may import ``agent`` and ``planner``. Only ``fcswarm.cli`` starts the
 roles. A role's ``__main__`` (``python -m agent`` is ``fcswarm agent``) and its benchmark (``bench.py``,
 which starts whole runs to time them) are tools, not the role, and may import anything. Lazy imports
 inside functions count too.
@@ -31,16 +33,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 ROLES = ("agent", "planner", "simworld", "hwbridge")
-LAYERS = {
-    0: "errors keys wire dialect limits scenario schema tomlio generate hardware topology geometry "
-    "health faults credentials operator progress trajectory",
-    1: "metrics plots runfolder",
-    2: "bus node lifetime",
-    3: "mesh acl netns hwlaunch",
-    4: "launch compose monitor",
-    5: "cli __main__",
-}
-LAYER = {m: n for n, names in LAYERS.items() for m in names.split()}
+ORDER = ("errors", "config", "graph", "protocol", "security", "results", "runtime", "launcher", "cli")
+LAYER = {name: n for n, name in enumerate(ORDER)} | {"__main__": len(ORDER), "__init__": 0}
+RUNTIME = LAYER["runtime"]
 ROLE_MAY_IMPORT = {"agent": (), "planner": (), "hwbridge": (), "simworld": ("agent", "planner")}
 
 
@@ -70,12 +65,11 @@ def _where(path: Path) -> tuple[str, str]:
     return parts[0], (parts[1] if parts[0] == "fcswarm" and len(parts) > 1 else "")
 
 
-def test_every_fcswarm_module_has_a_layer():
-    modules = {p.stem for p in (ROOT / "fcswarm").glob("*.py")} | {"dialect"}
-    modules.discard("__init__")
-    assert modules == set(LAYER), (
-        f"unlayered: {sorted(modules - set(LAYER))}, gone: {sorted(set(LAYER) - modules)}"
-    )
+def test_fcswarm_is_its_layers():
+    top = {p.stem for p in (ROOT / "fcswarm").glob("*.py")}
+    packages = {p.name for p in (ROOT / "fcswarm").iterdir() if (p / "__init__.py").exists()}
+    assert top == {"__init__", "__main__", "cli", "errors"}, "a module outside the layers"
+    assert packages - {"scenarios"} == set(ORDER) - {"errors", "cli"}
 
 
 @pytest.mark.parametrize("path", _modules(), ids=lambda p: str(p.relative_to(ROOT)))
@@ -88,11 +82,13 @@ def test_imports_point_one_way(path):
         top, _, rest = name.partition(".")
         if top == "fcswarm" and rest:
             target = rest.split(".")[0]
+            if target == "scenarios":
+                continue  # the shipped scenario files, data
             if package == "fcswarm":
-                if module and module != "__init__" and LAYER[target] > LAYER[module]:
-                    wrong.append(f"{name} (layer {LAYER[target]} above {LAYER[module]})")
-            elif LAYER[target] > 2:
-                wrong.append(f"{name} (the launcher's layer {LAYER[target]}, from a role)")
+                if module and LAYER[target] > LAYER[module]:
+                    wrong.append(f"{name} ({target} is above {module})")
+            elif LAYER[target] > RUNTIME:
+                wrong.append(f"{name} ({target} is above the runtime, from a role)")
         elif top in ROLES and top != package:
             if package == "fcswarm" and module != "cli":
                 wrong.append(f"{name} (only fcswarm.cli starts the roles)")

@@ -9,7 +9,7 @@ import pathlib
 import numpy as np
 import pytest
 
-from fcswarm.scenario import BEAM_DIRECTIONS, Obstacle, load
+from fcswarm.config.scenario import BEAM_DIRECTIONS, Obstacle, load
 from planner import potentials
 from planner.planner import Planner
 from planner.virtual_leader import LeaderReport

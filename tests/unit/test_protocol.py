@@ -14,7 +14,7 @@ from agent.protocol import (
     local_errors,
     scaled_offsets,
 )
-from fcswarm.topology import Topology
+from fcswarm.graph.topology import Topology
 from tests.graphs import assumption1_graphs
 
 

@@ -9,8 +9,8 @@ import sys
 
 import pytest
 
+from fcswarm.config.scenario import load, loads, shipped, to_toml
 from fcswarm.errors import ScenarioError
-from fcswarm.scenario import load, loads, shipped, to_toml
 
 BASE = """\
 schema = 1
@@ -235,7 +235,7 @@ def test_a_real_process_prints_no_traceback(tmp_path):
 
 
 def test_generated_scenarios_round_trip_with_numpy_floats():
-    from fcswarm.generate import sphere_swarm
+    from fcswarm.config.generate import sphere_swarm
 
     s = sphere_swarm(10)
     assert "np.float64" not in to_toml(s)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fcswarm.scenario import Obstacle, Sensors, load
+from fcswarm.config.scenario import Obstacle, Sensors, load
 from simworld.reference import ReferenceRunner
 from simworld.sensors import MultiRanger
 from simworld.world import World

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 
+from fcswarm.config.scenario import Agent, Checks, Edge, Scenario
 from fcswarm.errors import TopologyError
-from fcswarm.scenario import Agent, Checks, Edge, Scenario
-from fcswarm.topology import Topology, analyse, assumption1_violations
+from fcswarm.graph.topology import Topology, analyse, assumption1_violations
 from tests.graphs import assumption1_graphs, make
 
 

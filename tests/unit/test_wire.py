@@ -10,10 +10,19 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fcswarm.dialect import MODULE, generate
-from fcswarm.dialect import fcswarm_v20 as mav
-from fcswarm.keys import Keys
-from fcswarm.wire import MAX_FRAME, Decoder, Encoder, enu_to_ned, link_id, ned_to_enu, new_key, quantise
+from fcswarm.protocol.dialect import MODULE, generate
+from fcswarm.protocol.dialect import fcswarm_v20 as mav
+from fcswarm.protocol.keys import Keys
+from fcswarm.protocol.wire import (
+    MAX_FRAME,
+    Decoder,
+    Encoder,
+    enu_to_ned,
+    link_id,
+    ned_to_enu,
+    new_key,
+    quantise,
+)
 
 
 def test_enu_to_ned_with_known_directions():
@@ -165,7 +174,9 @@ def test_decoder_survives_arbitrary_bytes(data, kind):
 def test_committed_dialect_module_is_what_mavgen_generates(tmp_path):
     out = tmp_path / "fcswarm_v20.py"
     generate(out)
-    assert out.read_bytes() == MODULE.read_bytes(), "run 'python -m fcswarm.dialect' and commit the result"
+    assert out.read_bytes() == MODULE.read_bytes(), (
+        "run 'python -m fcswarm.protocol.dialect' and commit the result"
+    )
 
 
 def test_dialect_ids_are_private():
@@ -204,8 +215,8 @@ def test_sysid_range(sysid):
 
 
 def test_zenoh_config_flags_are_checked():
-    from fcswarm import bus
     from fcswarm.errors import FcswarmError
+    from fcswarm.runtime import bus
 
     conf = bus.config(["tcp/127.0.0.1:7001"], [], entries=["transport/link/tx/lease:2000"])
     assert conf.get_json("transport/link/tx/lease") == "2000"
@@ -224,7 +235,7 @@ def test_zenoh_config_flags_are_checked():
 
 
 def test_signed_frames_round_trip_and_bad_ones_are_dropped_by_reason():
-    from fcswarm.wire import new_key
+    from fcswarm.protocol.wire import new_key
 
     key = new_key()
     good, dec = Encoder(4, key), Decoder(key)
@@ -245,7 +256,7 @@ def test_signed_frames_round_trip_and_bad_ones_are_dropped_by_reason():
 
 def test_a_forged_frame_with_a_future_timestamp_does_not_lock_out_the_stream():
     """pymavlink stores a stream's timestamp before checking the signature; fcswarm checks first."""
-    from fcswarm.wire import new_key
+    from fcswarm.protocol.wire import new_key
 
     key = new_key()
     good, dec = Encoder(4, key), Decoder(key)
@@ -263,7 +274,7 @@ def test_a_forged_frame_with_a_future_timestamp_does_not_lock_out_the_stream():
 
 
 def test_decoder_fuzz_on_signed_frames_never_raises():
-    from fcswarm.wire import new_key
+    from fcswarm.protocol.wire import new_key
 
     key = new_key()
     enc, dec = Encoder(5, key), Decoder(key)
@@ -281,7 +292,7 @@ def test_swarm_keys_load_from_file_or_environment_with_clear_errors(tmp_path, mo
     import os
 
     from fcswarm.errors import FcswarmError
-    from fcswarm.wire import KEY_ENV, load_key
+    from fcswarm.protocol.wire import KEY_ENV, load_key
 
     r = fcswarm("keys", "--out", str(tmp_path / "k"))
     assert r.code == 0
@@ -305,7 +316,7 @@ def test_swarm_keys_load_from_file_or_environment_with_clear_errors(tmp_path, mo
 
 
 def test_listening_ports_are_distinct_and_below_the_ephemeral_range():
-    from fcswarm.bus import PORTS, free_ports
+    from fcswarm.runtime.bus import PORTS, free_ports
 
     ports = free_ports(64)
     assert len(set(ports)) == 64 and all(p in PORTS for p in ports)
@@ -313,8 +324,8 @@ def test_listening_ports_are_distinct_and_below_the_ephemeral_range():
 
 
 def test_estop_frames_carry_the_key_they_were_sent_on_and_never_raise():
-    from fcswarm.dialect import fcswarm_v20 as dialect
-    from fcswarm.wire import swarm_tag
+    from fcswarm.protocol.dialect import fcswarm_v20 as dialect
+    from fcswarm.protocol.wire import swarm_tag
 
     enc, dec = Encoder(4), Decoder()
     stop = dec.decode("fcswarm/a/estop", "estop", enc.estop("fcswarm/a/estop", 0.0))
@@ -348,7 +359,7 @@ def test_a_restarted_sender_starts_a_new_stream_not_a_gap():
 def test_a_sample_on_a_key_from_another_system_id_is_dropped():
     from types import SimpleNamespace
 
-    from fcswarm.bus import Mailbox
+    from fcswarm.runtime.bus import Mailbox
 
     box = Mailbox(Decoder(), 0.01)
     handler = box.handler("fcswarm/s/agent/L3/state", "agent_state", source="L3", sender=3)

@@ -1,0 +1,157 @@
+"""``fcswarm compose``: a docker-compose file for a router-profile lockstep run.
+
+One service per process: the Zenoh router (the eclipse/zenoh image, pinned to the Zenoh release fcswarm is
+built against), the world, the planner and one per agent, all from the image ``deploy/Dockerfile`` builds,
+sharing the run folder as a volume. Frames are signed with a swarm key written to ``secrets/swarm.key``
+($FCSWARM_SWARM_KEY if set, else a new one). The planner serves the scenario to late joiners, signed with the
+operator's key (``secrets/operator.key``, given to the planner only; every service checks it with
+``operator.pub``, :mod:`fcswarm.security.operator`). The file is written as JSON, which is valid YAML.
+
+Access control (on unless ``access=False``): every service logs in with its own credentials
+(``secrets/NAME.json``, :mod:`fcswarm.security.credentials`) and the router, configured by ``router.json5``
+(``transport/auth/usrpwd`` dictionary ``secrets/passwords.txt`` and the ``access_control`` section of
+:mod:`fcswarm.security.acl`), enforces the graph. ``tls``: mutual TLS on ``tls/router:7447`` with a swarm CA
+and a certificate per service in ``secrets/`` (SAN ``router`` for the router).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+from fcswarm.config.scenario import Scenario, to_toml
+from fcswarm.graph.topology import analyse
+from fcswarm.launcher.mesh import ROUTER, command, make_plan, write_plan
+from fcswarm.protocol.keys import PLANNER, swarm_name
+from fcswarm.protocol.wire import load_key, new_key, write_key
+from fcswarm.results.runfolder import new_folder
+from fcswarm.security import acl, operator
+from fcswarm.security.credentials import PASSWORDS, tls_entries, write_folder
+from fcswarm.security.operator import new_signer, write_signer
+
+ZENOH_IMAGE = "eclipse/zenoh:1.10.2"
+ROUTER_ENDPOINT = "tcp/router:7447"
+RUN = "/run"
+
+
+def compose(s: Scenario, out: str | None, repo: Path, access: bool = True, tls: bool = False) -> Path:
+    """Write docker-compose.yml, scenario.toml, plan.json and (with ``access``) router.json5 and the
+    services' credentials into a new folder; returns the folder."""
+    s = s.with_controller(acceleration_feedback="delayed")
+    analyse(s)
+    folder = new_folder(out, f"{s.name}-compose")
+    swarm = swarm_name(s.name, "-compose")
+    (folder / "scenario.toml").write_text(to_toml(s), encoding="utf-8")
+    (folder / "logs").mkdir(exist_ok=True)
+    plan = make_plan(s, monitored=False, profile="router", tls=tls)
+    write_plan(folder, plan, swarm, "lockstep")
+    (folder / "secrets").mkdir(mode=0o700, exist_ok=True)
+    write_key(folder / "secrets" / "swarm.key", load_key() or new_key())  # signing: on for the router profile
+    write_signer(folder / "secrets", new_signer())  # the planner serves the scenario, signed with it
+    local_router = plan.endpoint(ROUTER)
+    secrets = Path(RUN) / "secrets" if access else None
+    services: dict[str, Any] = {
+        ROUTER: {
+            "image": ZENOH_IMAGE,
+            "command": ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"],
+        }
+    }
+    if access:
+        # the operator's login too (secrets/launcher.json, no service gets it): fcswarm status and estop
+        write_folder(folder / "secrets", acl.processes(s, monitored=True), tls=tls)
+        config = router_config(s, swarm, tls)
+        (folder / "router.json5").write_text(json.dumps(config, indent=2) + "\n", encoding="utf-8")
+        os.chmod(folder / "router.json5", 0o600)
+        services[ROUTER] = {
+            "image": ZENOH_IMAGE,
+            "command": ["-c", f"{RUN}/router.json5"],
+            "volumes": [f"./router.json5:{RUN}/router.json5:ro"],
+            "secrets": _secrets(ROUTER, tls),
+        }
+    context = (
+        Path(*[".."] * len(folder.resolve().relative_to(repo.resolve()).parts))
+        if _inside(folder, repo)
+        else repo.resolve()
+    )
+    for name in plan.processes:
+        if name == ROUTER:
+            continue
+        cmd = command(
+            plan,
+            name,
+            Path(RUN) / "scenario.toml",
+            swarm,
+            Path(RUN),
+            "lockstep",
+            Path(RUN) / "secrets" / "swarm.key",
+            secrets=secrets,
+            operator_key=Path(RUN) / "secrets" / operator.PUBLIC,
+            scenario_signer=Path(RUN) / "secrets" / operator.PRIVATE if name == PLANNER else None,
+        )
+        cmd = ["fcswarm", *cmd[3:]] if cmd[:3] == [sys.executable, "-m", "fcswarm"] else cmd
+        services[name] = {
+            "image": "fcswarm:local",
+            "build": {"context": str(context), "dockerfile": "deploy/Dockerfile"},
+            "command": [_router_endpoint(tls) if part == local_router else part for part in cmd],
+            # the run folder, with an empty secrets/ over it: a service sees only its own files
+            "volumes": [f"./:{RUN}", {"type": "tmpfs", "target": f"{RUN}/secrets"}],
+            "secrets": _secrets(name, tls if access else None),
+            "depends_on": [ROUTER],
+        }
+    files = sorted({entry["source"] for svc in services.values() for entry in svc.get("secrets", [])})
+    doc = {
+        "name": f"fcswarm-{s.name}",
+        "services": services,
+        "secrets": {f: {"file": f"./secrets/{f}"} for f in files},
+    }
+    (folder / "docker-compose.yml").write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+    return folder
+
+
+def router_config(s: Scenario, swarm: str, tls: bool = False) -> dict[str, Any]:
+    """The zenohd configuration of a compose run (paths inside the container): listen on 7447, no
+    scouting, the services' password dictionary and the graph's ACL; with ``tls`` mutual TLS only."""
+    config: dict[str, Any] = {
+        "mode": "router",
+        "listen": {"endpoints": [f"{'tls' if tls else 'tcp'}/0.0.0.0:7447"]},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {"auth": {"usrpwd": {"dictionary_file": f"{RUN}/secrets/{PASSWORDS}"}}},
+        "access_control": acl.access_control(
+            s, swarm, monitored=True, cert_names=tls, scenario_server=PLANNER
+        ),
+    }
+    if tls:
+        folder = Path(RUN) / "secrets"
+        entries = tls_entries(folder / "ca.pem", folder / "router.pem", folder / "router.key", False, True)
+        config["transport"]["link"] = {
+            "protocols": ["tls"],
+            "tls": {e.split(":", 1)[0].rsplit("/", 1)[1]: json.loads(e.split(":", 1)[1]) for e in entries},
+        }
+    return config
+
+
+def _secrets(name: str, tls: bool | None) -> list[dict[str, str]]:
+    """The files of ``secrets/`` one service gets (at /run/secrets/FILE): the router its password
+    dictionary, a process the swarm key and its own credentials (``tls=None``: no access control), and
+    with ``tls`` the CA certificate and its own certificate and key."""
+    own = [] if tls is None else [f"{name}.json"]
+    signer = [operator.PRIVATE] if name == PLANNER else []
+    files = [PASSWORDS] if name == ROUTER else ["swarm.key", operator.PUBLIC, *signer, *own]
+    if tls:
+        files += ["ca.pem", f"{name}.pem", f"{name}.key"]
+    return [{"source": f, "target": f} for f in files]
+
+
+def _router_endpoint(tls: bool) -> str:
+    return ROUTER_ENDPOINT.replace("tcp/", "tls/") if tls else ROUTER_ENDPOINT
+
+
+def _inside(folder: Path, repo: Path) -> bool:
+    try:
+        folder.resolve().relative_to(repo.resolve())
+        return True
+    except ValueError:
+        return False

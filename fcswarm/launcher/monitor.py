@@ -1,0 +1,169 @@
+"""Watching and stopping a running swarm from outside: ``fcswarm status`` and ``fcswarm estop``.
+
+Both open a Zenoh session to the run's processes: in the mesh profile a peer that dials every endpoint in
+the run folder's ``plan.json`` (peers never relay, so it must link to each process itself), in the router
+profile a client of the router. ``-e`` endpoints replace the plan's (e.g. for a compose deployment).
+Neither takes part in control: status only subscribes to the agents' health tables and liveliness tokens;
+estop publishes one COMMAND_LONG DO_FLIGHTTERMINATION on the ``estop`` key, signed with the swarm key when
+the run signs, which every process obeys.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, TextIO
+
+import msgpack
+import zenoh
+
+from fcswarm.errors import FcswarmError
+from fcswarm.launcher.mesh import read_plan
+from fcswarm.protocol.keys import LAUNCHER, LAUNCHER_SYSID, ROUTER, Keys
+from fcswarm.protocol.wire import ESTOP_REASONS, Encoder, load_key
+from fcswarm.runtime import bus
+from fcswarm.runtime.health import format_tables, valid_table
+from fcswarm.security.credentials import load as load_credentials
+
+
+class Watch:
+    """A session on a run's swarm: who is alive, and the newest health table of each agent."""
+
+    def __init__(self, folder: Path, endpoints: list[str] | None = None, login: str | None = None) -> None:
+        self.plan = read_plan(folder)
+        self.keys = Keys(self.plan["swarm"])
+        self.folder = folder
+        if endpoints:
+            connect = endpoints
+        elif self.plan["profile"] == "router":
+            connect = [self.plan["endpoints"][ROUTER]] if ROUTER in self.plan["endpoints"] else []
+        else:
+            connect = list(self.plan["endpoints"].values())
+        if not connect:
+            raise FcswarmError(f"{folder}: plan.json names no endpoints; give them with -e")
+        mode = "client" if self.plan["profile"] == "router" else "peer"  # -e names the router's endpoint
+        # the router profile's ACL admits the operator as the launcher (fcswarm.security.acl)
+        creds = Path(login) if login else folder / "secrets" / f"{LAUNCHER}.json"
+        entries = load_credentials(creds).entries() if mode == "client" and (login or creds.exists()) else []
+        self.conf = bus.config([], connect, mode=mode, connect_timeout=5.0, entries=entries)
+        self.alive: set[str] = set()
+        self.tables: dict[str, dict[str, Any]] = {}
+        self.cond = threading.Condition()
+
+    def __enter__(self) -> Watch:
+        self.session = bus.open_session(self.conf)
+        self.session.liveliness().declare_subscriber(self.keys.alive_all, self._on_token, history=True)
+        self.session.declare_subscriber(self.keys.agent_health("*"), self._on_table)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.session.close()  # type: ignore[no-untyped-call]
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        name, put = bus.token_change(sample)
+        with self.cond:
+            if put:
+                self.alive.add(name)
+            else:
+                self.alive.discard(name)
+            self.cond.notify_all()
+
+    def _on_table(self, sample: zenoh.Sample) -> None:
+        try:
+            table = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
+        except (ValueError, TypeError, msgpack.UnpackException):
+            return  # not msgpack
+        if not valid_table(table):
+            return  # not a health table
+        name = table["agent"]
+        with self.cond:
+            self.tables[name] = table
+            self.cond.notify_all()
+
+    def wait(self, ready: Callable[[], bool], timeout: float) -> bool:
+        with self.cond:
+            return self.cond.wait_for(ready, timeout)
+
+
+def status(
+    folder: Path,
+    endpoints: list[str] | None = None,
+    once: bool = False,
+    timeout: float = 10.0,
+    out: TextIO | None = None,
+    login: str | None = None,
+) -> int:
+    """Print the swarm's link tables: live (redrawn every second) until Ctrl-C or the swarm is gone, or
+    ``once`` when every agent's table has arrived (at most ``timeout`` s). 0 if every link is live.
+    ``out``: where to print (default: the standard output at the time of the call)."""
+    out = out or sys.stdout
+    with Watch(folder, endpoints, login) as w:
+        agents = [p.removeprefix("agent-") for p in w.plan["processes"] if p.startswith("agent-")]
+        if once:
+            w.wait(lambda: set(agents) <= set(w.tables), timeout)
+            with w.cond:
+                tables = dict(w.tables)
+            if not tables:
+                raise FcswarmError(f"no health table from swarm {w.plan['swarm']!r} within {timeout:g} s")
+            print(format_tables(tables, time.monotonic()), file=out)
+            missing = sorted(set(agents) - set(tables))
+            if missing:
+                print(f"no table from: {', '.join(missing)}", file=out)
+            states = [r["state"] for t in tables.values() for r in t.get("links", [])]
+            return 0 if not missing and all(x == "live" for x in states) else 1
+        seen_alive = False
+        while True:
+            time.sleep(1.0)
+            with w.cond:
+                tables, alive = dict(w.tables), set(w.alive)
+            seen_alive = seen_alive or bool(alive)
+            if seen_alive and not alive:
+                print("the swarm has gone", file=out)
+                return 0
+            out.write("\x1b[2J\x1b[H" if out.isatty() else "\n")
+            print(f"swarm {w.plan['swarm']}: {len(alive)} processes alive", file=out)
+            print(format_tables(tables, time.monotonic()), file=out, flush=True)
+
+
+def estop(
+    folder: Path,
+    reason: str = "operator",
+    endpoints: list[str] | None = None,
+    key_file: str | None = None,
+    timeout: float = 5.0,
+    out: TextIO | None = None,
+    login: str | None = None,
+) -> int:
+    """Send the emergency stop and wait until the swarm's processes have gone (at most ``timeout`` s).
+    Signed with ``key_file``, else $FCSWARM_SWARM_KEY, else the run folder's ``secrets/swarm.key``."""
+    out = out or sys.stdout
+    if reason not in ESTOP_REASONS:
+        raise FcswarmError(f"--reason {reason!r}: expected one of {', '.join(ESTOP_REASONS)}")
+    secret = load_key(key_file)
+    if secret is None and (folder / "secrets" / "swarm.key").exists():
+        secret = load_key(str(folder / "secrets" / "swarm.key"))
+    with Watch(folder, endpoints, login) as w:
+        expected = set(w.plan["processes"]) - {LAUNCHER, ROUTER}
+        w.wait(lambda: expected <= w.alive, 3.0)  # the tokens of every linked process
+        with w.cond:
+            before = w.alive & expected
+        if not before:
+            raise FcswarmError(f"no process of swarm {w.plan['swarm']!r} is alive")
+        encoder = Encoder(LAUNCHER_SYSID, secret)
+        sent = time.monotonic()
+        deadline = sent + timeout
+        while time.monotonic() < deadline:  # repeat until every process has gone (a frame may be lost)
+            w.session.put(w.keys.estop, encoder.estop(w.keys.estop, 0.0, reason))
+            if w.wait(lambda: not (w.alive & before), 0.2):
+                break
+        with w.cond:
+            left = sorted(w.alive & before)
+    took = time.monotonic() - sent
+    if left:
+        print(f"emergency stop sent; still alive after {timeout:g} s: {', '.join(left)}", file=out)
+        return 1
+    print(f"emergency stop: {len(before)} processes stopped within {took:.2f} s", file=out)
+    return 0

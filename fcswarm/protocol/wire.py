@@ -1,0 +1,561 @@
+"""The wire: MAVLink 2 frames built and parsed with pymavlink used as a codec (no port, no mavutil).
+
+Every telemetry sample on a key of :mod:`fcswarm.protocol.keys` is exactly one frame. The controller works in
+one world frame (ENU, z up); this module is the only place that converts to and from MAVLink's local NED
+frame: (x, y, z)_NED = (y, x, −z)_ENU for positions, velocities and accelerations. MAVLink carries float32, so
+every value crosses the wire rounded to float32 (:func:`quantise`); ranges travel in whole centimetres
+(DISTANCE_SENSOR).
+
+:class:`Encoder` stamps frames with the process's system id and keeps one sequence counter per published
+key (pymavlink's ``pack()`` does not advance it; docs/wire.md §1.2). :class:`Decoder` never raises:
+a frame that does not decode, has the wrong message type for its key or carries non-finite values is
+dropped and counted, and gaps in a key's sequence numbers are counted as lost frames.
+
+With a swarm key (32 bytes, never in a scenario: :func:`load_key`), frames are MAVLink 2 signed, and
+every signing stream is bound to the key it is published on: its secret is derived from the swarm key and
+the key (:func:`stream_secret`) and its link id from the key (:func:`link_id`). A signed frame moved to
+another key (the world's ``body/L1/state`` frames re-published on ``body/F1/state``, one agent's state on
+another's key) therefore fails the check on receipt, although it carries a valid signature for the key it
+was sent on; the decoder drops and counts it (``wrong key``, or ``forged`` when the link ids collide),
+with unsigned, forged and replayed frames. Replay windows are kept per receiving key. The decoder verifies
+the signature before it stores a stream's timestamp, as MAVLink's C library does; pymavlink stores it
+first, so one forged frame with a far-future timestamp would lock a stream out (docs/wire.md §2.4).
+
+A frame longer than a MAVLink 2 frame can be (:data:`MAX_FRAME`) is refused before any decoding.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import math
+import os
+import secrets
+import time
+import zlib
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from fcswarm.config.scenario import BEAM_DIRECTIONS
+from fcswarm.errors import FcswarmError
+from fcswarm.protocol.dialect import fcswarm_v20 as mav
+
+KEY_ENV = "FCSWARM_SWARM_KEY"
+"""Environment variable that may hold the swarm key (64 hex digits)."""
+_EPOCH_2015 = 1420070400
+
+
+def new_key() -> bytes:
+    """A fresh 32-byte swarm key."""
+    return secrets.token_bytes(32)
+
+
+def write_key(path: Any, key: bytes) -> None:
+    """Write a key file (64 hex digits) readable by its owner only."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    os.fchmod(fd, 0o600)  # also when the file existed
+    with os.fdopen(fd, "w") as f:
+        f.write(key.hex() + "\n")
+
+
+def seal(secret: bytes | None, text: str) -> str:
+    """An HMAC-SHA256 of ``text`` with the swarm key ("" without a key): what a process serving the
+    scenario attaches, so a late joiner can tell the swarm's scenario from a forged one."""
+    if secret is None:
+        return ""
+    return hmac.new(secret, text.encode("utf-8"), hashlib.sha256).hexdigest()
+
+
+def load_key(path: str | None = None) -> bytes | None:
+    """The swarm key from a key file, else from $FCSWARM_SWARM_KEY, else ``None`` (unsigned links)."""
+    text, origin = None, None
+    if path:
+        try:
+            with open(path, encoding="utf-8") as f:
+                text, origin = f.read().strip(), path
+        except OSError as exc:
+            raise FcswarmError(f"{path}: cannot read the swarm key: {exc.strerror or exc}") from None
+    elif os.environ.get(KEY_ENV):
+        text, origin = os.environ[KEY_ENV].strip(), f"${KEY_ENV}"
+    if text is None:
+        return None
+    try:
+        key = bytes.fromhex(text)
+    except ValueError:
+        raise FcswarmError(f"{origin}: a swarm key is 64 hexadecimal digits") from None
+    if len(key) != 32:
+        raise FcswarmError(f"{origin}: a swarm key is 32 bytes (64 hex digits), got {len(key)} bytes")
+    return key
+
+
+def stream_secret(secret: bytes, key: str) -> bytes:
+    """The signing secret of the stream published on ``key``: HMAC-SHA256(swarm key, "fcswarm-stream" 0
+    key). A signature made for one key is no signature on any other, and the swarm key itself never
+    signs a frame."""
+    return hmac.new(secret, b"fcswarm-stream\x00" + key.encode("utf-8"), hashlib.sha256).digest()
+
+
+def link_id(key: str) -> int:
+    """The MAVLink 2 link id of the stream published on ``key`` (8 bits of its CRC-32): lets a receiver
+    name a frame moved between keys as such; the binding itself is :func:`stream_secret`."""
+    return zlib.crc32(key.encode("utf-8")) & 0xFF
+
+
+MAX_FRAME = 280
+"""The longest MAVLink 2 frame [bytes]: 10 header + 255 payload + 2 checksum + 13 signature."""
+
+
+def _now_10us() -> int:
+    """MAVLink signing time: units of 10 µs since 2015-01-01."""
+    return int((time.time() - _EPOCH_2015) * 1e5)
+
+
+BEAMS: tuple[str, ...] = tuple(BEAM_DIRECTIONS)
+"""Beam order of FCSWARM_LEADER_REPORT.ranges: the scenario's beams (:data:`fcswarm.config.scenario.Beam`)."""
+ORIENTATION = {"front": 0, "right": 2, "back": 4, "left": 6, "up": 24, "down": 25}
+"""DISTANCE_SENSOR orientation per beam (MAV_SENSOR_ORIENTATION as ArduPilot and PX4 use it; the text
+of common.xml swaps left and right, docs/wire.md §3.1)."""
+_BEAM_OF = {v: k for k, v in ORIENTATION.items()}
+COMPONENT = mav.MAV_COMP_ID_ONBOARD_COMPUTER
+ACCEL_ONLY = 3135
+"""SET_POSITION_TARGET_LOCAL_NED type_mask: use the acceleration, ignore position, velocity, yaw."""
+
+UNKNOWN_ERROR = 1e6
+"""The formation error a leader reports before it has computed one (tick 0) [m]."""
+
+MODES: tuple[str, ...] = tuple(
+    entry.name.removeprefix("FCSWARM_MODE_").lower().replace("_", "-")
+    for value, entry in sorted(mav.enums["FCSWARM_PLANNER_MODE"].items())
+    if not entry.name.endswith("_ENUM_END")
+)
+"""The planner's modes, defined once by the dialect's FCSWARM_PLANNER_MODE enum (in its order):
+``constant`` (a virtual leader at constant velocity, no planner) and the planner's modes."""
+
+
+def enu_to_ned(v: Any) -> tuple[float, float, float]:
+    x, y, z = (float(c) for c in v)
+    return y, x, -z
+
+
+def ned_to_enu(v: Any) -> np.ndarray:
+    n, e, d = (float(c) for c in v)
+    return np.array([e, n, -d])
+
+
+def quantise(x: Any) -> np.ndarray:
+    """What a float value becomes after a trip through a MAVLink float field."""
+    return np.asarray(x, dtype=np.float32).astype(float)
+
+
+def quantise_range(r: float | None) -> float | None:
+    """A range after a trip through DISTANCE_SENSOR (whole centimetres)."""
+    return None if r is None else round(r * 100.0) / 100.0
+
+
+def usec(t: float) -> int:
+    return max(0, round(t * 1e6))
+
+
+def msec(t: float) -> int:
+    return max(0, round(t * 1e3)) & 0xFFFFFFFF
+
+
+# -- decoded samples, in the world frame --------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class State:
+    """p, v, a at time t (ENU, SI) of an agent, a body or the virtual leader; ``sysid`` of the sender."""
+
+    t: float
+    p: np.ndarray
+    v: np.ndarray
+    a: np.ndarray
+    sysid: int
+
+
+@dataclass(frozen=True)
+class Command:
+    t: float
+    u: np.ndarray
+    sysid: int
+
+
+@dataclass(frozen=True)
+class Range:
+    t: float
+    beam: str
+    distance: float | None
+    sysid: int
+
+
+@dataclass(frozen=True)
+class Scale:
+    t: float
+    tick: int
+    scale: np.ndarray
+    rate: np.ndarray
+    mode: str
+    sysid: int
+
+
+@dataclass(frozen=True)
+class Report:
+    t: float
+    tick: int
+    position: np.ndarray
+    ranges: dict[str, float | None] | None
+    """Beam readings, or ``None`` when this report carries no new sensor sample."""
+    formation_error: float
+    sysid: int
+
+
+@dataclass(frozen=True)
+class Tick:
+    t: float
+    tick: int
+    sysid: int
+
+
+@dataclass(frozen=True)
+class Estop:
+    """An emergency stop: ``reason`` is a short code (0 operator, 1 geofence, 2 separation, 3 watchdog)."""
+
+    t: float
+    reason: int
+    sysid: int
+    swarm: int = 0
+    """:func:`swarm_tag` of the estop key it was sent on (a stop captured in one run stops no other)."""
+
+
+def swarm_tag(key: str) -> int:
+    """A 24-bit tag of a key (exact in a MAVLink float parameter)."""
+    return zlib.crc32(key.encode("utf-8")) & 0xFFFFFF
+
+
+ESTOP_REASONS = ("operator", "geofence", "separation", "watchdog")
+
+
+# -- encoding --------------------------------------------------------------------------------------
+
+
+class Encoder:
+    """Builds frames for one process (one system id), with one sequence counter per key."""
+
+    def __init__(self, sysid: int, secret: bytes | None = None) -> None:
+        if not 1 <= sysid <= 255:
+            raise ValueError(f"MAVLink system id must be 1..255, got {sysid}")
+        self.sysid = sysid
+        self.secret = secret
+        self._links: dict[str, mav.MAVLink] = {}
+
+    def _pack(self, key: str, msg: Any) -> bytes:
+        link = self._links.get(key)
+        if link is None:
+            link = self._links[key] = mav.MAVLink(None, srcSystem=self.sysid, srcComponent=COMPONENT)
+            if self.secret is not None:  # one signing stream per key, bound to the key
+                link.signing.secret_key = stream_secret(self.secret, key)
+                link.signing.sign_outgoing = True
+                link.signing.link_id = link_id(key)
+        if self.secret is not None:
+            link.signing.timestamp = max(link.signing.timestamp, _now_10us())
+        frame = bytes(msg.pack(link))
+        link.seq = (link.seq + 1) % 256
+        return frame
+
+    def state(self, key: str, t: float, p: Any, v: Any, a: Any) -> bytes:
+        """LOCAL_POSITION_NED_COV: an agent's shared state or a body's estimate."""
+        cov = [math.nan] + [0.0] * 44
+        msg = mav.MAVLink_local_position_ned_cov_message(
+            usec(t), 0, *enu_to_ned(p), *enu_to_ned(v), *enu_to_ned(a), cov
+        )
+        return self._pack(key, msg)
+
+    def command(self, key: str, t: float, u: Any, target: int) -> bytes:
+        """SET_POSITION_TARGET_LOCAL_NED carrying only an acceleration command u_i."""
+        msg = mav.MAVLink_set_position_target_local_ned_message(
+            msec(t), target, 1, mav.MAV_FRAME_LOCAL_NED, ACCEL_ONLY, 0, 0, 0, 0, 0, 0, *enu_to_ned(u), 0, 0
+        )
+        return self._pack(key, msg)
+
+    def reference(self, key: str, t: float, p: Any, v: Any, a: Any) -> bytes:
+        """POSITION_TARGET_LOCAL_NED: the virtual leader's p, v_ref, a_ref."""
+        msg = mav.MAVLink_position_target_local_ned_message(
+            msec(t), mav.MAV_FRAME_LOCAL_NED, 0, *enu_to_ned(p), *enu_to_ned(v), *enu_to_ned(a), 0, 0
+        )
+        return self._pack(key, msg)
+
+    def range(self, key: str, t: float, beam: str, distance: float | None, max_range: float) -> bytes:
+        """DISTANCE_SENSOR for one beam; 'nothing in range' is max_distance + 1 cm."""
+        top = round(max_range * 100)
+        cm = top + 1 if distance is None else min(round(distance * 100), top)
+        msg = mav.MAVLink_distance_sensor_message(
+            msec(t), 1, top, cm, mav.MAV_DISTANCE_SENSOR_LASER, 0, ORIENTATION[beam], 255
+        )
+        return self._pack(key, msg)
+
+    def scale(self, key: str, t: float, tick: int, s: Any, rate: Any, mode: str) -> bytes:
+        if mode not in MODES:
+            raise ValueError(f"planner mode {mode!r} is not one of {', '.join(MODES)}")
+        msg = mav.MAVLink_fcswarm_scale_message(
+            usec(t), tick, list(_swap(s)), list(_swap(rate)), MODES.index(mode)
+        )
+        return self._pack(key, msg)
+
+    def report(
+        self, key: str, t: float, tick: int, p: Any, ranges: dict[str, float | None] | None, error: float
+    ) -> bytes:
+        """FCSWARM_LEADER_REPORT; ``ranges`` ``None`` when there is no new sensor sample this tick."""
+        given = ranges or {}
+        values = [math.nan if given.get(b) is None else float(given[b]) for b in BEAMS]  # type: ignore[arg-type]
+        msg = mav.MAVLink_fcswarm_leader_report_message(
+            usec(t), tick, list(enu_to_ned(p)), values, error, int(ranges is not None)
+        )
+        return self._pack(key, msg)
+
+    def tick(self, key: str, t: float, tick: int) -> bytes:
+        return self._pack(key, mav.MAVLink_fcswarm_tick_message(usec(t), tick))
+
+    def estop(self, key: str, t: float, reason: str = "operator") -> bytes:
+        """COMMAND_LONG MAV_CMD_DO_FLIGHTTERMINATION: param1 = 1 (terminate), param2 = reason code,
+        param3 = the sender's mission time [s] (0 when it does not know it, as for ``fcswarm estop``),
+        param4 = :func:`swarm_tag` of the key."""
+        msg = mav.MAVLink_command_long_message(
+            0,
+            0,
+            mav.MAV_CMD_DO_FLIGHTTERMINATION,
+            0,
+            1.0,
+            ESTOP_REASONS.index(reason),
+            t,
+            swarm_tag(key),
+            0,
+            0,
+            0,
+        )
+        return self._pack(key, msg)
+
+    def heartbeat(self, key: str, active: bool = True) -> bytes:
+        msg = mav.MAVLink_heartbeat_message(
+            mav.MAV_TYPE_QUADROTOR,
+            mav.MAV_AUTOPILOT_INVALID,
+            0,
+            0,
+            mav.MAV_STATE_ACTIVE if active else mav.MAV_STATE_STANDBY,
+            3,
+        )
+        return self._pack(key, msg)
+
+
+def _swap(s: Any) -> tuple[float, float, float]:
+    """Per-axis factors follow the axis swap of ENU ↔ NED without the sign."""
+    x, y, z = (float(c) for c in s)
+    return y, x, z
+
+
+# -- decoding --------------------------------------------------------------------------------------
+
+_EXPECTED = {
+    "agent_state": "LOCAL_POSITION_NED_COV",
+    "body_state": "LOCAL_POSITION_NED_COV",
+    "agent_command": "SET_POSITION_TARGET_LOCAL_NED",
+    "reference": "POSITION_TARGET_LOCAL_NED",
+    "body_range": "DISTANCE_SENSOR",
+    "scale": "FCSWARM_SCALE",
+    "leader_report": "FCSWARM_LEADER_REPORT",
+    "tick": "FCSWARM_TICK",
+    "estop": "COMMAND_LONG",
+    "heartbeat": "HEARTBEAT",
+}
+
+
+class _Verifying(mav.MAVLink):  # type: ignore[misc]
+    """pymavlink's link with the signature checked before the stream timestamp is stored, against the
+    secret and link id of the key the frame arrived on (:attr:`key`, set before each frame)."""
+
+    reject: str | None = None
+    key: str = ""
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        if msgbuf[-13] != link_id(self.key):
+            self.reject = "wrong key"  # signed for another key's stream
+            return False
+        secret = self.signing.secret_key
+        if hashlib.sha256(secret + bytes(msgbuf[:-6])).digest()[:6] != bytes(msgbuf[-6:]):
+            self.reject = "forged"
+            return False
+        low, high = self.mav_sign_unpacker.unpack(msgbuf[-12:-6])
+        stamp = low + (high << 32)
+        stream = (self.key, srcSystem, srcComponent)
+        last = self.signing.stream_timestamps.get(stream)
+        if last is not None and stamp <= last:
+            self.reject = "replayed"
+            return False
+        if last is None and stamp + 6_000_000 < self.signing.timestamp:
+            self.reject = "replayed"  # a "new" stream more than a minute old
+            return False
+        self.signing.stream_timestamps[stream] = stamp
+        self.signing.timestamp = max(self.signing.timestamp, stamp)
+        return True
+
+
+@dataclass
+class Decoder:
+    """Decodes frames for one receiving process. Never raises; counts what it drops and what it lost.
+
+    With a ``secret`` (the swarm key) only frames correctly signed with it, and not replayed, get through.
+    """
+
+    secret: bytes | None = None
+    dropped: Counter[str] = field(default_factory=Counter)
+    received: Counter[str] = field(default_factory=Counter)
+    lost: Counter[str] = field(default_factory=Counter)
+    _last_seq: dict[str, int] = field(default_factory=dict)
+    _sender: dict[str, int] = field(default_factory=dict)
+    _secrets: dict[str, bytes] = field(default_factory=dict)
+    _mav: Any = None
+
+    def __post_init__(self) -> None:
+        self._mav = _Verifying(None)
+        self._mav.robust_parsing = False
+        if self.secret is not None:
+            self._mav.signing.secret_key = self.secret
+            self._mav.signing.timestamp = _now_10us()
+
+    def decode(self, key: str, kind: str, frame: bytes) -> Any:
+        """The sample a frame on ``key`` (of payload ``kind``) carries, or ``None`` if it is dropped."""
+        if len(frame) > MAX_FRAME:
+            self.dropped["oversized"] += 1
+            return None
+        self._mav.reject = None
+        if self.secret is not None:
+            secret = self._secrets.get(key)
+            if secret is None:
+                secret = self._secrets[key] = stream_secret(self.secret, key)
+            self._mav.signing.secret_key = secret
+            self._mav.key = key
+        try:
+            msg = self._mav.decode(bytearray(frame))
+        except Exception as exc:  # pymavlink raises MAVError, IndexError, struct.error … on garbage
+            if self._mav.reject is not None:
+                self.dropped[self._mav.reject] += 1
+            elif self.secret is not None and "signature" in str(exc):
+                self.dropped["unsigned"] += 1
+            else:
+                self.dropped["undecodable"] += 1
+            return None
+        if msg is None or msg.get_msgId() < 0:
+            self.dropped["unknown message"] += 1
+            return None
+        if msg.get_type() != _EXPECTED.get(kind):
+            self.dropped["wrong type for key"] += 1
+            return None
+        try:
+            sample = _convert(kind, msg)
+        except (ValueError, KeyError, TypeError, IndexError):
+            self.dropped["bad values"] += 1
+            return None
+        if sample is None:
+            self.dropped["non-finite values"] += 1
+            return None
+        seq = msg.get_seq()
+        last = self._last_seq.get(key)
+        if last is not None:
+            self.lost[key] += (seq - last - 1) % 256
+        self._last_seq[key] = seq
+        self._sender[key] = msg.get_srcSystem()
+        self.received[key] += 1
+        return sample
+
+    def restart(self, sysid: int) -> None:
+        """Forget the sequence numbers of every key last heard from ``sysid``: that process has started
+        again, and its counters with it (its first frames are not a gap)."""
+        for key in [k for k, s in self._sender.items() if s == sysid]:
+            self._last_seq.pop(key, None)
+
+    def mark(self, key: str) -> tuple[int | None, int, int]:
+        """The counters of ``key`` (last sequence number, received, lost), for :meth:`forget`."""
+        return self._last_seq.get(key), self.received[key], self.lost[key]
+
+    def forget(self, key: str, mark: tuple[int | None, int, int]) -> None:
+        """Undo the frame just decoded on ``key`` (fault injection dropped it), back to ``mark``: the
+        next frame shows the gap, as after a frame lost on the wire."""
+        seq, self.received[key], self.lost[key] = mark
+        if seq is None:
+            self._last_seq.pop(key, None)
+        else:
+            self._last_seq[key] = seq
+
+    def last_seq(self, key: str) -> int | None:
+        """The sequence number of the newest frame decoded on ``key``."""
+        return self._last_seq.get(key)
+
+    @property
+    def total_dropped(self) -> int:
+        return sum(self.dropped.values())
+
+
+def _finite(*values: Any) -> bool:
+    return all(math.isfinite(float(x)) for v in values for x in np.ravel(v))
+
+
+def _convert(kind: str, m: Any) -> Any:
+    sysid = m.get_srcSystem()
+    if kind in ("agent_state", "body_state"):
+        p, v, a = (m.x, m.y, m.z), (m.vx, m.vy, m.vz), (m.ax, m.ay, m.az)
+        if not _finite(p, v, a):
+            return None
+        return State(m.time_usec / 1e6, ned_to_enu(p), ned_to_enu(v), ned_to_enu(a), sysid)
+    if kind == "agent_command":
+        u = (m.afx, m.afy, m.afz)
+        if not _finite(u) or m.type_mask != ACCEL_ONLY:
+            return None
+        return Command(m.time_boot_ms / 1e3, ned_to_enu(u), sysid)
+    if kind == "reference":
+        p, v, a = (m.x, m.y, m.z), (m.vx, m.vy, m.vz), (m.afx, m.afy, m.afz)
+        if not _finite(p, v, a):
+            return None
+        return State(m.time_boot_ms / 1e3, ned_to_enu(p), ned_to_enu(v), ned_to_enu(a), sysid)
+    if kind == "body_range":
+        beam = _BEAM_OF[m.orientation]
+        distance = None if m.current_distance > m.max_distance else m.current_distance / 100.0
+        return Range(m.time_boot_ms / 1e3, beam, distance, sysid)
+    if kind == "scale":
+        if not _finite(m.scale, m.scale_rate) or min(m.scale) <= 0:
+            return None
+        return Scale(
+            m.time_usec / 1e6,
+            m.tick,
+            np.array(_swap(m.scale)),
+            np.array(_swap(m.scale_rate)),
+            MODES[m.mode],
+            sysid,
+        )
+    if kind == "leader_report":
+        if not _finite(m.position, m.formation_error) or any(math.isinf(r) for r in m.ranges):
+            return None
+        ranges = (
+            {b: (None if math.isnan(r) else float(r)) for b, r in zip(BEAMS, m.ranges, strict=True)}
+            if m.flags & 1
+            else None
+        )
+        return Report(
+            m.time_usec / 1e6, m.tick, ned_to_enu(m.position), ranges, float(m.formation_error), sysid
+        )
+    if kind == "tick":
+        return Tick(m.time_usec / 1e6, m.tick, sysid)
+    if kind == "estop":
+        if m.command != mav.MAV_CMD_DO_FLIGHTTERMINATION or not _finite(
+            m.param1, m.param2, m.param3, m.param4
+        ):
+            return None
+        if m.param1 < 0.5:
+            return None
+        reason = int(m.param2)
+        return Estop(float(m.param3), reason if 0 <= reason < len(ESTOP_REASONS) else 0, sysid, int(m.param4))
+    if kind == "heartbeat":
+        return m
+    raise KeyError(kind)

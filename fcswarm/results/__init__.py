@@ -1,0 +1,1 @@
+"""What a run leaves: trajectories, metrics, plots, run folders, and the progress line."""

@@ -1,0 +1,3 @@
+"""One process on the swarm: its Zenoh session and mailbox, liveliness, heartbeats, records, link
+health, fault injection and the tie to its launcher.
+"""

@@ -1,0 +1,224 @@
+"""Zenoh sessions for fcswarm processes, and the mailbox their callbacks fill.
+
+Profiles (docs/design.md §4):
+
+``mesh``    every process is a peer listening on its own loopback endpoint, with multicast and gossip
+            scouting off; it dials only the processes it shares a link with (a graph edge, a leader and
+            the planner, an agent and its body). Zenoh ≥ 1.9 peers never relay, so data cannot reach a
+            process that has no link to its source.
+``router``  every process is a client of one router (``fcswarm router``: a Python session in router
+            mode, so no external binary is needed; or zenohd in a container).
+
+Callbacks only decode a frame and store the sample (they never block Zenoh's threads); the main loop
+waits on the mailbox's condition for what a tick needs.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import re
+import socket
+import threading
+import time
+from collections import defaultdict
+from collections.abc import Callable, Collection
+from typing import Any
+
+import zenoh
+
+from fcswarm.errors import FcswarmError
+from fcswarm.protocol.wire import MAX_FRAME, Decoder
+
+LEASE_MS = 1000
+"""Link lease: a frozen peer is detected in about 0.75 s (docs/runtime.md §4.3)."""
+MAX_MESSAGE = 512 * 1024
+"""The largest message a session accepts [bytes] (Zenoh's ``transport/link/rx/max_message_size``, 1 GiB
+by default): larger ones are dropped by the transport before they reach a callback. The largest thing
+fcswarm sends is a served scenario (a resolved scenario of the largest swarm a launch accepts is well
+under this); telemetry frames are at most :data:`fcswarm.protocol.wire.MAX_FRAME` bytes."""
+MAX_RECORD = 64 * 1024
+"""The largest msgpack record (health table, bridge ready record) a subscriber decodes [bytes]."""
+
+
+def config(
+    listen: list[str],
+    connect: list[str],
+    mode: str = "peer",
+    base: str | None = None,
+    entries: list[str] | None = None,
+    connect_timeout: float | None = None,
+) -> zenoh.Config:
+    """A session config with explicit endpoints only: no multicast, no gossip, fast reconnects. The
+    launcher and the tests use loopback endpoints only; deployments name their hosts."""
+    for endpoint in [*listen, *connect]:
+        if not re.fullmatch(r"(tcp|tls)/[A-Za-z0-9_.\-\[\]:]+:\d+", endpoint):
+            raise FcswarmError(f"endpoint {endpoint!r}: expected tcp/HOST:PORT or tls/HOST:PORT")
+    try:
+        c = zenoh.Config.from_file(base) if base else zenoh.Config()
+    except Exception as exc:  # zenoh raises its own error types for unreadable or invalid files
+        raise FcswarmError(f"-c {base}: cannot use this Zenoh configuration: {exc}") from None
+    c.insert_json5("mode", json.dumps(mode))
+    if mode != "client":
+        c.insert_json5("listen/endpoints", json.dumps(listen))
+    c.insert_json5("connect/endpoints", json.dumps(connect))
+    if listen + connect and all(e.startswith("tls/") for e in listen + connect):
+        c.insert_json5("transport/link/protocols", json.dumps(["tls"]))  # no plain-TCP link at all
+    # peers retry in the background; a client waits at most connect_timeout (default: 60 s) in open()
+    timeout_ms = -1 if mode != "client" else round(1000 * (connect_timeout or 60.0))
+    c.insert_json5("connect/timeout_ms", json.dumps(timeout_ms))
+    c.insert_json5(
+        "connect/retry",
+        json.dumps({"period_init_ms": 50, "period_max_ms": 250, "period_increase_factor": 1.5}),
+    )
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("scouting/gossip/enabled", "false")
+    c.insert_json5("scouting/delay", json.dumps(0))
+    c.insert_json5("transport/link/tx/lease", json.dumps(LEASE_MS))
+    c.insert_json5("transport/link/rx/max_message_size", json.dumps(MAX_MESSAGE))
+    for entry in entries or []:
+        key, sep, value = entry.partition(":")
+        if not sep or not key:
+            raise FcswarmError(f"--cfg {entry!r}: expected KEY:VALUE, e.g. transport/link/tx/lease:2000")
+        try:
+            c.insert_json5(key, value)
+        except Exception as exc:
+            raise FcswarmError(f"--cfg {entry!r}: {exc}") from None
+    return c
+
+
+def open_session(conf: zenoh.Config) -> zenoh.Session:
+    """``zenoh.open`` with its errors (a busy port, no router to connect to) as one-line FcswarmErrors."""
+    try:
+        return zenoh.open(conf)
+    except Exception as exc:  # zenoh.ZError and friends
+        raise FcswarmError(f"cannot open the Zenoh session: {exc}") from None
+
+
+PORTS = range(21000, 32000)
+"""Where listening ports are picked: below Linux's ephemeral range (32768-60999), so an outgoing
+connection of a process already running can never take the port a process not yet started will listen
+on (the OS's own pick, port 0, comes from the ephemeral range and can)."""
+
+_PICK = random.SystemRandom()  # not the seeded global generator: parallel runs must not pick alike
+
+
+def free_port(taken: Collection[int] = ()) -> int:
+    """A TCP port on 127.0.0.1 that is free right now and not in ``taken``, picked at random from
+    :data:`PORTS`."""
+    for _ in range(200):
+        port = _PICK.choice(PORTS)
+        if port in taken:
+            continue
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    raise FcswarmError(f"no free TCP port on 127.0.0.1 in {PORTS.start}-{PORTS.stop - 1}")
+
+
+def free_ports(n: int) -> list[int]:
+    """``n`` distinct free ports (:func:`free_port`): the listening ports of one run's processes."""
+    ports: list[int] = []
+    for _ in range(n):
+        ports.append(free_port(ports))
+    return ports
+
+
+def token_change(sample: zenoh.Sample) -> tuple[str, bool]:
+    """A liveliness sample as (process name, alive): the token's last key segment, PUT or DELETE."""
+    return str(sample.key_expr).rsplit("/", 1)[-1], sample.kind == zenoh.SampleKind.PUT
+
+
+def endpoint(port: int, host: str = "127.0.0.1", scheme: str = "tcp") -> str:
+    return f"{scheme}/{host}:{port}"
+
+
+class Mailbox:
+    """Samples received on subscribed keys, by key and by tick, plus the set of keys heard (the receive
+    audit). Filled from Zenoh callback threads; read under :attr:`cond`."""
+
+    def __init__(self, decoder: Decoder, dt: float) -> None:
+        self.decoder = decoder
+        self.dt = dt
+        self.cond = threading.Condition()
+        self.by_tick: dict[str, dict[int, Any]] = defaultdict(dict)
+        self.latest: dict[str, Any] = {}
+        self.arrival: dict[str, dict[int, float]] = defaultdict(dict)
+        """When each sample arrived (``time.monotonic()``), by key and tick: for latency figures."""
+        self.heard: set[str] = set()
+        self.bytes = 0
+        """Payload bytes received on all subscribed keys."""
+
+    def tick_of(self, t: float) -> int:
+        return round(t / self.dt)
+
+    def handler(
+        self,
+        key: str,
+        kind: str,
+        multi: bool = False,
+        source: str | None = None,
+        injector: Any = None,
+        sender: int | None = None,
+    ) -> Callable[[zenoh.Sample], None]:
+        """A callback for ``key``: decode, then store by tick (``multi``: several frames per tick, e.g.
+        one per beam, kept as a list). With an ``injector`` (fault injection), samples from ``source`` may
+        be dropped or delivered late."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            size = len(sample.payload)
+            with self.cond:
+                self.heard.add(str(sample.key_expr))
+                self.bytes += size
+                if size > MAX_FRAME:  # no frame is this long: refused before it is even copied
+                    self.decoder.dropped["oversized"] += 1
+                    return
+                frame = sample.payload.to_bytes()
+                mark = self.decoder.mark(key)
+                decoded = self.decoder.decode(key, kind, frame)
+                if decoded is None:
+                    return
+                if sender is not None and decoded.sysid != sender:  # not from this key's process
+                    self.decoder.forget(key, mark)
+                    self.decoder.dropped["wrong sender"] += 1
+                    return
+                verdict = injector.verdict(source, decoded.t) if injector and source else 0.0
+                if verdict is None:  # an injected loss: as if the frame never arrived
+                    self.decoder.forget(key, mark)
+                    return
+            if verdict > 0:
+                timer = threading.Timer(verdict, store, (decoded,))
+                timer.daemon = True
+                timer.start()
+            else:
+                store(decoded)
+
+        def store(decoded: Any) -> None:
+            with self.cond:
+                tick = self.tick_of(decoded.t) if hasattr(decoded, "t") else -1
+                if multi:
+                    self.by_tick[key].setdefault(tick, []).append(decoded)
+                else:
+                    self.by_tick[key][tick] = decoded
+                if key not in self.latest or decoded.t >= self.latest[key].t:  # a late sample stays late
+                    self.latest[key] = decoded
+                self.arrival[key][tick] = time.monotonic()
+                self.cond.notify_all()
+
+        return on_sample
+
+    def wait(self, ready: Callable[[], bool], timeout: float, stop: threading.Event) -> bool:
+        """Wait until ``ready()`` (called under the lock) holds; False on timeout or stop."""
+        with self.cond:
+            return self.cond.wait_for(lambda: ready() or stop.is_set(), timeout) and not stop.is_set()
+
+    def forget_before(self, tick: int) -> None:
+        """Drop samples older than ``tick`` (bounded memory in long runs)."""
+        with self.cond:
+            for stores in (self.by_tick, self.arrival):
+                for store in stores.values():
+                    for old in [k for k in store if k < tick]:
+                        del store[old]
