@@ -35,21 +35,6 @@ from fcswarm.config.scenario import Controller
 _TINY = 1e-12
 
 
-SCALE_JUMP = 1e-3
-"""A change of the scaling vector s larger than its announced rate explains, by more than this (per
-axis, in units of s), is a jump (:func:`scale_jumped`). A smaller residue moves a leader's offset by at
-most 1e-3·|h| (under a millimetre for the shipped formations), which the law absorbs as an error."""
-
-
-def scale_jumped(previous: Any, scale: Any, rate: Any, gap: float) -> bool:
-    """Whether s went from ``previous`` to ``scale`` over ``gap`` seconds by a jump rather than smoothly
-    at its announced rate ṡ (``rate``, the planner's ds/dt of the step that reached ``scale``). A smooth
-    change is what the offset-rate feed-forward δ̂̇ of eqs. (3)-(6) is for, and the fixed-time law stays the
-    law through it; only a jump (the leaders' offsets step) re-arms the window (docs/theory.md §2.7)."""
-    step = [float(s) - float(p) - float(r) * gap for p, s, r in zip(previous, scale, rate, strict=True)]
-    return max(abs(x) for x in step) > SCALE_JUMP
-
-
 def default_clips(dt: float) -> tuple[float, float]:
     """(k1_max, k2_max) for a loop sampled every ``dt`` seconds: k2·dt ≤ 0.5 and k1 ≤ k2²/4
     (docs/theory.md §2.7; a zero-order-hold loop goes unstable near k·dt ≈ 2)."""

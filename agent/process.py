@@ -10,8 +10,7 @@ Each tick k of the lockstep clock:
    accelerations of tick k (their bodies' measured accelerations: one sample late, Remark 2) and sends
    u_i to its body.
 
-The window of the fixed-time law re-arms, for a leader, when s jumps (its offsets step); a smooth change
-of s, at the rate the planner announces, is fed forward through ds/dt and the law stays the law. A
+The window of the fixed-time law re-arms, for a leader, whenever s changes (its offsets move). A
 follower has no offsets and does not re-arm for s. Any agent re-arms its own window when it joins late
 (a restart) or its body samples resume after a gap of more than LATE_JOIN (a freeze, or a stalled
 machine): it has then fallen behind and converges again within the window. The agent cannot tell a
@@ -27,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from agent.gains import GainSchedule, delay_clip, scale_jumped
+from agent.gains import GainSchedule, delay_clip
 from agent.protocol import fence_command, limit_command, local_command, local_errors
 from fcswarm.config.scenario import VIRTUAL_LEADER
 from fcswarm.graph.topology import Topology
@@ -138,7 +137,6 @@ class Agent:
         # across ticks
         self.t0, self.rearmed = 0.0, False  # the fixed-time window: its start, and whether re-armed
         self.scale = np.ones(3)
-        self.scale_t = 0.0  # the tick at which s was last followed
         self.last_error = UNKNOWN_ERROR
         self.started = False  # wall clock: every input heard at least once
         self.hold: np.ndarray | None = None  # where the agent hovers while no in-neighbour is live
@@ -280,16 +278,13 @@ class Agent:
         return True
 
     def _rearm(self, t: float, got: Inputs) -> np.ndarray:
-        """Follow s: a jump of s (a leader's offsets step) re-arms the fixed-time window; a smooth change
-        is fed forward through ds/dt, which this returns (:func:`agent.gains.scale_jumped`)."""
+        """A new s re-arms the fixed-time window (a leader's offsets move); returns ds/dt."""
         sc = got.scale
         if sc is None:
             return np.zeros(3)
         if not np.array_equal(sc.scale, self.scale):
-            if scale_jumped(self.scale, sc.scale, sc.rate, t - self.scale_t):
-                self.t0, self.rearmed = t, True
             self.scale = sc.scale
-        self.scale_t = t
+            self.t0, self.rearmed = t, True
         return sc.rate  # type: ignore[no-any-return]
 
     def _degraded(self, t: float, got: Inputs) -> tuple[list[int], bool]:

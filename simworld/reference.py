@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from agent.gains import GainSchedule, scale_jumped
+from agent.gains import GainSchedule
 from agent.protocol import SwarmOperator, limit_command, scaled_offsets
 from fcswarm.config.scenario import Scenario
 from fcswarm.graph.topology import Topology
@@ -71,24 +71,20 @@ class ReferenceRunner:
         self.t0 = 0.0
         self.rearmed = False
         self._scale = np.ones(3)
-        self._scale_t = 0.0  # the tick at which s was last followed
         self.h_hat = scaled_offsets(self.offsets, self._scale)
         self.h_hat_dot: np.ndarray | None = None
 
     # -- the laws ----------------------------------------------------------------------------------
 
     def _follow_scale(self, t: float) -> None:
-        """Take s and ṡ from the virtual leader; re-arm the leaders' fixed-time window when s jumped (their
-        offsets step; followers have none and keep their window), as an agent does
-        (:func:`agent.gains.scale_jumped`)."""
+        """Take s and ṡ from the virtual leader; re-arm the leaders' fixed-time window when s changed (their
+        offsets move; followers have none and keep their window)."""
         scale = self.q(self.virtual.scale)
         rate = self.q(self.virtual.scale_rate)
         if not np.array_equal(scale, self._scale):
-            if scale_jumped(self._scale, scale, rate, t - self._scale_t):
-                self.t0, self.rearmed = t, True
             self._scale = np.array(scale, float)
             self.h_hat = scaled_offsets(self.offsets, scale)
-        self._scale_t = t
+            self.t0, self.rearmed = t, True
         self.h_hat_dot = scaled_offsets(self.offsets, rate) if np.any(rate) else None
 
     def _errors(self, t: float, p: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
