@@ -30,27 +30,20 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from fcswarm.config.scenario import Controller
+from fcswarm.config.scenario import Controller, loop_clips
 
 _TINY = 1e-12
 
 
-def default_clips(dt: float) -> tuple[float, float]:
-    """(k1_max, k2_max) for a loop sampled every ``dt`` seconds: k2·dt ≤ 0.5 and k1 ≤ k2²/4
-    (docs/theory.md §2.7; a zero-order-hold loop goes unstable near k·dt ≈ 2)."""
-    k2_max = 0.5 / dt
-    return k2_max**2 / 4.0, k2_max
-
-
 def delay_clip(k1: float, k2: float, dt: float, latency: float) -> tuple[float, float]:
-    """The clip of :func:`default_clips` for a loop whose neighbour information is also ``latency``
-    seconds old (measured by the agent: the age of the samples it used): k2·(dt + latency) ≤ 0.5 and
-    k1 ≤ k2²/4. With 50 ms of link delay the prescribed law's gains near T otherwise destabilise the
-    coupled loop (the fault matrix, docs/runtime.md §4.4)."""
+    """The clip of :func:`fcswarm.config.scenario.loop_clips` for a loop whose neighbour information is
+    also ``latency`` seconds old (measured by the agent: the age of the samples it used): k2·(dt +
+    latency) ≤ 0.5 and k1 ≤ k2²/4. With 50 ms of link delay the prescribed law's gains near T otherwise
+    destabilise the coupled loop (the fault matrix, docs/runtime.md §4.4)."""
     if latency <= 0:
         return k1, k2
-    k2_cap = 0.5 / (dt + latency)
-    return min(k1, k2_cap**2 / 4.0), min(k2, k2_cap)
+    k1_cap, k2_cap = loop_clips(dt + latency)
+    return min(k1, k1_cap), min(k2, k2_cap)
 
 
 @dataclass(frozen=True)
@@ -66,8 +59,9 @@ class GainSchedule:
 
     @classmethod
     def from_controller(cls, c: Controller, dt: float, rearm_T: float | None = None) -> GainSchedule:
-        """The schedule a scenario's controller asks for, with clips defaulting to :func:`default_clips`."""
-        k1_default, k2_default = default_clips(dt)
+        """The schedule a scenario's controller asks for, with clips defaulting to those of a loop sampled
+        every ``dt`` (:func:`fcswarm.config.scenario.loop_clips`)."""
+        k1_default, k2_default = loop_clips(dt)
         return cls(
             c,
             k1_max=k1_default if c.k1_max is None else c.k1_max,

@@ -169,6 +169,16 @@ class Edge:
         return pairs
 
 
+def loop_clips(delay: float) -> tuple[float, float]:
+    """(k1_max, k2_max) for a loop whose command answers a sample ``delay`` seconds old (the bodies' dt
+    for a sampled loop, more through a radio): k2·delay ≤ 0.5 and k1 ≤ k2²/4 (docs/theory.md §2.7; a
+    zero-order-hold loop goes unstable near k·dt ≈ 2). What :attr:`Controller.k1_max` and ``k2_max``
+    default to: in ``agent.gains`` for the bodies' dt, in ``fcswarm.launcher.hwlaunch`` for the loop
+    through a Crazyflie's radio."""
+    k2_max = 0.5 / delay
+    return k2_max**2 / 4.0, k2_max
+
+
 @dataclass(frozen=True)
 class Controller:
     """The outer-loop law of every agent (Sec. III-B/C) and its limits.

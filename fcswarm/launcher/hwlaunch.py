@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 from fcswarm.config.hardware import Crazyflie, Hardware, bridge_of, require_vehicles
-from fcswarm.config.scenario import Scenario
+from fcswarm.config.scenario import Scenario, loop_clips
 from fcswarm.errors import FcswarmError
 
 BODIES = ("sim", "cfemu", "hardware")
@@ -61,9 +61,8 @@ def with_loop_gains(s: Scenario) -> Scenario:
     hw = s.hardware or Hardware()
     if s.controller.k1_max is not None or s.controller.k2_max is not None:
         return s
-    delay = s.bodies.dt + 1.0 / hw.state_rate + 1.0 / hw.setpoint_rate
-    k2_max = 0.5 / delay
-    return s.with_controller(k1_max=k2_max**2 / 4.0, k2_max=k2_max)
+    k1_max, k2_max = loop_clips(s.bodies.dt + 1.0 / hw.state_rate + 1.0 / hw.setpoint_rate)
+    return s.with_controller(k1_max=k1_max, k2_max=k2_max)
 
 
 def free_udp_base(n: int, start: int | None = None) -> int:

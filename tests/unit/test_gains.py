@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agent.gains import GainSchedule, default_clips
+from agent.gains import GainSchedule
+from fcswarm.config.scenario import loop_clips as default_clips
 from simworld import scalar
 from simworld.bodies import hold_step
 
