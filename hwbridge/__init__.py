@@ -2,7 +2,7 @@
 cflib (docs/design.md §10).
 
 * :mod:`hwbridge.convert` — log values in the firmware's units → fcswarm's SI world frame (pure);
-* :mod:`hwbridge.reference` — u_i → the full-state setpoint's references (pure);
+* :mod:`hwbridge.setpoint` — u_i → the full-state setpoint's references (pure);
 * :mod:`hwbridge.vehicle` — one Crazyflie over cflib: bounded connect, parameters, log blocks, setpoints,
   high-level commander, emergency stop, link health;
 * :mod:`hwbridge.bridge` — all the vehicles of a scenario through the mission phases (arm checks,

@@ -26,7 +26,7 @@ import numpy as np
 from fcswarm.config.hardware import Crazyflie
 from fcswarm.config.scenario import load
 from hwbridge.bridge import Bridge
-from hwbridge.reference import Reference
+from hwbridge.setpoint import Track
 from simworld.cfemu.firmware import Setpoint
 from simworld.cfemu.server import Emulator
 
@@ -68,7 +68,7 @@ def _measure(emu: Emulator, bridge: Bridge, seconds: float) -> Iterator[str]:
         fw.setpoint_hooks.append(on_setpoint)
     vehicles = list(bridge.vehicles.values())
     for v in vehicles:
-        v.reference = Reference.start(np.zeros(3), np.zeros(3))
+        v.track = Track.start(np.zeros(3), np.zeros(3))
         state_block = next(c for c in v._configs if c.name == "state")
 
         def answer(ts: int, values: dict[str, float], config: object, v: object = v) -> None:

@@ -208,7 +208,7 @@ class Flight:
             silent = published - samples[n].state_at
             if v.lost is not None or silent > hw.lost_after:
                 v.lost = v.lost or f"no log data for {silent:.1f} s"
-                v.phase, v.reference = "lost", None
+                v.phase, v.track = "lost", None
                 node.log.error("%s (%s) lost: %s", n, v.uri, v.lost)
                 self.event(t, n, f"lost: {v.lost}")
                 _publish_health(node, v, published)
@@ -279,7 +279,7 @@ class Flight:
         now = time.monotonic()
         for n in self.names:
             v = self.bridge.vehicles[n]
-            if v.phase != "formation" or v.reference is None:
+            if v.phase != "formation" or v.track is None:
                 continue
             cmd = newest[n]
             if cmd is None:
@@ -299,14 +299,14 @@ class Flight:
                     node.log.warning("%s: agent quiet for %.2f s; holding position", n, t - cmd.t)
                     self.event(t, n, f"watchdog: agent quiet for {t - cmd.t:.2f} s, holding")
                     self.holding.add(n)
-                    v.reference.v = np.zeros(3)
+                    v.track.v = np.zeros(3)
                 self.u[n] = np.zeros(3)
             else:
                 self.holding.discard(n)
                 if round(cmd.t / dt) < k:
                     self.missed += 1
                 self.u[n] = accepted(cmd.u, self.bound)
-            v.reference.advance(self.u[n], dt, samples[n].p, hw.max_lead, hw.max_speed)
+            v.track.advance(self.u[n], dt, samples[n].p, hw.max_lead, hw.max_speed)
             if k % self.setpoint_every == 0:
                 v.send(self.u[n])
 

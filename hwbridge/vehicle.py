@@ -22,7 +22,7 @@ import numpy as np
 from fcswarm.config.hardware import Hardware
 from fcswarm.errors import FcswarmError
 from hwbridge import convert
-from hwbridge.reference import Reference, full_state
+from hwbridge.setpoint import Track, full_state
 
 log = logging.getLogger(__name__)
 
@@ -101,7 +101,7 @@ class Vehicle:
         self.lost: str | None = None
         """Why the link is gone (cflib's connection_lost message, or "silent")."""
         self.phase = "disconnected"
-        self.reference: Reference | None = None
+        self.track: Track | None = None
         self.setpoints = 0
         self._fully = threading.Event()
         self._failed: list[str] = []
@@ -255,13 +255,13 @@ class Vehicle:
     def hand_over(self) -> None:
         """From here the formation controller flies it: the reference starts at the measured state."""
         s = self.snapshot()
-        self.reference = Reference.start(s.p, s.v)
+        self.track = Track.start(s.p, s.v)
         self.phase = "formation"
 
     def send(self, u: np.ndarray) -> None:
         """One full-state setpoint (p_ref, v_ref, u_i as acceleration feed-forward, yaw 0, rates 0)."""
-        assert self.reference is not None
-        pos, vel, acc, quat = full_state(self.reference, u)
+        assert self.track is not None
+        pos, vel, acc, quat = full_state(self.track, u)
         self.cf.commander.send_full_state_setpoint(pos, vel, acc, quat, 0.0, 0.0, 0.0)
         self.setpoints += 1
 
@@ -273,7 +273,7 @@ class Vehicle:
         if self.phase == "formation":
             self.cf.commander.send_notify_setpoint_stop()
         self.cf.high_level_commander.land(0.0, duration)
-        self.reference = None
+        self.track = None
         self.phase = "landing"
 
     def emergency_stop(self) -> None:
@@ -285,7 +285,7 @@ class Vehicle:
             self.cf.supervisor.send_emergency_stop()
         else:
             self.cf.loc.send_emergency_stop()
-        self.reference = None
+        self.track = None
         self.phase = "stopped"
 
     def close(self) -> None:

@@ -14,7 +14,7 @@ import pytest
 from fcswarm.config.hardware import Hardware
 from fcswarm.errors import FcswarmError
 from hwbridge import convert
-from hwbridge.reference import Reference
+from hwbridge.setpoint import Track
 from hwbridge.vehicle import Vehicle
 from simworld.cfemu.server import Emulator
 from tests.hardware.conftest import wait_for, with_uris
@@ -72,7 +72,7 @@ def test_logged_state_arrives_in_si_units_in_the_world_frame(emulator):
 def test_commanded_acceleration_becomes_the_full_state_setpoint_after_cflib_packing(emulator):
     v = connected(emulator)
     try:
-        v.reference = Reference(np.array([1.2345, -0.5, 0.8]), np.array([0.25, 0.0, -0.1]))
+        v.track = Track(np.array([1.2345, -0.5, 0.8]), np.array([0.25, 0.0, -0.1]))
         v.send(np.array([0.5, -1.25, 0.05]))
         fw = emulator.vehicle("L1")
         assert wait_for(lambda: fw.last_setpoint is not None, 2.0)
@@ -94,21 +94,21 @@ def test_saturation_keeps_direction_and_the_reference_speed_is_capped():
 
     assert saturate(np.array([3.0, 4.0, 0.0]), 2.0) == pytest.approx([1.2, 1.6, 0.0])
     assert saturate(np.array([0.3, 0.0, 0.0]), 2.0) == pytest.approx([0.3, 0.0, 0.0])
-    ref = Reference.start(np.zeros(3), np.zeros(3))
+    ref = Track.start(np.zeros(3), np.zeros(3))
     for _ in range(200):
         ref.advance(np.array([2.0, 0.0, 0.0]), 0.01, measured=ref.p.copy(), max_lead=0.3, max_speed=1.0)
     assert np.linalg.norm(ref.v) == pytest.approx(1.0)
 
 
 def test_reference_integrates_u_from_the_measured_state_and_keeps_a_leash():
-    ref = Reference.start(np.zeros(3), np.array([0.1, 0.0, 0.0]))
+    ref = Track.start(np.zeros(3), np.array([0.1, 0.0, 0.0]))
     for _ in range(100):
         ref.advance(np.array([0.0, 0.2, 0.0]), 0.01, measured=ref.p.copy(), max_lead=0.3)
     assert ref.p == pytest.approx([0.1, 0.1, 0.0]) and ref.v == pytest.approx([0.1, 0.2, 0.0])
     ref.advance(np.array([0.0, 0.0, 0.0]), 0.01, measured=ref.p - np.array([1.0, 0.0, 0.0]), max_lead=0.3)
     assert np.linalg.norm(ref.p - (ref.p - np.array([1.0, 0.0, 0.0]))) <= 1.0  # pulled back
     measured = np.array([0.0, 0.0, 0.0])
-    ref = Reference.start(np.array([1.0, 0.0, 0.0]), np.zeros(3))
+    ref = Track.start(np.array([1.0, 0.0, 0.0]), np.zeros(3))
     ref.advance(np.zeros(3), 0.01, measured, 0.3)
     assert np.linalg.norm(ref.p - measured) == pytest.approx(0.3)
 
@@ -310,7 +310,7 @@ def test_injected_latency_and_loss_hit_streaming_traffic_only(experiment1):
             fw = emu.vehicle("L1")
             arrived: list[float] = []
             fw.setpoint_hooks.append(lambda sp, now: arrived.append(now))
-            v.reference = Reference.start(np.zeros(3), np.zeros(3))
+            v.track = Track.start(np.zeros(3), np.zeros(3))
             sent = time.monotonic() - emu.start_time  # on the emulator's clock
             for _ in range(40):
                 v.send(np.zeros(3))

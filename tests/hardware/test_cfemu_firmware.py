@@ -8,7 +8,7 @@ import struct
 import numpy as np
 import pytest
 
-from hwbridge.reference import Reference
+from hwbridge.setpoint import Track
 from simworld.cfemu import crtp
 from simworld.cfemu.firmware import E2BIG, EEXIST, ENOENT, Firmware, Setpoint
 from simworld.cfemu.toc import LOG_INDEX, LOG_TOC
@@ -171,7 +171,7 @@ def _acceleration_gain(axis: int, hz: float, lag: float) -> float:
     dt, w = 0.01, 2 * math.pi * hz
     fw = Firmware((0.0, 0.0, 1.0), dt, lag)
     fw.params["stabilizer.controller"] = 2  # Mellinger, as the bridge sets it: u_i is feed-forward
-    ref = Reference.start(fw.p, fw.v)
+    ref = Track.start(fw.p, fw.v)
     n = round(max(20.0, 10.0 / hz) / dt)
     a, u = np.zeros(n), np.zeros(n)
     for k in range(n):

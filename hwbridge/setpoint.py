@@ -21,12 +21,15 @@ IDENTITY = (0.0, 0.0, 0.0, 1.0)
 
 
 @dataclass
-class Reference:
+class Track:
+    """The setpoint's position and velocity references (p_ref, v_ref) of one vehicle: the double
+    integrator the agent's u_i drives, on a leash to the measured position."""
+
     p: np.ndarray
     v: np.ndarray
 
     @classmethod
-    def start(cls, p: np.ndarray, v: np.ndarray) -> Reference:
+    def start(cls, p: np.ndarray, v: np.ndarray) -> Track:
         return cls(np.array(p, float), np.array(v, float))
 
     def advance(
@@ -51,8 +54,6 @@ def clamp16(x: np.ndarray) -> list[float]:
     return [float(c) for c in np.clip(np.asarray(x, float), -INT16_LIMIT, INT16_LIMIT)]
 
 
-def full_state(
-    ref: Reference, u: np.ndarray
-) -> tuple[list[float], list[float], list[float], tuple[float, ...]]:
+def full_state(ref: Track, u: np.ndarray) -> tuple[list[float], list[float], list[float], tuple[float, ...]]:
     """The arguments (pos, vel, acc, orientation) of cflib's ``send_full_state_setpoint``; rates are 0."""
     return clamp16(ref.p), clamp16(ref.v), clamp16(u), IDENTITY
