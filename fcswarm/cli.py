@@ -20,8 +20,8 @@ import dataclasses
 import json
 import sys
 import time
-from collections.abc import Sequence
-from typing import Any
+from collections.abc import Callable, Sequence
+from typing import Any, TypeAlias
 
 import numpy as np
 
@@ -29,6 +29,10 @@ from fcswarm.config.scenario import LAWS, Scenario, load, shipped
 from fcswarm.errors import FcswarmError
 
 EXIT_INTERRUPTED = 130
+
+_Subparsers: TypeAlias = "argparse._SubParsersAction[_Parser]"
+_AddParser: TypeAlias = Callable[[_Subparsers, str], None]
+_Handler: TypeAlias = Callable[[argparse.Namespace], int]
 
 
 class _Parser(argparse.ArgumentParser):
@@ -39,21 +43,10 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"fcswarm: error: {message}\n")
 
 
-def _monitor_args(p: argparse.ArgumentParser) -> None:
-    """What 'status' and 'estop' share: the run folder, endpoints, and the operator's login."""
-    p.add_argument("run_dir", help="the run folder of a running 'fcswarm launch', 'plan' or 'compose' run")
-    p.add_argument(
-        "-e", "--connect", action="append", default=[], help="endpoints to use instead of the plan's"
-    )
-    p.add_argument(
-        "--credentials",
-        metavar="FILE",
-        help="router profile with ACL: log in with this file (default: the run's secrets/launcher.json)",
-    )
+# Options that several commands share: one definition each, so that they mean the same everywhere.
 
 
-def _scenario_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("scenario", help="a scenario file (.toml) or a shipped scenario's name, e.g. paper-sim")
+def _overrides_option(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--set",
         dest="overrides",
@@ -65,6 +58,96 @@ def _scenario_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _scenario_args(p: argparse.ArgumentParser) -> None:
+    """The scenario to load (``args.scenario``) and its overrides (``args.overrides``); see :func:`_load`."""
+    p.add_argument("scenario", help="a scenario file (.toml) or a shipped scenario's name, e.g. paper-sim")
+    _overrides_option(p)
+
+
+def _out_option(
+    p: argparse.ArgumentParser, help: str, default: str | None = None, required: bool = False
+) -> None:
+    """``--out``: the folder a command writes (``help`` says which, and its default)."""
+    p.add_argument("--out", default=default, required=required, help=help)
+
+
+def _tls_option(p: argparse.ArgumentParser, what: str) -> None:
+    """``--tls`` (``args.tls``): mutual TLS with a swarm CA and a certificate per process."""
+    p.add_argument(
+        "--tls", action="store_true", help=f"mutual TLS (a swarm CA, a certificate per process): {what}"
+    )
+
+
+def _no_acl_option(p: argparse.ArgumentParser, scope: str = "") -> None:
+    """``--no-acl``: ``args.access`` False (default True), the meaning of ``access`` in
+    :class:`fcswarm.launcher.launch.LaunchOptions` and :func:`fcswarm.launcher.compose.compose`."""
+    p.add_argument(
+        "--no-acl",
+        dest="access",
+        action="store_false",
+        help=f"{scope}no per-process credentials and no access control at the router: any client may publish "
+        "and subscribe to anything",
+    )
+
+
+def _secrets_option(p: argparse.ArgumentParser, what: str) -> None:
+    """``--secrets DIR`` (``args.secrets``): a folder made by ``fcswarm keys --scenario``."""
+    p.add_argument(
+        "--secrets",
+        metavar="DIR",
+        help=f"router profile: the credentials in DIR, made by 'fcswarm keys --scenario' ({what})",
+    )
+
+
+def _key_file_option(p: argparse.ArgumentParser, fallback: str) -> None:
+    """``--key-file`` (``args.key_file``): the swarm key of MAVLink 2 signing; ``fallback`` its default."""
+    p.add_argument(
+        "--key-file", help=f"the swarm key that signs and verifies frames (64 hex digits; default {fallback})"
+    )
+
+
+def _credentials_option(p: argparse.ArgumentParser, help: str) -> None:
+    p.add_argument("--credentials", metavar="FILE", help=help)
+
+
+def _listen_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "-l",
+        "--listen",
+        action="append",
+        default=[],
+        help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447",
+    )
+
+
+def _connect_option(p: argparse.ArgumentParser, help: str = "Zenoh endpoint to connect to") -> None:
+    p.add_argument("-e", "--connect", action="append", default=[], help=help)
+
+
+def _zenoh_options(p: argparse.ArgumentParser) -> None:
+    """The Zenoh session of one process: mode, endpoints and configuration."""
+    p.add_argument("-m", "--mode", choices=("peer", "client"), default="peer", help="Zenoh session mode")
+    _listen_option(p)
+    _connect_option(p)
+    p.add_argument("-c", "--config", help="a Zenoh configuration file (JSON5) to start from")
+    p.add_argument(
+        "--cfg",
+        action="append",
+        default=[],
+        metavar="KEY:VALUE",
+        help="a Zenoh configuration entry, e.g. --cfg transport/link/tx/lease:2000 (repeatable)",
+    )
+
+
+def _monitor_options(p: argparse.ArgumentParser) -> None:
+    """What 'status' and 'estop' share: the run folder, endpoints, and the operator's login."""
+    p.add_argument("run_dir", help="the run folder of a running 'fcswarm launch', 'plan' or 'compose' run")
+    _connect_option(p, "endpoints to use instead of the plan's")
+    _credentials_option(
+        p, "router profile with ACL: log in with this file (default: the run's secrets/launcher.json)"
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="fcswarm",
@@ -73,365 +156,8 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Run 'fcswarm COMMAND --help' for a command's options.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-
-    sub.add_parser("scenarios", help="list the shipped scenarios")
-
-    p = sub.add_parser(
-        "check",
-        help="check a scenario's graph: Assumption 1, eq. (2), Lemma 1, W, target spacing",
-        description="Check Assumption 1 (a spanning tree rooted at the virtual leader V; leaders hear "
-        "only V and leaders; every follower reachable from a leader), that L_ll and L_ff are "
-        "non-singular, Lemma 1 (-L_ll^-1 L_lv = 1), the containment weights W = -L_ff^-1 L_fl "
-        "(non-negative, rows sum to 1) and the spacing of the formation targets. Prints the "
-        "partition of eq. (2), W and each follower's target. Exit 1 with one line per violation.",
-    )
-    _scenario_args(p)
-
-    p = sub.add_parser(
-        "simulate",
-        help="fly a scenario in the in-process reference runner",
-        description="Fly a scenario in the reference runner (laws, virtual leader and bodies in one "
-        "process) and write a run folder: scenario.toml (resolved), metrics.json, trajectory.npz and "
-        "the Fig. 4 / Fig. 5 analogue plots.",
-    )
-    _scenario_args(p)
-    p.add_argument("--law", choices=LAWS, help="shorthand for --set controller.law=LAW")
-    p.add_argument(
-        "--feedback",
-        choices=("solve", "delayed"),
-        help="shorthand for --set controller.acceleration_feedback=...: 'solve' the algebraic loop "
-        "exactly (continuous-time law) or use last tick's accelerations (sampled, as the processes do)",
-    )
-    p.add_argument("--out", help="run folder to write (must be new or empty; default runs/NAME-LAW-TIME)")
-    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
-    p.add_argument(
-        "--wire",
-        action="store_true",
-        help="round every exchanged value as the wire does (float32, ranges in cm), to compare with a "
-        "distributed run tick for tick (use with --feedback delayed)",
-    )
-
-    p = sub.add_parser(
-        "compare",
-        help="the Fig. 4 study: fly one scenario with several laws and tabulate them",
-        description="Fly one scenario with each law and write, besides a run folder per law, "
-        "comparison.md / comparison.json (max error at T relative to t = 0, the time to enter and stay "
-        "in a 2 %% band, peak command, containment at T) and fig4_comparison.png.",
-    )
-    _scenario_args(p)
-    p.add_argument(
-        "--laws",
-        default=",".join(LAWS),
-        help=f"comma-separated laws to compare (default {','.join(LAWS)})",
-    )
-    p.add_argument("--out", help="folder to write (must be new or empty; default runs/NAME-compare-TIME)")
-
-    p = sub.add_parser(
-        "bench",
-        help="reference-runner throughput in agent-steps per second",
-        description="Print the reference runner's agent-steps per second for generated swarms (leaders "
-        "on a sphere, followers inside) in both acceleration-feedback modes, and how the cost grows with "
-        "the number of edges.",
-    )
-    p.add_argument("--sizes", default="16,256,4096", help="swarm sizes (default 16,256,4096)")
-    p.add_argument(
-        "--neighbours",
-        default="3,6,12",
-        help="neighbour counts for the edge sweep at the largest size (default 3,6,12; '' to skip)",
-    )
-    p.add_argument(
-        "--distributed",
-        action="store_true",
-        help="instead: launch experiment1 and paper-sim as processes and report real-time factor, bytes on "
-        "the wire and CPU, next to the reference runner",
-    )
-    p.add_argument(
-        "--wall",
-        action="store_true",
-        help="instead: generated swarms of 6, 16 and 64 agent processes on the wall clock at 50 Hz: "
-        "neighbour-state age, sense-to-act latency, missed ticks, CPU and memory",
-    )
-    p.add_argument(
-        "--cfemu",
-        action="store_true",
-        help="instead: six emulated Crazyflies through cflib's udp:// driver: setpoints per second and "
-        "sense-to-act latency of the bridge's cflib path",
-    )
-    p.add_argument("--seconds", type=float, default=5.0, help="length of each --cfemu measurement [s]")
-    p.add_argument("--out", default="runs/bench", help="where --distributed and --wall write run folders")
-    p = sub.add_parser(
-        "launch",
-        help="run a scenario as separate processes over Zenoh (one per agent, a planner, a world)",
-        description="The distributed run: spawns the world, the planner and one process per agent, each "
-        "with its own Zenoh session on loopback, linked only along the graph (mesh profile: no router, "
-        "multicast and gossip scouting off). Waits for every process through liveliness, shows progress, "
-        "stops everything at the end or on Ctrl-C and writes the run folder of 'simulate' plus logs/, "
-        "records/ and links.json. Exit 1 if a process failed or the mission failed.",
-    )
-    _scenario_args(p)
-    p.add_argument("--law", choices=LAWS, help="shorthand for --set controller.law=LAW")
-    p.add_argument(
-        "--profile", choices=("mesh", "router"), default="mesh", help="Zenoh topology (default mesh)"
-    )
-    p.add_argument(
-        "--clock",
-        choices=("lockstep", "wall"),
-        help="clock (default lockstep; wall with --bodies cfemu or hardware)",
-    )
-    p.add_argument(
-        "--sign",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="MAVLink 2 signing with a swarm key (default: on for the router profile, off for mesh)",
-    )
-    p.add_argument(
-        "--key-file", help="the swarm key (64 hex digits; default $FCSWARM_SWARM_KEY, else a new one)"
-    )
-    p.add_argument(
-        "--faults",
-        metavar="FILE",
-        help="inject the faults of a TOML file (dropped edges, loss, delay, partitions, link cuts, kill, "
-        "freeze, restart: fcswarm/runtime/faults.py); wall clock",
-    )
-    p.add_argument(
-        "--netns",
-        action="store_true",
-        help="run each process in its own network namespace with its own address (mesh profile, root, "
-        "iproute2), so 'cut' faults cut real links",
-    )
-    p.add_argument(
-        "--no-acl",
-        dest="access",
-        action="store_false",
-        help="router profile: no per-process credentials and no access control at the router",
-    )
-    p.add_argument(
-        "--secrets",
-        metavar="DIR",
-        help="router profile: take the credentials from DIR (fcswarm keys --scenario); default: new ones "
-        "in the run folder's secrets/",
-    )
-    p.add_argument("--tls", action="store_true", help="router profile: mutual-TLS links (tls/127.0.0.1:PORT)")
-    p.add_argument(
-        "--bodies",
-        choices=("sim", "cfemu", "hardware"),
-        default="sim",
-        help="who flies: simworld (default), emulated Crazyflies through the hardware bridge and cflib "
-        "(cfemu), or the scenario's real Crazyflies ([hardware] section); cfemu and hardware run on the "
-        "wall clock",
-    )
-    p.add_argument(
-        "--cfemu-port", type=int, help="first UDP port of the emulated Crazyflies (default: free from 19850)"
-    )
-    p.add_argument("--out", help="run folder to write (must be new or empty; default runs/NAME-launch-TIME)")
-
-    p = sub.add_parser(
-        "plan",
-        help="prepare a run folder and print the command of every process (for deploy/spawn.sh)",
-        description="Write the resolved scenario into a new run folder and print, one per line, "
-        "'NAME<TAB>COMMAND' for the world, the planner and every agent of a mesh-profile lockstep run "
-        "(--bodies hardware: one bridge per Crazyradio in the world's place, on the wall clock). "
-        "Run them in any order, on one machine or several (loopback endpoints here); then 'fcswarm "
-        "collect RUN_DIR' writes metrics and plots.",
-    )
-    _scenario_args(p)
-    p.add_argument("--run-dir", required=True, help="the run folder to create (must be new or empty)")
-    p.add_argument("--swarm", help="swarm name, the key prefix (default: derived from the folder)")
-    p.add_argument(
-        "--bodies",
-        choices=("sim", "hardware"),
-        default="sim",
-        help="hardware: one bridge per Crazyradio of the [hardware] section in the world's place, on the "
-        "wall clock (default sim: the world process, lockstep)",
-    )
-
-    p = sub.add_parser(
-        "collect",
-        help="write metrics, plots and links.json of a run started with 'fcswarm plan'",
-        description="Assemble the records of a run folder prepared by 'fcswarm plan' once its processes "
-        "have exited. Exit 1 if the mission failed.",
-    )
-    p.add_argument("run_dir", help="the run folder")
-
-    for role, text in (
-        ("agent", "one agent process: hears its in-neighbours, commands its body"),
-        ("planner", "the planner process: the virtual leader, hears only the leaders"),
-        ("world", "the world process: bodies and the leaders' range beams"),
-        ("hwbridge", "the hardware bridge: the scenario's Crazyflies over cflib, in the world's place"),
-    ):
-        p = sub.add_parser(role, help=text, description=text + ". Normally started by 'fcswarm launch'.")
-        p.add_argument(
-            "scenario",
-            help="the resolved scenario file of the run, or 'swarm:' to fetch it from the running swarm",
-        )
-        if role == "agent":
-            who = p.add_mutually_exclusive_group(required=True)
-            who.add_argument("--name", help="the agent's name in the scenario")
-            who.add_argument("--id", type=int, help="the agent's id in the scenario")
-        if role == "hwbridge":
-            p.add_argument(
-                "--bridge",
-                metavar="GROUP",
-                help="drive only this bridge group of the [hardware] section (default one per Crazyradio: "
-                "radio0, radio1, ...); the process is then world-GROUP. Without it, one bridge drives all",
-            )
-        p.add_argument("--swarm", required=True, help="the run's swarm name (the key prefix)")
-        p.add_argument("-m", "--mode", choices=("peer", "client"), default="peer", help="Zenoh session mode")
-        p.add_argument("-l", "--listen", action="append", default=[], help="Zenoh endpoint to listen on")
-        p.add_argument("-e", "--connect", action="append", default=[], help="Zenoh endpoint to connect to")
-        p.add_argument("--links", type=int, default=0, help="links to wait for before starting")
-        p.add_argument("--peers", default="", help="comma-separated processes whose liveliness to wait for")
-        p.add_argument("--run-dir", required=True, help="the run folder (records and logs)")
-        p.add_argument("--clock", choices=("lockstep", "wall"), default="lockstep")
-        p.add_argument("-c", "--config", help="a Zenoh configuration file (JSON5) to start from")
-        p.add_argument(
-            "--key-file", help="sign and verify frames with this swarm key (else $FCSWARM_SWARM_KEY)"
-        )
-        p.add_argument("--faults", metavar="FILE", help="a fault file to apply to what this process receives")
-        p.add_argument(
-            "--operator-key",
-            metavar="FILE",
-            help="the operator's public key (secrets/operator.pub): with 'swarm:', take only a scenario the "
-            "operator signed for this swarm (needed when frames are signed)",
-        )
-        p.add_argument(
-            "--scenario-signer",
-            metavar="FILE",
-            help="the operator's private key (operator.key): this process serves the scenario to late "
-            "joiners, signed (a deployment names one process; 'fcswarm launch' serves it itself)",
-        )
-        p.add_argument(
-            "--credentials",
-            metavar="FILE",
-            help="this process's credentials file (user/password, TLS certificates) for the router's ACL",
-        )
-        p.add_argument(
-            "--cfg",
-            action="append",
-            default=[],
-            metavar="KEY:VALUE",
-            help="a Zenoh configuration entry, e.g. --cfg transport/link/tx/lease:2000 (repeatable)",
-        )
-    p = sub.add_parser(
-        "status",
-        help="show the link table of every agent of a running swarm, live",
-        description="Connect to the processes of a running swarm (from its run folder's plan.json) and show "
-        "each agent's link table: per in-neighbour its state (live, stale, lost), sample age, rate, loss "
-        "from sequence gaps, last sequence number and heartbeat age, plus the agent's mode and alarms. "
-        "Redrawn every second until Ctrl-C or the swarm has gone; with --once, exit 0 if every link is live.",
-    )
-    _monitor_args(p)
-    p.add_argument("--once", action="store_true", help="print one table once every agent's has arrived")
-    p.add_argument("--timeout", type=float, default=10.0, help="--once: wait at most this long [s]")
-
-    p = sub.add_parser(
-        "estop",
-        help="emergency stop: every process of a running swarm stops (bodies stop or land)",
-        description="Publish an emergency stop (MAVLink COMMAND_LONG DO_FLIGHTTERMINATION) on the swarm's "
-        "estop key, signed with the swarm key when the run signs, repeated until every process has gone. "
-        "Exit 1 if some process is still alive after the timeout.",
-    )
-    _monitor_args(p)
-    p.add_argument(
-        "--reason", default="operator", help="operator (default), geofence, separation or watchdog"
-    )
-    p.add_argument("--key-file", help="the swarm key (default $FCSWARM_SWARM_KEY, else the run folder's)")
-    p.add_argument(
-        "--timeout", type=float, default=5.0, help="wait at most this long for the swarm to stop [s]"
-    )
-
-    p = sub.add_parser(
-        "cfemu",
-        help="emulated Crazyflies (CRTP over UDP) for every agent of a scenario, until Ctrl-C",
-        description="One emulated Crazyflie per agent on udp://127.0.0.1:BASE+i, answering cflib like the "
-        "firmware (TOCs, parameters, log blocks, setpoints, high-level commander, watchdogs, emergency "
-        "stop) and flying with simworld's bodies and multi-ranger. Latency and loss apply to streaming "
-        "traffic only (log data, setpoints, pings).",
-    )
-    _scenario_args(p)
-    p.add_argument(
-        "--base-port", type=int, default=19850, help="UDP port of the first vehicle (default 19850)"
-    )
-    p.add_argument("--latency", type=float, default=0.0, metavar="MS", help="added one-way latency [ms]")
-    p.add_argument(
-        "--loss", type=float, default=0.0, metavar="FRAC", help="fraction of streaming packets lost"
-    )
-    p.add_argument("--seed", type=int, default=0, help="seed of the loss draws")
-
-    p = sub.add_parser(
-        "compose",
-        help="write a docker-compose file for the router profile (one service per process)",
-        description="Write into a new folder docker-compose.yml (router profile, lockstep: the "
-        "eclipse/zenoh router image and one fcswarm service per process built from deploy/Dockerfile), the "
-        "resolved scenario and plan.json. 'docker compose up' there runs the mission; 'fcswarm collect "
-        "FOLDER' then writes metrics and plots.",
-    )
-    _scenario_args(p)
-    p.add_argument("--out", help="folder to write (must be new or empty; default runs/NAME-compose-TIME)")
-    p.add_argument(
-        "--no-acl",
-        dest="access",
-        action="store_false",
-        help="no per-service credentials and no access control at the router",
-    )
-    p.add_argument("--tls", action="store_true", help="mutual TLS between the services and the router")
-
-    p = sub.add_parser(
-        "keys",
-        help="make a swarm key for MAVLink 2 signing, and per-process credentials and certificates",
-        description="Write a new random swarm key (32 bytes as 64 hex digits, readable by its owner only) to "
-        "FOLDER/swarm.key. Give it to every process with --key-file or $FCSWARM_SWARM_KEY; never put it in a "
-        "scenario. With --scenario, also a password per process of a router-profile run (FOLDER/NAME.json, "
-        "and the router's FOLDER/passwords.txt); with --tls, also a swarm CA and a certificate per process "
-        "and for the router (CN = process name). Use the folder with 'fcswarm launch --secrets FOLDER' or "
-        "'fcswarm router --secrets FOLDER'.",
-    )
-    p.add_argument("--out", required=True, help="folder to write swarm.key into (created if needed)")
-    p.add_argument("--scenario", help="make credentials for the processes of this scenario")
-    p.add_argument(
-        "--set", dest="overrides", metavar="KEY=VALUE", action="append", default=[], help="scenario override"
-    )
-    p.add_argument(
-        "--tls", action="store_true", help="also a CA and a certificate per process (needs --scenario)"
-    )
-    p.add_argument(
-        "--host",
-        action="append",
-        default=[],
-        help="a host name or IP address the certificates are valid for (repeatable; default 127.0.0.1, "
-        "localhost and router, the compose service)",
-    )
-    p.add_argument("--force", action="store_true", help="replace existing keys, credentials and certificates")
-
-    p = sub.add_parser(
-        "router",
-        help="a Zenoh router for the router profile (a Python session in router mode; no zenohd needed)",
-        description="Run a Zenoh router: multicast and gossip scouting off, listening on the given endpoint. "
-        "Every process of a router-profile run is its client. It runs until SIGINT/SIGTERM, until the "
-        "launcher that started it has gone, or, with --swarm, until every process of that swarm it has seen "
-        "has been gone for 10 s.",
-    )
-    p.add_argument("-l", "--listen", action="append", default=[], help="endpoint, e.g. tcp/127.0.0.1:7447")
-    p.add_argument(
-        "--swarm",
-        help="declare the liveliness token alive/router under this swarm's prefix, and exit once the "
-        "swarm has gone",
-    )
-    p.add_argument(
-        "--scenario",
-        help="the run's scenario: admit only its processes, each with the rights the graph gives it (ACL)",
-    )
-    p.add_argument(
-        "--secrets",
-        metavar="DIR",
-        help="credentials (fcswarm keys --scenario): passwords.txt; with --tls ca.pem, router.pem/.key",
-    )
-    p.add_argument("--tls", action="store_true", help="mutual TLS: a client needs a swarm CA certificate")
-    p.add_argument(
-        "--no-acl",
-        action="store_true",
-        help="no authentication and no access control: any client may publish and subscribe to anything",
-    )
+    for name, add, _ in _COMMANDS:
+        add(sub, name)
     return parser
 
 
@@ -442,26 +168,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        handler = {
-            "scenarios": _scenarios,
-            "check": _check,
-            "simulate": _simulate,
-            "compare": _compare,
-            "bench": _bench,
-            "launch": _launch,
-            "plan": _plan,
-            "router": _router,
-            "compose": _compose,
-            "keys": _keys,
-            "collect": _collect,
-            "status": _status,
-            "estop": _estop,
-            "agent": _process,
-            "planner": _process,
-            "world": _process,
-            "hwbridge": _process,
-            "cfemu": _cfemu,
-        }[args.command]
+        handler = {name: handler for name, _, handler in _COMMANDS}[args.command]
         return int(handler(args))
     except FcswarmError as exc:
         for line in str(exc).splitlines() or [type(exc).__name__]:
@@ -479,11 +186,28 @@ def _load(args: argparse.Namespace, extra: list[str] | None = None) -> Scenario:
     return load(args.scenario, [*args.overrides, *(extra or [])])
 
 
+def _add_scenarios(sub: _Subparsers, name: str) -> None:
+    sub.add_parser(name, help="list the shipped scenarios")
+
+
 def _scenarios(args: argparse.Namespace) -> int:
     for name, path in sorted(shipped().items()):
         s = load(str(path))
         print(f"{name:16s} {s.description}")
     return 0
+
+
+def _add_check(sub: _Subparsers, name: str) -> None:
+    p = sub.add_parser(
+        name,
+        help="check a scenario's graph: Assumption 1, eq. (2), Lemma 1, W, target spacing",
+        description="Check Assumption 1 (a spanning tree rooted at the virtual leader V; leaders hear "
+        "only V and leaders; every follower reachable from a leader), that L_ll and L_ff are "
+        "non-singular, Lemma 1 (-L_ll^-1 L_lv = 1), the containment weights W = -L_ff^-1 L_fl "
+        "(non-negative, rows sum to 1) and the spacing of the formation targets. Prints the "
+        "partition of eq. (2), W and each follower's target. Exit 1 with one line per violation.",
+    )
+    _scenario_args(p)
 
 
 def _check(args: argparse.Namespace) -> int:
@@ -542,6 +266,32 @@ def _require_assumption1(s: Scenario) -> None:
     analyse(s)
 
 
+def _add_simulate(sub: _Subparsers, name: str) -> None:
+    p = sub.add_parser(
+        name,
+        help="fly a scenario in the in-process reference runner",
+        description="Fly a scenario in the reference runner (laws, virtual leader and bodies in one "
+        "process) and write a run folder: scenario.toml (resolved), metrics.json, trajectory.npz and "
+        "the Fig. 4 / Fig. 5 analogue plots.",
+    )
+    _scenario_args(p)
+    p.add_argument("--law", choices=LAWS, help="shorthand for --set controller.law=LAW")
+    p.add_argument(
+        "--feedback",
+        choices=("solve", "delayed"),
+        help="shorthand for --set controller.acceleration_feedback=...: 'solve' the algebraic loop "
+        "exactly (continuous-time law) or use last tick's accelerations (sampled, as the processes do)",
+    )
+    _out_option(p, "run folder to write (must be new or empty; default runs/NAME-LAW-TIME)")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument(
+        "--wire",
+        action="store_true",
+        help="round every exchanged value as the wire does (float32, ranges in cm), to compare with a "
+        "distributed run tick for tick (use with --feedback delayed)",
+    )
+
+
 def _simulate(args: argparse.Namespace) -> int:
     from fcswarm.results import metrics
     from fcswarm.results.progress import Progress
@@ -595,6 +345,23 @@ def _summary(m: dict[str, Any], folder: object) -> None:
     print(f"run folder: {folder}")
 
 
+def _add_compare(sub: _Subparsers, name: str) -> None:
+    p = sub.add_parser(
+        name,
+        help="the Fig. 4 study: fly one scenario with several laws and tabulate them",
+        description="Fly one scenario with each law and write, besides a run folder per law, "
+        "comparison.md / comparison.json (max error at T relative to t = 0, the time to enter and stay "
+        "in a 2 %% band, peak command, containment at T) and fig4_comparison.png.",
+    )
+    _scenario_args(p)
+    p.add_argument(
+        "--laws",
+        default=",".join(LAWS),
+        help=f"comma-separated laws to compare (default {','.join(LAWS)})",
+    )
+    _out_option(p, "folder to write (must be new or empty; default runs/NAME-compare-TIME)")
+
+
 def _compare(args: argparse.Namespace) -> int:
     from fcswarm.results.progress import Progress
     from fcswarm.results.runfolder import new_folder
@@ -628,15 +395,68 @@ def _compare(args: argparse.Namespace) -> int:
     return EXIT_INTERRUPTED if interrupted else 0
 
 
+def _add_launch(sub: _Subparsers, name: str) -> None:
+    p = sub.add_parser(
+        name,
+        help="run a scenario as separate processes over Zenoh (one per agent, a planner, a world)",
+        description="The distributed run: spawns the world, the planner and one process per agent, each "
+        "with its own Zenoh session on loopback, linked only along the graph (mesh profile: no router, "
+        "multicast and gossip scouting off). Waits for every process through liveliness, shows progress, "
+        "stops everything at the end or on Ctrl-C and writes the run folder of 'simulate' plus logs/, "
+        "records/ and links.json. Exit 1 if a process failed or the mission failed.",
+    )
+    _scenario_args(p)
+    p.add_argument("--law", choices=LAWS, help="shorthand for --set controller.law=LAW")
+    p.add_argument(
+        "--profile", choices=("mesh", "router"), default="mesh", help="Zenoh topology (default mesh)"
+    )
+    p.add_argument(
+        "--clock",
+        choices=("lockstep", "wall"),
+        help="clock (default lockstep; wall with --bodies cfemu or hardware)",
+    )
+    p.add_argument(
+        "--sign",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="MAVLink 2 signing with a swarm key (default: on for the router profile, off for mesh)",
+    )
+    _key_file_option(p, "$FCSWARM_SWARM_KEY, else a new one")
+    p.add_argument(
+        "--faults",
+        metavar="FILE",
+        help="inject the faults of a TOML file (dropped edges, loss, delay, partitions, link cuts, kill, "
+        "freeze, restart: fcswarm/runtime/faults.py); wall clock",
+    )
+    p.add_argument(
+        "--netns",
+        action="store_true",
+        help="run each process in its own network namespace with its own address (mesh profile, root, "
+        "iproute2), so 'cut' faults cut real links",
+    )
+    _no_acl_option(p, "router profile: ")
+    _secrets_option(p, "default: new ones in the run folder's secrets/")
+    _tls_option(p, "router profile, tls/127.0.0.1:PORT links")
+    p.add_argument(
+        "--bodies",
+        choices=("sim", "cfemu", "hardware"),
+        default="sim",
+        help="who flies: simworld (default), emulated Crazyflies through the hardware bridge and cflib "
+        "(cfemu), or the scenario's real Crazyflies ([hardware] section); cfemu and hardware run on the "
+        "wall clock",
+    )
+    p.add_argument(
+        "--cfemu-port", type=int, help="first UDP port of the emulated Crazyflies (default: free from 19850)"
+    )
+    _out_option(p, "run folder to write (must be new or empty; default runs/NAME-launch-TIME)")
+
+
 def _launch(args: argparse.Namespace) -> int:
-    from fcswarm.launcher.launch import launch
+    from fcswarm.launcher.launch import LaunchOptions, launch
 
     s = _load(args, [f"controller.law={args.law}"] if args.law else [])
-    clock = args.clock or ("lockstep" if args.bodies == "sim" else "wall")
-    code, folder = launch(
-        s,
-        args.out,
-        clock=clock,
+    options = LaunchOptions(
+        clock=args.clock or ("lockstep" if args.bodies == "sim" else "wall"),
         bodies=args.bodies,
         cfemu_port=args.cfemu_port,
         profile=args.profile,
@@ -648,9 +468,25 @@ def _launch(args: argparse.Namespace) -> int:
         secrets_dir=args.secrets,
         tls=args.tls,
     )
+    code, folder = launch(s, args.out, options)
     m = json.loads((folder / "metrics.json").read_text(encoding="utf-8"))
     _summary(m, folder)
     return code
+
+
+def _add_compose(sub: _Subparsers, name: str) -> None:
+    p = sub.add_parser(
+        name,
+        help="write a docker-compose file for the router profile (one service per process)",
+        description="Write into a new folder docker-compose.yml (router profile, lockstep: the "
+        "eclipse/zenoh router image and one fcswarm service per process built from deploy/Dockerfile), the "
+        "resolved scenario and plan.json. 'docker compose up' there runs the mission; 'fcswarm collect "
+        "FOLDER' then writes metrics and plots.",
+    )
+    _scenario_args(p)
+    _out_option(p, "folder to write (must be new or empty; default runs/NAME-compose-TIME)")
+    _no_acl_option(p)
+    _tls_option(p, "between the services and the router")
 
 
 def _compose(args: argparse.Namespace) -> int:
@@ -664,6 +500,31 @@ def _compose(args: argparse.Namespace) -> int:
     compose_file = folder / "docker-compose.yml"
     print(f"wrote {compose_file}; run 'docker compose up' there, then 'fcswarm collect {folder}'")
     return 0
+
+
+def _add_keys(sub: _Subparsers, name: str) -> None:
+    p = sub.add_parser(
+        name,
+        help="make a swarm key for MAVLink 2 signing, and per-process credentials and certificates",
+        description="Write a new random swarm key (32 bytes as 64 hex digits, readable by its owner only) to "
+        "FOLDER/swarm.key. Give it to every process with --key-file or $FCSWARM_SWARM_KEY; never put it in a "
+        "scenario. With --scenario, also a password per process of a router-profile run (FOLDER/NAME.json, "
+        "and the router's FOLDER/passwords.txt); with --tls, also a swarm CA and a certificate per process "
+        "and for the router (CN = process name). Use the folder with 'fcswarm launch --secrets FOLDER' or "
+        "'fcswarm router --secrets FOLDER'.",
+    )
+    _out_option(p, "folder to write swarm.key into (created if needed)", required=True)
+    p.add_argument("--scenario", help="make credentials for the processes of this scenario")
+    _overrides_option(p)
+    _tls_option(p, "make the CA and the certificates too (needs --scenario)")
+    p.add_argument(
+        "--host",
+        action="append",
+        default=[],
+        help="a host name or IP address the certificates are valid for (repeatable; default 127.0.0.1, "
+        "localhost and router, the compose service)",
+    )
+    p.add_argument("--force", action="store_true", help="replace existing keys, credentials and certificates")
 
 
 def _keys(args: argparse.Namespace) -> int:
@@ -702,6 +563,30 @@ def _keys(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_router(sub: _Subparsers, name: str) -> None:
+    p = sub.add_parser(
+        name,
+        help="a Zenoh router for the router profile (a Python session in router mode; no zenohd needed)",
+        description="Run a Zenoh router: multicast and gossip scouting off, listening on the given endpoint. "
+        "Every process of a router-profile run is its client. It runs until SIGINT/SIGTERM, until the "
+        "launcher that started it has gone, or, with --swarm, until every process of that swarm it has seen "
+        "has been gone for 10 s.",
+    )
+    _listen_option(p)
+    p.add_argument(
+        "--swarm",
+        help="declare the liveliness token alive/router under this swarm's prefix, and exit once the "
+        "swarm has gone",
+    )
+    p.add_argument(
+        "--scenario",
+        help="the run's scenario: admit only its processes, each with the rights the graph gives it (ACL)",
+    )
+    _secrets_option(p, "passwords.txt; with --tls ca.pem, router.pem/.key")
+    _tls_option(p, "a client needs a certificate of the swarm CA")
+    _no_acl_option(p)
+
+
 def _router(args: argparse.Namespace) -> int:
     """Route until SIGINT/SIGTERM, the death of the launcher that started it, or, told its ``--swarm``,
     until every process of the swarm it has seen has been gone for a while
@@ -718,7 +603,7 @@ def _router(args: argparse.Namespace) -> int:
     if args.swarm is not None and not valid_swarm_name(args.swarm):
         raise FcswarmError(f"--swarm {args.swarm!r}: use 1-64 letters, digits, '-' or '_'")
     entries: list[str] = []
-    if not args.no_acl:
+    if args.access:
         from fcswarm.security.acl import access_control
         from fcswarm.security.credentials import router_entries
 
@@ -734,7 +619,9 @@ def _router(args: argparse.Namespace) -> int:
     with bus.open_session(bus.config(listen, [], mode="router", entries=entries)) as session:
         token = session.liveliness().declare_token(Keys(args.swarm).alive("router")) if args.swarm else None
         watch = SwarmWatch(session, args.swarm) if args.swarm else None
-        access = "open, no ACL" if args.no_acl else f"ACL of {args.scenario}" + (", mTLS" if args.tls else "")
+        access = (
+            "open, no ACL" if not args.access else f"ACL of {args.scenario}" + (", mTLS" if args.tls else "")
+        )
         print(
             f"fcswarm router listening on {', '.join(listen)} for swarm {args.swarm or '(any)'} ({access})",
             flush=True,
@@ -746,6 +633,28 @@ def _router(args: argparse.Namespace) -> int:
         if token is not None:
             token.undeclare()  # type: ignore[no-untyped-call]
     return 0
+
+
+def _add_plan(sub: _Subparsers, name: str) -> None:
+    p = sub.add_parser(
+        name,
+        help="prepare a run folder and print the command of every process (for deploy/spawn.sh)",
+        description="Write the resolved scenario into a new run folder and print, one per line, "
+        "'NAME<TAB>COMMAND' for the world, the planner and every agent of a mesh-profile lockstep run "
+        "(--bodies hardware: one bridge per Crazyradio in the world's place, on the wall clock). "
+        "Run them in any order, on one machine or several (loopback endpoints here); then 'fcswarm "
+        "collect RUN_DIR' writes metrics and plots.",
+    )
+    _scenario_args(p)
+    p.add_argument("--run-dir", required=True, help="the run folder to create (must be new or empty)")
+    p.add_argument("--swarm", help="swarm name, the key prefix (default: derived from the folder)")
+    p.add_argument(
+        "--bodies",
+        choices=("sim", "hardware"),
+        default="sim",
+        help="hardware: one bridge per Crazyradio of the [hardware] section in the world's place, on the "
+        "wall clock (default sim: the world process, lockstep)",
+    )
 
 
 def _plan(args: argparse.Namespace) -> int:
@@ -778,12 +687,44 @@ def _plan(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_status(sub: _Subparsers, name: str) -> None:
+    p = sub.add_parser(
+        name,
+        help="show the link table of every agent of a running swarm, live",
+        description="Connect to the processes of a running swarm (from its run folder's plan.json) and show "
+        "each agent's link table: per in-neighbour its state (live, stale, lost), sample age, rate, loss "
+        "from sequence gaps, last sequence number and heartbeat age, plus the agent's mode and alarms. "
+        "Redrawn every second until Ctrl-C or the swarm has gone; with --once, exit 0 if every link is live.",
+    )
+    _monitor_options(p)
+    p.add_argument("--once", action="store_true", help="print one table once every agent's has arrived")
+    p.add_argument("--timeout", type=float, default=10.0, help="--once: wait at most this long [s]")
+
+
 def _status(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from fcswarm.launcher.monitor import status
 
     return status(Path(args.run_dir), args.connect, args.once, args.timeout, login=args.credentials)
+
+
+def _add_estop(sub: _Subparsers, name: str) -> None:
+    p = sub.add_parser(
+        name,
+        help="emergency stop: every process of a running swarm stops (bodies stop or land)",
+        description="Publish an emergency stop (MAVLink COMMAND_LONG DO_FLIGHTTERMINATION) on the swarm's "
+        "estop key, signed with the swarm key when the run signs, repeated until every process has gone. "
+        "Exit 1 if some process is still alive after the timeout.",
+    )
+    _monitor_options(p)
+    p.add_argument(
+        "--reason", default="operator", help="operator (default), geofence, separation or watchdog"
+    )
+    _key_file_option(p, "$FCSWARM_SWARM_KEY, else the run folder's")
+    p.add_argument(
+        "--timeout", type=float, default=5.0, help="wait at most this long for the swarm to stop [s]"
+    )
 
 
 def _estop(args: argparse.Namespace) -> int:
@@ -794,6 +735,16 @@ def _estop(args: argparse.Namespace) -> int:
     return estop(
         Path(args.run_dir), args.reason, args.connect, args.key_file, args.timeout, login=args.credentials
     )
+
+
+def _add_collect(sub: _Subparsers, name: str) -> None:
+    p = sub.add_parser(
+        name,
+        help="write metrics, plots and links.json of a run started with 'fcswarm plan'",
+        description="Assemble the records of a run folder prepared by 'fcswarm plan' once its processes "
+        "have exited. Exit 1 if the mission failed.",
+    )
+    p.add_argument("run_dir", help="the run folder")
 
 
 def _collect(args: argparse.Namespace) -> int:
@@ -811,6 +762,58 @@ def _collect(args: argparse.Namespace) -> int:
     code = collect(s, folder, processes, swarm, codes, extra=extra, served=plan["worlds"] or None)
     _summary(json.loads((folder / "metrics.json").read_text(encoding="utf-8")), folder)
     return code
+
+
+_ROLES = {
+    "agent": "one agent process: hears its in-neighbours, commands its body",
+    "planner": "the planner process: the virtual leader, hears only the leaders",
+    "world": "the world process: bodies and the leaders' range beams",
+    "hwbridge": "the hardware bridge: the scenario's Crazyflies over cflib, in the world's place",
+}
+
+
+def _add_process(sub: _Subparsers, name: str) -> None:
+    """One of the processes of a distributed run (``_ROLES``), as 'fcswarm launch' starts it."""
+    text = _ROLES[name]
+    p = sub.add_parser(name, help=text, description=text + ". Normally started by 'fcswarm launch'.")
+    p.add_argument(
+        "scenario",
+        help="the resolved scenario file of the run, or 'swarm:' to fetch it from the running swarm",
+    )
+    if name == "agent":
+        who = p.add_mutually_exclusive_group(required=True)
+        who.add_argument("--name", help="the agent's name in the scenario")
+        who.add_argument("--id", type=int, help="the agent's id in the scenario")
+    if name == "hwbridge":
+        p.add_argument(
+            "--bridge",
+            metavar="GROUP",
+            help="drive only this bridge group of the [hardware] section (default one per Crazyradio: "
+            "radio0, radio1, ...); the process is then world-GROUP. Without it, one bridge drives all",
+        )
+    p.add_argument("--swarm", required=True, help="the run's swarm name (the key prefix)")
+    _zenoh_options(p)
+    p.add_argument("--links", type=int, default=0, help="links to wait for before starting")
+    p.add_argument("--peers", default="", help="comma-separated processes whose liveliness to wait for")
+    p.add_argument("--run-dir", required=True, help="the run folder (records and logs)")
+    p.add_argument("--clock", choices=("lockstep", "wall"), default="lockstep")
+    _key_file_option(p, "$FCSWARM_SWARM_KEY")
+    p.add_argument("--faults", metavar="FILE", help="a fault file to apply to what this process receives")
+    p.add_argument(
+        "--operator-key",
+        metavar="FILE",
+        help="the operator's public key (secrets/operator.pub): with 'swarm:', take only a scenario the "
+        "operator signed for this swarm (needed when frames are signed)",
+    )
+    p.add_argument(
+        "--scenario-signer",
+        metavar="FILE",
+        help="the operator's private key (operator.key): this process serves the scenario to late "
+        "joiners, signed (a deployment names one process; 'fcswarm launch' serves it itself)",
+    )
+    _credentials_option(
+        p, "this process's credentials file (user/password, TLS certificates) for the router's ACL"
+    )
 
 
 def _process(args: argparse.Namespace) -> int:
@@ -898,6 +901,26 @@ def _process(args: argparse.Namespace) -> int:
         node.close()
 
 
+def _add_cfemu(sub: _Subparsers, name: str) -> None:
+    p = sub.add_parser(
+        name,
+        help="emulated Crazyflies (CRTP over UDP) for every agent of a scenario, until Ctrl-C",
+        description="One emulated Crazyflie per agent on udp://127.0.0.1:BASE+i, answering cflib like the "
+        "firmware (TOCs, parameters, log blocks, setpoints, high-level commander, watchdogs, emergency "
+        "stop) and flying with simworld's bodies and multi-ranger. Latency and loss apply to streaming "
+        "traffic only (log data, setpoints, pings).",
+    )
+    _scenario_args(p)
+    p.add_argument(
+        "--base-port", type=int, default=19850, help="UDP port of the first vehicle (default 19850)"
+    )
+    p.add_argument("--latency", type=float, default=0.0, metavar="MS", help="added one-way latency [ms]")
+    p.add_argument(
+        "--loss", type=float, default=0.0, metavar="FRAC", help="fraction of streaming packets lost"
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the loss draws")
+
+
 def _cfemu(args: argparse.Namespace) -> int:
     import signal
     import threading
@@ -920,6 +943,42 @@ def _cfemu(args: argparse.Namespace) -> int:
     finally:
         emu.close()
     return 0
+
+
+def _add_bench(sub: _Subparsers, name: str) -> None:
+    p = sub.add_parser(
+        name,
+        help="reference-runner throughput in agent-steps per second",
+        description="Print the reference runner's agent-steps per second for generated swarms (leaders "
+        "on a sphere, followers inside) in both acceleration-feedback modes, and how the cost grows with "
+        "the number of edges.",
+    )
+    p.add_argument("--sizes", default="16,256,4096", help="swarm sizes (default 16,256,4096)")
+    p.add_argument(
+        "--neighbours",
+        default="3,6,12",
+        help="neighbour counts for the edge sweep at the largest size (default 3,6,12; '' to skip)",
+    )
+    p.add_argument(
+        "--distributed",
+        action="store_true",
+        help="instead: launch experiment1 and paper-sim as processes and report real-time factor, bytes on "
+        "the wire and CPU, next to the reference runner",
+    )
+    p.add_argument(
+        "--wall",
+        action="store_true",
+        help="instead: generated swarms of 6, 16 and 64 agent processes on the wall clock at 50 Hz: "
+        "neighbour-state age, sense-to-act latency, missed ticks, CPU and memory",
+    )
+    p.add_argument(
+        "--cfemu",
+        action="store_true",
+        help="instead: six emulated Crazyflies through cflib's udp:// driver: setpoints per second and "
+        "sense-to-act latency of the bridge's cflib path",
+    )
+    p.add_argument("--seconds", type=float, default=5.0, help="length of each --cfemu measurement [s]")
+    _out_option(p, "where --distributed and --wall write run folders", default="runs/bench")
 
 
 def _bench(args: argparse.Namespace) -> int:
@@ -953,6 +1012,29 @@ def _bench(args: argparse.Namespace) -> int:
     for line in bench.table(sizes, sweep, max(sizes)):
         print(line, flush=True)
     return 0
+
+
+# Every command: its name (in the order of 'fcswarm --help'), the function that adds its parser, its handler.
+_COMMANDS: tuple[tuple[str, _AddParser, _Handler], ...] = (
+    ("scenarios", _add_scenarios, _scenarios),
+    ("check", _add_check, _check),
+    ("simulate", _add_simulate, _simulate),
+    ("compare", _add_compare, _compare),
+    ("bench", _add_bench, _bench),
+    ("launch", _add_launch, _launch),
+    ("plan", _add_plan, _plan),
+    ("collect", _add_collect, _collect),
+    ("agent", _add_process, _process),
+    ("planner", _add_process, _process),
+    ("world", _add_process, _process),
+    ("hwbridge", _add_process, _process),
+    ("status", _add_status, _status),
+    ("estop", _add_estop, _estop),
+    ("cfemu", _add_cfemu, _cfemu),
+    ("compose", _add_compose, _compose),
+    ("keys", _add_keys, _keys),
+    ("router", _add_router, _router),
+)
 
 
 if __name__ == "__main__":  # pragma: no cover

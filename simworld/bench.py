@@ -120,7 +120,7 @@ def wall_table(
     import json
     import resource
 
-    from fcswarm.launcher.launch import launch
+    from fcswarm.launcher.launch import LaunchOptions, launch
 
     yield (
         f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; "
@@ -134,7 +134,7 @@ def wall_table(
     yield "| ---: | ---: | ---: | ---: | ---: | ---: |"
     for n in sizes:
         s = sphere_swarm(n, duration=duration, dt=1.0 / rate)
-        code, folder = launch(s, f"{out_root}/wall-{n}", clock="wall")
+        code, folder = launch(s, f"{out_root}/wall-{n}", LaunchOptions(clock="wall"))
         d = json.loads((folder / "metrics.json").read_text())["distributed"]
         age, lat = d["neighbour_state_age_ms"] or {}, d["sense_to_act_latency_ms"] or {}
         cpu = 100 * d["cpu_seconds_children"] / (d["processes"] * (d["wall_seconds"] or duration))

@@ -39,7 +39,7 @@ from fcswarm.results.progress import Progress
 from fcswarm.results.runfolder import new_folder, write_json, write_run
 from fcswarm.results.trajectory import Trajectory
 from fcswarm.runtime import bus
-from fcswarm.runtime.faults import load_faults
+from fcswarm.runtime.faults import Fault, load_faults
 from fcswarm.runtime.node import read_records, serve
 from fcswarm.security import operator
 from fcswarm.security.credentials import load as load_credentials
@@ -50,33 +50,50 @@ START_TIMEOUT = 60.0
 STOP_GRACE = 10.0
 
 
-def launch(
-    s: Scenario,
-    out: str | None,
-    clock: str = "lockstep",
-    profile: str = "mesh",
-    sign: bool | None = None,
-    key_file: str | None = None,
-    faults: str | None = None,
-    netns: bool = False,
-    access: bool = True,
-    secrets_dir: str | None = None,
-    tls: bool = False,
-    bodies: str = "sim",
-    cfemu_port: int | None = None,
-) -> tuple[int, Path]:
-    """Run the scenario as separate processes; returns (exit code, run folder).
+@dataclasses.dataclass(frozen=True)
+class LaunchOptions:
+    """How :func:`launch` runs a scenario; the defaults are a lockstep mesh-profile run of simulated bodies.
+
+    ``clock``: ``lockstep`` (every process waits for the tick's inputs; deterministic) or ``wall`` (a tick
+    every ``bodies.dt`` of real time; needed by ``faults`` and by the ``cfemu`` and ``hardware`` bodies).
+
+    ``profile``: the Zenoh topology, ``mesh`` (no router; each process linked only along the graph) or
+    ``router`` (every process a client of one router, started by the launcher).
+
+    ``sign``: MAVLink 2 signing with a swarm key (``None``, the default: on for the router profile, off
+    for mesh). The key comes from ``key_file``, else the ``swarm.key`` of ``secrets_dir``, else
+    $FCSWARM_SWARM_KEY, else a fresh one written to ``secrets/swarm.key`` (mode 600).
+
+    ``faults``: a fault file (TOML, :mod:`fcswarm.runtime.faults`) to inject; needs the wall clock.
 
     ``netns``: each process in its own network namespace (mesh profile; :mod:`fcswarm.launcher.netns`), so
     that ``cut`` faults can cut real links.
 
-    ``sign``: MAVLink 2 signing with a swarm key (default: on for the router profile). The key comes from
-    ``key_file``, else $FCSWARM_SWARM_KEY, else a fresh one written to ``secrets/swarm.key`` (mode 600).
     ``access`` (router profile): every process logs in with its own credentials and the router enforces
     the graph's ACL (:mod:`fcswarm.security.acl`); credentials come from ``secrets_dir`` (``fcswarm keys
     --scenario``), else fresh ones are written to ``secrets/``. ``tls``: mutual TLS links (with access).
+
     ``bodies``: ``sim`` (the world process), ``cfemu`` or ``hardware`` (the Crazyflie bridge in the world's
-    place, see :mod:`fcswarm.launcher.hwlaunch`; ``cfemu_port``: the emulator's first UDP port).
+    place, see :mod:`fcswarm.launcher.hwlaunch`; ``cfemu_port``: the emulator's first UDP port, default a
+    free one).
+    """
+
+    clock: str = "lockstep"
+    profile: str = "mesh"
+    sign: bool | None = None
+    key_file: str | None = None
+    faults: str | None = None
+    netns: bool = False
+    access: bool = True
+    secrets_dir: str | None = None
+    tls: bool = False
+    bodies: str = "sim"
+    cfemu_port: int | None = None
+
+
+def launch(s: Scenario, out: str | None, options: LaunchOptions | None = None) -> tuple[int, Path]:
+    """Run the scenario as separate processes, as ``options`` say (:class:`LaunchOptions`; default a
+    lockstep mesh run); returns (exit code, run folder).
 
     Ctrl-C, SIGTERM and SIGHUP stop the run alike: every child is stopped, the run folder is written
     with ``"interrupted": true`` and the exit code is 130, whatever the signal (it says what became of
@@ -84,29 +101,10 @@ def launch(
     short. SIGKILL cannot be handled: the children, tied to the launcher (:mod:`fcswarm.runtime.lifetime`),
     stop by themselves, and ``fcswarm collect`` writes the folder.
     """
-    analyse(s)
-    check_distributable(s)
-    if tls and not (profile == "router" and access):
-        raise FcswarmError("--tls needs the router profile with access control")
-    s = s.with_controller(acceleration_feedback="delayed")  # what separate processes can do (Remark 2)
-    s, emulator_port = hwlaunch.prepare(s, bodies, clock, cfemu_port)
-    fault_list = load_faults(faults, s) if faults else ()
-    served = worlds(s, bodies)  # the body servers, as make_plan names them
-    if any(f.process == WORLD for f in fault_list) and WORLD not in served:
-        raise FcswarmError(
-            f"--faults: process 'world': this run's bodies are served by {', '.join(served)}, "
-            "one bridge per Crazyradio; a fault cannot name one of them"
-        )
+    o = options or LaunchOptions()
+    clock, profile, faults, netns, tls, bodies = o.clock, o.profile, o.faults, o.netns, o.tls, o.bodies
+    s, emulator_port, fault_list, served, cuts = _prepare(s, o)
     injected: dict[str, dict[str, Any]] = {}
-    if fault_list and clock != "wall":
-        raise FcswarmError("--faults needs --clock wall: in lockstep a lost sample would stop the tick")
-    cuts = [f for f in fault_list if f.kind == "cut"]
-    if cuts and not netns:
-        raise FcswarmError("--faults: a 'cut' fault cuts a real link and needs --netns")
-    if netns and profile != "mesh":
-        raise FcswarmError("--netns needs the mesh profile (each process its own namespace and address)")
-    if netns and (why := available()) is not None:
-        raise FcswarmError(f"--netns: {why}")
     folder = new_folder(out, f"{s.name}-launch")
     fault_path = None
     if faults:
@@ -120,17 +118,10 @@ def launch(
     spaces = Namespaces(plan.processes, LAUNCHER) if netns else None
     if spaces is not None:
         plan = dataclasses.replace(plan, hosts=spaces.hosts)
-    secret, key_path = None, None
-    if secrets_dir and not key_file and (Path(secrets_dir) / "swarm.key").is_file():
-        key_file = str(Path(secrets_dir) / "swarm.key")  # a deployment folder's key (fcswarm keys)
-    if sign if sign is not None else profile == "router":
-        secret = load_key(key_file) or new_key()
-        (folder / "secrets").mkdir(mode=0o700)
-        key_path = folder / "secrets" / "swarm.key"
-        write_key(key_path, secret)
-    router = profile == "router" and access
-    creds_dir = _credentials(plan.processes, folder, secrets_dir, tls) if router else None
-    signer, operator_pub = _operator(folder, secrets_dir)
+    secret, key_path = _swarm_key(folder, o)
+    router = profile == "router" and o.access
+    creds_dir = _credentials(plan.processes, folder, o.secrets_dir, tls) if router else None
+    signer, operator_pub = _operator(folder, o.secrets_dir)
     (folder / "logs").mkdir()
     write_plan(folder, plan, swarm, clock)
     usage = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -305,6 +296,52 @@ def launch(
     killed = {n for n, e in injected.items() if e["kind"] == "kill" and "restarted_t" not in e}
     code = collect(s, folder, plan.processes, swarm, codes, interrupted, extra, ignore=killed, served=served)
     return code, folder
+
+
+def _prepare(
+    s: Scenario, o: LaunchOptions
+) -> tuple[Scenario, int | None, tuple[Fault, ...], dict[str, tuple[str, ...]], list[Fault]]:
+    """Check the scenario and ``o`` before anything is written, and prepare the run's scenario: returns
+    it (delayed acceleration feedback; the bodies of ``o.bodies``), the emulator's first UDP port (or
+    None), the faults to inject, the body servers (as ``make_plan`` names them) and the ``cut`` faults."""
+    analyse(s)
+    check_distributable(s)
+    if o.tls and not (o.profile == "router" and o.access):
+        raise FcswarmError("--tls needs the router profile with access control")
+    s = s.with_controller(acceleration_feedback="delayed")  # what separate processes can do (Remark 2)
+    s, emulator_port = hwlaunch.prepare(s, o.bodies, o.clock, o.cfemu_port)
+    fault_list = load_faults(o.faults, s) if o.faults else ()
+    served = worlds(s, o.bodies)  # the body servers, as make_plan names them
+    if any(f.process == WORLD for f in fault_list) and WORLD not in served:
+        raise FcswarmError(
+            f"--faults: process 'world': this run's bodies are served by {', '.join(served)}, "
+            "one bridge per Crazyradio; a fault cannot name one of them"
+        )
+    if fault_list and o.clock != "wall":
+        raise FcswarmError("--faults needs --clock wall: in lockstep a lost sample would stop the tick")
+    cuts = [f for f in fault_list if f.kind == "cut"]
+    if cuts and not o.netns:
+        raise FcswarmError("--faults: a 'cut' fault cuts a real link and needs --netns")
+    if o.netns and o.profile != "mesh":
+        raise FcswarmError("--netns needs the mesh profile (each process its own namespace and address)")
+    if o.netns and (why := available()) is not None:
+        raise FcswarmError(f"--netns: {why}")
+    return s, emulator_port, fault_list, served, cuts
+
+
+def _swarm_key(folder: Path, o: LaunchOptions) -> tuple[bytes | None, Path | None]:
+    """The run's swarm key and where the processes read it (``secrets/swarm.key``), if it signs
+    (:class:`LaunchOptions` ``sign``); else (None, None)."""
+    key_file = o.key_file
+    if o.secrets_dir and not key_file and (Path(o.secrets_dir) / "swarm.key").is_file():
+        key_file = str(Path(o.secrets_dir) / "swarm.key")  # a deployment folder's key (fcswarm keys)
+    if not (o.sign if o.sign is not None else o.profile == "router"):
+        return None, None
+    secret = load_key(key_file) or new_key()
+    (folder / "secrets").mkdir(mode=0o700)
+    key_path = folder / "secrets" / "swarm.key"
+    write_key(key_path, secret)
+    return secret, key_path
 
 
 def collect(

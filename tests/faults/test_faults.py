@@ -9,7 +9,7 @@ import pytest
 
 from fcswarm.config.scenario import load
 from fcswarm.errors import ScenarioError
-from fcswarm.launcher.launch import launch
+from fcswarm.launcher.launch import LaunchOptions, launch
 from fcswarm.runtime.faults import Fault, Injector, load_faults
 from fcswarm.runtime.node import read_records
 
@@ -124,7 +124,7 @@ def test_dropped_edges_and_loss_degrade_and_the_errors_reconverge(tmp_path):
     s = load(
         "paper-sim", ["run.duration=20", "controller.T=5", "controller.law=prescribed", "bodies.dt=0.02"]
     )
-    code, folder = launch(s, str(tmp_path / "run"), clock="wall", faults=str(faults))
+    code, folder = launch(s, str(tmp_path / "run"), LaunchOptions(clock="wall", faults=str(faults)))
     assert code == 0
     m = json.loads((folder / "metrics.json").read_text())
     links = json.loads((folder / "links.json").read_text())["processes"]
@@ -156,7 +156,7 @@ def test_a_killed_agent_is_seen_gone_at_once_and_the_run_keeps_its_records(tmp_p
     s = load(
         "paper-sim", ["run.duration=6", "controller.T=2.5", "controller.law=prescribed", "bodies.dt=0.02"]
     )
-    code, folder = launch(s, str(tmp_path / "run"), clock="wall", faults=str(faults))
+    code, folder = launch(s, str(tmp_path / "run"), LaunchOptions(clock="wall", faults=str(faults)))
     assert code == 0  # the kill was intended; the rest of the swarm finished
     (event,) = json.loads((folder / "faults.json").read_text())
     assert event["kind"] == "kill" and event["process"] == "agent-F3" and event["t"] >= 3.0

@@ -27,7 +27,7 @@ import pytest
 from agent.protocol import SwarmOperator, scaled_offsets
 from fcswarm.config.scenario import load
 from fcswarm.graph.topology import Topology
-from fcswarm.launcher.launch import launch
+from fcswarm.launcher.launch import LaunchOptions, launch
 from fcswarm.results.metrics import contacts
 from fcswarm.runtime.node import read_records
 
@@ -97,7 +97,9 @@ def _run(row: Row, tmp_path: Path) -> Outcome:
     path.write_text(row.faults)
     base = PAPER if row.scenario == "paper-sim" else EXP1
     s = load(row.scenario, [*base, *row.overrides])
-    code, folder = launch(s, str(tmp_path / "run"), clock="wall", faults=str(path) if row.faults else None)
+    code, folder = launch(
+        s, str(tmp_path / "run"), LaunchOptions(clock="wall", faults=str(path) if row.faults else None)
+    )
     dt = s.bodies.dt
     modes, tables = {}, {}
     for a in s.agents:

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from fcswarm.config.scenario import load
-from fcswarm.launcher.launch import launch
+from fcswarm.launcher.launch import LaunchOptions, launch
 from fcswarm.launcher.netns import available
 from fcswarm.runtime.node import read_records
 
@@ -37,7 +37,9 @@ def test_cutting_the_real_link_between_two_namespaces_degrades_exactly_its_ends(
     s = load(
         "paper-sim", ["run.duration=14", "controller.T=2.5", "controller.law=prescribed", "bodies.dt=0.02"]
     )
-    code, folder = launch(s, str(tmp_path / "run"), clock="wall", faults=str(faults), netns=True)
+    code, folder = launch(
+        s, str(tmp_path / "run"), LaunchOptions(clock="wall", faults=str(faults), netns=True)
+    )
     assert code == 0
     plan = json.loads((folder / "plan.json").read_text())
     hosts = {e.split("/")[1].rsplit(":", 1)[0] for e in plan["endpoints"].values()}

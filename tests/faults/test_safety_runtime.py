@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from fcswarm.config.scenario import load
-from fcswarm.launcher.launch import launch
+from fcswarm.launcher.launch import LaunchOptions, launch
 from fcswarm.protocol.wire import new_key, write_key
 from fcswarm.runtime.node import read_records
 
@@ -31,7 +31,7 @@ def test_status_shows_live_links_and_only_a_correctly_signed_estop_stops_every_p
     result: dict[str, object] = {}
 
     def run() -> None:
-        result["code"], result["folder"] = launch(s, str(out), clock="wall", sign=True)
+        result["code"], result["folder"] = launch(s, str(out), LaunchOptions(clock="wall", sign=True))
 
     thread = threading.Thread(target=run)
     thread.start()
@@ -75,7 +75,7 @@ def test_a_lost_body_is_noticed_and_the_agents_stop_commanding(tmp_path):
     faults = tmp_path / "faults.toml"
     faults.write_text('[[faults]]\nkind = "kill"\nprocess = "world"\nstart = 3.0\n')
     s = load("paper-sim", ["run.duration=8", *SHORT])
-    _, folder = launch(s, str(tmp_path / "run"), clock="wall", faults=str(faults))
+    _, folder = launch(s, str(tmp_path / "run"), LaunchOptions(clock="wall", faults=str(faults)))
     world = [r for r in _records(folder, "world") if "k" in r]
     assert world and world[-1]["k"] >= round(3.0 / 0.02) - 50  # kept up to its last flush (every 50)
     assert (folder / "metrics.json").exists() and (folder / "trajectory.npz").exists()

@@ -403,14 +403,16 @@ def test_keys_refuses_bad_input_in_one_line(tmp_path, fcswarm):
 def test_a_router_run_with_acl_and_credentials_equals_the_reference(tmp_path, deployment, tls):
     """The ACL blocks no legitimate traffic: the run is the reference run tick for tick, and every
     process heard what the graph gives it."""
-    from fcswarm.launcher.launch import launch
+    from fcswarm.launcher.launch import LaunchOptions, launch
     from fcswarm.results.trajectory import Trajectory
     from simworld.reference import ReferenceRunner
 
     s = load(SCENARIO, ["run.duration=3"])
     t0 = time.monotonic()
     code, folder = launch(
-        s, str(tmp_path / "run"), profile="router", tls=tls, secrets_dir=str(deployment) if tls else None
+        s,
+        str(tmp_path / "run"),
+        LaunchOptions(profile="router", tls=tls, secrets_dir=str(deployment) if tls else None),
     )
     wall = time.monotonic() - t0
     m = json.loads((folder / "metrics.json").read_text())
@@ -588,13 +590,15 @@ def test_only_the_operator_can_stop_a_router_run_under_the_acl(tmp_path, fcswarm
     status shows every agent's table, and an estop sent with an agent's credentials is dropped by the
     router (the swarm keeps flying) while the operator's stops every process."""
 
-    from fcswarm.launcher.launch import launch
+    from fcswarm.launcher.launch import LaunchOptions, launch
 
     out = tmp_path / "run"
     result: dict[str, object] = {}
     run = threading.Thread(
         target=lambda: result.update(
-            code_folder=launch(load(SCENARIO, ["run.duration=60"]), str(out), profile="router", clock="wall")
+            code_folder=launch(
+                load(SCENARIO, ["run.duration=60"]), str(out), LaunchOptions(profile="router", clock="wall")
+            )
         )
     )
     run.start()

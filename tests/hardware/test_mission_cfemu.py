@@ -42,13 +42,13 @@ def test_experiment1_with_emulated_crazyflies_completes_the_mission(tmp_path):
     """The same mission, clearances and hull as simworld's (docs/crazyflie.md §3.4). It was flaky (1 contact in
     about half the runs, a vertical oscillation of the whole team) while the bridge published the
     estimator's acceleration; it publishes the reference's (``Hardware.acceleration``)."""
-    from fcswarm.launcher.launch import launch
+    from fcswarm.launcher.launch import LaunchOptions, launch
 
     # This runs on a shared 2-core box where other runs stall whole processes for over a second (all six
     # links "lost" at once): give the watchdogs room; their own behaviour is tested in test_bridge.py.
     tolerant = ["hardware.lost_after=4.0", "hardware.agent_land_after=5.0"]
     s = load("experiment1", tolerant)
-    code, folder = launch(s, str(tmp_path / "cfemu"), clock="wall", bodies="cfemu")
+    code, folder = launch(s, str(tmp_path / "cfemu"), LaunchOptions(clock="wall", bodies="cfemu"))
     m = json.loads((folder / "metrics.json").read_text())
     assert code == 0, (m["modes"], (folder / "logs" / "world.log").read_text()[-2000:])
     assert m["goal_reached"] and m["collisions"] == 0

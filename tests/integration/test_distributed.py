@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from fcswarm.config.scenario import VIRTUAL_LEADER, load
-from fcswarm.launcher.launch import launch
+from fcswarm.launcher.launch import LaunchOptions, launch
 from fcswarm.protocol.keys import AGENT, Keys
 from fcswarm.results.trajectory import Trajectory
 from simworld.reference import ReferenceRunner
@@ -189,7 +189,9 @@ def test_spawn_script_starts_the_same_processes_and_collects_the_run(tmp_path):
 
 
 def test_router_profile_gives_the_same_run_with_one_link_each(tmp_path):
-    code, folder = launch(load("paper-sim", ["run.duration=1"]), str(tmp_path / "router"), profile="router")
+    code, folder = launch(
+        load("paper-sim", ["run.duration=1"]), str(tmp_path / "router"), LaunchOptions(profile="router")
+    )
     assert code == 0
     links = json.loads((folder / "links.json").read_text())["processes"]
     assert set(links) == {"world", "planner", *(f"agent-{a.name}" for a in load("paper-sim").agents)}
@@ -277,7 +279,9 @@ def test_rogue_frames_are_rejected_by_signature_and_never_change_a_command(tmp_p
             zip(
                 ("code", "folder"),
                 launch(
-                    load("paper-sim", ["run.duration=4"]), str(out), profile=profile, sign=True, access=False
+                    load("paper-sim", ["run.duration=4"]),
+                    str(out),
+                    LaunchOptions(profile=profile, sign=True, access=False),
                 ),
                 strict=True,
             )
