@@ -34,8 +34,10 @@ def test_a_cut_needs_namespaces(tmp_path, fcswarm):
 def test_cutting_the_real_link_between_two_namespaces_degrades_exactly_its_ends(tmp_path):
     faults = tmp_path / "faults.toml"
     faults.write_text('[[faults]]\nkind = "cut"\nsrc = "L1"\ndst = "L2"\nstart = 4.0\nend = 8.0\n')
+    # 25 Hz, as the fault matrix runs paper-sim: its 18 processes at 50 Hz need about all of a 2-core
+    # machine, and a row must not fail because the machine is busy (docs/runtime.md §5.3)
     s = load(
-        "paper-sim", ["run.duration=14", "controller.T=2.5", "controller.law=prescribed", "bodies.dt=0.02"]
+        "paper-sim", ["run.duration=14", "controller.T=2.5", "controller.law=prescribed", "bodies.dt=0.04"]
     )
     code, folder = launch(
         s, str(tmp_path / "run"), LaunchOptions(clock="wall", faults=str(faults), netns=True)
@@ -49,7 +51,7 @@ def test_cutting_the_real_link_between_two_namespaces_degrades_exactly_its_ends(
 
     def modes(name):
         records = read_records(folder / "records" / f"agent-{name}.msgpack")
-        return [(r["k"] * 0.02, r["mode"]) for r in records if "k" in r], [
+        return [(r["k"] * s.bodies.dt, r["mode"]) for r in records if "k" in r], [
             r["health"] for r in records if "health" in r
         ]
 
@@ -68,6 +70,6 @@ def test_cutting_the_real_link_between_two_namespaces_degrades_exactly_its_ends(
         timeline, _ = modes(name)
         assert {m for _, m in timeline} == {"normal"}, name
     xi = np.load(folder / "trajectory.npz")["xi"]
-    assert np.linalg.norm(xi[-50:], axis=2).max() < 0.05
+    assert np.linalg.norm(xi[-25:], axis=2).max() < 0.05  # the last second
     left = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
     assert "fcs" not in left  # every namespace made for the run is gone
