@@ -45,6 +45,11 @@ PAPER = ["run.duration=16", "controller.T=2.5", "controller.law=prescribed", "bo
 """paper-sim's 18 processes at 25 Hz: at 50 Hz they need about all of a 2-core machine (docs/runtime.md §5.3),
 and a row must not fail because the machine is busy."""
 MATRIX: list[str] = []
+MAX_MISSED = 0.3
+"""A run whose world missed more than this fraction of its ticks did not keep its clock: the host was too
+busy (CPU taken by other guests shows as steal time), and the row says nothing about the fault. Such a
+row is skipped with the fraction it measured, never passed. Runs on this 2-core machine that kept their
+clock missed 2-28 % of their ticks; runs beside other work or on a host with 10-20 % steal, 33-75 %."""
 """The rows printed so far (the terminal summary of tests/conftest.py shows them)."""
 
 
@@ -356,6 +361,14 @@ def _outcome(i: int, tmp_path_factory: pytest.TempPathFactory) -> Outcome:
 def test_fault_matrix_row(i, tmp_path_factory):
     row = ROWS[i]
     o = _outcome(i, tmp_path_factory)
+    missed = o.metrics["distributed"]["missed_tick_fraction"] or 0.0
+    if missed > MAX_MISSED:
+        line = (
+            f"MATRIX | {row.scenario} | {row.label} | - | - | - | - | skipped: {missed:.0%} of ticks missed"
+        )
+        print(line)
+        MATRIX.append(line)
+        pytest.skip(f"the host did not keep the wall clock: {missed:.0%} of the world's ticks missed")
     detection = "-"
     after = row.recovered_from or o.t[-1] - 2.0
     try:

@@ -42,6 +42,9 @@ def test_cutting_the_real_link_between_two_namespaces_degrades_exactly_its_ends(
     code, folder = launch(
         s, str(tmp_path / "run"), LaunchOptions(clock="wall", faults=str(faults), netns=True)
     )
+    missed = json.loads((folder / "metrics.json").read_text())["distributed"]["missed_tick_fraction"] or 0.0
+    if missed > 0.3:  # the host did not keep the clock (tests/faults/test_matrix.py, MAX_MISSED)
+        pytest.skip(f"the host did not keep the wall clock: {missed:.0%} of the world's ticks missed")
     assert code == 0
     plan = json.loads((folder / "plan.json").read_text())
     hosts = {e.split("/")[1].rsplit(":", 1)[0] for e in plan["endpoints"].values()}
