@@ -220,12 +220,7 @@ def launch(s: Scenario, out: str | None, options: LaunchOptions | None = None) -
             spawn(ROUTER)
         session = bus.open_session(conf)
     except BaseException:
-        try:
-            _stop_all(children)
-            if spaces is not None:
-                spaces.close()
-        finally:
-            restore_signals()
+        _teardown(children, spaces, restore_signals)
         raise
     with session:
         try:
@@ -269,12 +264,7 @@ def launch(s: Scenario, out: str | None, options: LaunchOptions | None = None) -
         finally:
             with contextlib.suppress(OSError):
                 bar.close()
-            try:
-                _stop_all(children)
-                if spaces is not None:
-                    spaces.close()
-            finally:
-                restore_signals()
+            _teardown(children, spaces, restore_signals)
     codes = {n: c.returncode for n, c in children.items() if n not in (ROUTER, hwlaunch.CFEMU)}
     if fault_list:
         write_json(
@@ -638,6 +628,17 @@ def _wait_all(children: dict[str, subprocess.Popen[bytes]], grace: float) -> Non
     for c in children.values():
         with contextlib.suppress(subprocess.TimeoutExpired):
             c.wait(max(0.1, deadline - time.monotonic()))
+
+
+def _teardown(children: dict[str, subprocess.Popen[bytes]], spaces: Namespaces | None, restore: Any) -> None:
+    """Stop every child, remove the run's network namespaces, then give the signals back (``restore``,
+    from :func:`fcswarm.runtime.lifetime.interrupt_on_signals`) whatever happened on the way."""
+    try:
+        _stop_all(children)
+        if spaces is not None:
+            spaces.close()
+    finally:
+        restore()
 
 
 def _stop_all(children: dict[str, subprocess.Popen[bytes]]) -> None:
