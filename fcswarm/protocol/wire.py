@@ -374,13 +374,15 @@ _EXPECTED = {
 
 class _Verifying(mav.MAVLink):  # type: ignore[misc]
     """pymavlink's link with the signature checked before the stream timestamp is stored, against the
-    secret and link id of the key the frame arrived on (:attr:`key`, set before each frame)."""
+    secret and link id of the key the frame arrived on (:attr:`key` and :attr:`link`, set before each
+    frame)."""
 
     reject: str | None = None
     key: str = ""
+    link: int = 0
 
     def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
-        if msgbuf[-13] != link_id(self.key):
+        if msgbuf[-13] != self.link:
             self.reject = "wrong key"  # signed for another key's stream
             return False
         secret = self.signing.secret_key
@@ -415,7 +417,8 @@ class Decoder:
     lost: Counter[str] = field(default_factory=Counter)
     _last_seq: dict[str, int] = field(default_factory=dict)
     _sender: dict[str, int] = field(default_factory=dict)
-    _secrets: dict[str, bytes] = field(default_factory=dict)
+    _streams: dict[str, tuple[bytes, int]] = field(default_factory=dict)
+    """Per receiving key: its stream's secret and link id, derived once."""
     _mav: Any = None
 
     def __post_init__(self) -> None:
@@ -432,10 +435,10 @@ class Decoder:
             return None
         self._mav.reject = None
         if self.secret is not None:
-            secret = self._secrets.get(key)
-            if secret is None:
-                secret = self._secrets[key] = stream_secret(self.secret, key)
-            self._mav.signing.secret_key = secret
+            stream = self._streams.get(key)
+            if stream is None:
+                stream = self._streams[key] = (stream_secret(self.secret, key), link_id(key))
+            self._mav.signing.secret_key, self._mav.link = stream
             self._mav.key = key
         try:
             msg = self._mav.decode(bytearray(frame))
