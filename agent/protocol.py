@@ -28,6 +28,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from fcswarm.graph.topology import Topology
+from fcswarm.protocol.limits import saturate
 
 
 def local_errors(
@@ -83,10 +84,7 @@ def limit_command(u: np.ndarray, v: np.ndarray, dt: float, u_max: float, v_max: 
     """
 
     def bounded(u: np.ndarray) -> np.ndarray:
-        if not np.isfinite(u_max):
-            return u
-        norm = np.linalg.norm(u, axis=-1, keepdims=True)
-        return u * np.minimum(1.0, u_max / np.maximum(norm, 1e-300))  # type: ignore[no-any-return]
+        return saturate(u, u_max) if np.isfinite(u_max) else u
 
     u = bounded(np.asarray(u, float))
     if np.isfinite(v_max):

@@ -18,10 +18,10 @@ WIRE_SLACK = 1e-6
 
 
 def saturate(u: Any, limit: float) -> np.ndarray:
-    """u scaled down to ‖u‖ ≤ limit, direction kept (one 3-vector)."""
+    """u scaled down to ‖u‖ ≤ limit, direction kept: one command (3,) or many (N, 3), row by row."""
     u = np.asarray(u, float)
-    norm = float(np.linalg.norm(u))
-    return u * (limit / norm) if norm > limit else u  # type: ignore[no-any-return]
+    norm = np.linalg.norm(u, axis=-1, keepdims=True)
+    return u * np.minimum(1.0, limit / np.maximum(norm, 1e-300))  # type: ignore[no-any-return]
 
 
 def accepted(u: Any, u_max: float) -> np.ndarray:
