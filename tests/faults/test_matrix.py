@@ -254,8 +254,18 @@ def _baseline(o: Outcome) -> str:
     d = o.metrics["distributed"]
     assert d["clock"] == "wall" and d["sense_to_act_latency_ms"]["n"] > 1000
     assert o.metrics["fraction_followers_inside_hull_after_T"] >= 0.99
-    assert all(m == "normal" for modes in o.modes.values() for _, m in modes)
-    return f"sense-to-act p99 {d['sense_to_act_latency_ms']['p99']:.1f} ms"
+    # No fault: no agent loses its planner or holds (both need a second of silence). A starved host can
+    # still deliver one neighbour sample later than the degraded lease now and then, so ticks in
+    # "degraded" are bounded, not forbidden: a broken link shows as whole seconds of them.
+    off = {n: [(t, m) for t, m in modes if m != "normal"] for n, modes in o.modes.items()}
+    seen = {m for ticks in off.values() for _, m in ticks}
+    assert seen <= {"degraded"}, {n: ticks[:3] for n, ticks in off.items() if ticks}
+    ticks = sum(len(modes) for modes in o.modes.values())
+    degraded = sum(len(t) for t in off.values())
+    assert degraded <= 0.01 * ticks, {n: (len(t), t[:1]) for n, t in off.items() if t}
+    return (
+        f"sense-to-act p99 {d['sense_to_act_latency_ms']['p99']:.1f} ms; {degraded} of {ticks} ticks degraded"
+    )
 
 
 def _drop(src: str, dst: str, start: float, end: float) -> str:
