@@ -21,14 +21,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from fcswarm.graph.topology import Topology
 from fcswarm.protocol.limits import saturate
+
+if TYPE_CHECKING:  # the whole-swarm operator loads scipy when it is built; an agent process never does
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
 
 
 def local_errors(
@@ -131,6 +133,8 @@ class SwarmOperator:
 
     @cached_property
     def _L_leaders(self) -> sp.csr_matrix:
+        import scipy.sparse as sp
+
         keep = sp.diags(np.array(self.topology.is_leader, float))
         return sp.csr_matrix(keep @ self._L)
 
@@ -144,6 +148,9 @@ class SwarmOperator:
 
     @cached_property
     def _lu(self) -> spla.SuperLU:
+        import scipy.sparse as sp
+        import scipy.sparse.linalg as spla
+
         n = self.topology.n
         # L_NN is a non-singular M-matrix (Assumption 1), so diagonal pivots are stable; a symmetric
         # fill-reducing order on its nearly symmetric pattern halves the factor's size.

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import minimize
 
 
 def hull_distance(vertices: np.ndarray, q: np.ndarray) -> float:
@@ -23,6 +22,8 @@ def hull_distance(vertices: np.ndarray, q: np.ndarray) -> float:
     def f(w: np.ndarray) -> tuple[float, np.ndarray]:
         r = Vs.T @ w - qs
         return float(r @ r), 2.0 * Vs @ r
+
+    from scipy.optimize import minimize  # here, not at import: role processes never load scipy
 
     res = minimize(
         f,

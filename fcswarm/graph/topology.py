@@ -19,12 +19,15 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass
 from functools import cached_property
+from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.sparse as sp
 
 from fcswarm.config.scenario import MAX_AGENTS, VIRTUAL_LEADER, Scenario
 from fcswarm.errors import ScenarioError, TopologyError
+
+if TYPE_CHECKING:  # scipy loads where a sparse matrix is built, never in a role process's start-up
+    import scipy.sparse as sp
 
 
 @dataclass(frozen=True, eq=False)
@@ -58,6 +61,8 @@ class Topology:
     @cached_property
     def adjacency(self) -> sp.csr_matrix:
         """A (N × (N+1), sparse): a_ij of edge j → i; column N is the virtual leader."""
+        import scipy.sparse as sp
+
         n = self.n
         if not self.edges:
             return sp.csr_matrix((n, n + 1))
@@ -72,14 +77,19 @@ class Topology:
     @cached_property
     def laplacian(self) -> sp.csr_matrix:
         """The agents' rows of the Laplacian, N × (N+1): diag(γ) − A (V's own row, all zero, omitted)."""
+        import scipy.sparse as sp
+
         n = self.n
         diag = sp.diags(self.in_degree, 0, shape=(n, n + 1))
         return sp.csr_matrix(diag - self.adjacency)
 
     def in_neighbours(self, i: int) -> list[tuple[int, float]]:
         """N_i as (j, a_ij) pairs, j = N for the virtual leader."""
-        row = self.adjacency.getrow(i)
-        return [(int(j), float(w)) for j, w in zip(row.indices, row.data, strict=True)]
+        weight: dict[int, float] = {}
+        for src, dst, w in self.edges:  # the row of A, built without scipy (an agent needs only its own)
+            if dst == i:
+                weight[src] = weight.get(src, 0.0) + w
+        return sorted(weight.items())
 
     @cached_property
     def leader_index(self) -> np.ndarray:

@@ -13,7 +13,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 TEXT = (".py", ".toml", ".md", ".sh", ".yml", ".yaml", ".json5", ".xml", ".txt", "Dockerfile", "run")
-SKIP = {"fcswarm/protocol/dialect/fcswarm_v20.py"}  # generated from common.xml and the dialect by mavgen
+SKIP = {"fcswarm/protocol/dialect/fcswarm_v20.py"}  # generated from the dialect XML by mavgen
 OUTSIDE = re.compile(r"research/\w+\.md|\bDESIGN\s*(?:§|\.md)|\bshared/(?:paper|research)|\.\./shared\b")
 PATH = re.compile(
     r"(?<![\w/.-])((?:docs|deploy|fcswarm|agent|planner|simworld|hwbridge|tests|\.ci)/[\w./-]*"

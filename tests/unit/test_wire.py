@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fcswarm.protocol.dialect import MODULE, generate
+from fcswarm.protocol.dialect import MODULE, SUBSET, generate
 from fcswarm.protocol.dialect import fcswarm_v20 as mav
 from fcswarm.protocol.keys import Keys
 from fcswarm.protocol.wire import (
@@ -172,8 +172,9 @@ def test_decoder_survives_arbitrary_bytes(data, kind):
 
 
 def test_committed_dialect_module_is_what_mavgen_generates(tmp_path):
-    out = tmp_path / "fcswarm_v20.py"
-    generate(out)
+    out, subset = tmp_path / "fcswarm_v20.py", tmp_path / SUBSET.name
+    generate(out, subset)
+    assert subset.read_bytes() == SUBSET.read_bytes(), "run 'python -m fcswarm.protocol.dialect' and commit"
     assert out.read_bytes() == MODULE.read_bytes(), (
         "run 'python -m fcswarm.protocol.dialect' and commit the result"
     )
@@ -434,3 +435,23 @@ def test_an_oversized_frame_is_refused_before_decoding():
     assert dec.decode("k", "agent_state", frame + bytes(MAX_FRAME)) is None
     assert dec.dropped == {"oversized": 1}
     assert dec.decode("k", "agent_state", frame) is not None
+
+
+def test_common_messages_keep_common_xml_ids_and_crc_extras():
+    """The subset copies common.xml's definitions: a message's id, CRC extra and field layout are those of
+    pymavlink's own common module, so QGroundControl, MAVProxy and mavlogdump read fcswarm's frames."""
+    from pymavlink.dialects.v20 import common
+
+    from fcswarm.protocol.dialect import COMMON
+
+    for name in COMMON:
+        ours = mav.mavlink_map[getattr(mav, f"MAVLINK_MSG_ID_{name}")]
+        theirs = common.mavlink_map[getattr(common, f"MAVLINK_MSG_ID_{name}")]
+        assert ours.msgname == theirs.msgname == name
+        assert (ours.crc_extra, ours.fieldnames, ours.fieldtypes) == (
+            theirs.crc_extra,
+            theirs.fieldnames,
+            theirs.fieldtypes,
+        ), name
+    for name in ("MAV_CMD_NAV_LAND", "MAV_CMD_DO_FLIGHTTERMINATION", "MAV_COMP_ID_ONBOARD_COMPUTER"):
+        assert getattr(mav, name) == getattr(common, name)

@@ -1,4 +1,4 @@
-"""``python -m fcswarm.protocol.dialect``: regenerate ``fcswarm_v20.py`` from ``fcswarm.xml``."""
+"""``python -m fcswarm.protocol.dialect``: regenerate ``common_subset.xml`` and ``fcswarm_v20.py``."""
 
 from fcswarm.protocol.dialect import MODULE, generate
 

@@ -3,7 +3,7 @@
      Ids 61400-61409 lie in the unallocated private range 60100-65535 (docs/wire.md §3.2).
      All positions, velocities and accelerations are in the local NED frame (converted at the codec). -->
 <mavlink>
-  <include>common.xml</include>
+  <include>common_subset.xml</include>
   <version>3</version>
   <dialect>61</dialect>
   <enums>
