@@ -20,6 +20,9 @@ setup() {
         echo "dev.sh: installing fcswarm with its test and hardware extras into $venv" >&2
         "$venv/bin/python" -m pip install --quiet --upgrade pip
         "$venv/bin/python" -m pip install --quiet -e ".[test,hw]"
+        # MAVProxy for the ground-station test (tests/integration/test_gcs.py), without the map and video
+        # libraries it pulls in (opencv, vtk: hundreds of MB) that a headless MAVProxy never loads
+        "$venv/bin/python" -m pip install --quiet --no-deps "MAVProxy==1.8.75" "pyserial==3.5"
         touch "$venv/.fcswarm-installed"
     fi
 }

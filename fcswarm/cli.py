@@ -737,6 +737,52 @@ def _estop(args: argparse.Namespace) -> int:
     )
 
 
+def _add_gcs(sub: _Subparsers, name: str) -> None:
+    p = sub.add_parser(
+        name,
+        help="show a running swarm to a MAVLink ground station (QGroundControl, MAVProxy) over UDP",
+        description="Forward every agent of a running swarm to a ground station as a MAVLink vehicle: its "
+        "own system id, component MAV_COMP_ID_AUTOPILOT1, HEARTBEAT, LOCAL_POSITION_NED and "
+        "GLOBAL_POSITION_INT about --origin, GPS_GLOBAL_ORIGIN and HOME_POSITION. A COMMAND_LONG NAV_LAND or "
+        "DO_FLIGHTTERMINATION signed with the ground-station key (its passphrase is written to the run's "
+        "secrets/gcs.passphrase; MAVProxy: 'signing key PASSPHRASE') stops the whole swarm; unsigned "
+        "commands are ignored. Runs until the swarm has gone or Ctrl-C (docs/gcs.md).",
+    )
+    _monitor_options(p)
+    p.add_argument(
+        "--mavlink",
+        default="udpout:127.0.0.1:14550",
+        metavar="KIND:HOST:PORT",
+        help="udpout:HOST:PORT sends to a listening ground station (default udpout:127.0.0.1:14550, "
+        "where QGroundControl and MAVProxy listen); udpin:HOST:PORT listens for one",
+    )
+    p.add_argument(
+        "--origin",
+        metavar="LAT,LON,ALT",
+        help="geodetic position of the local origin [deg, deg, m AMSL] (default 47.397742,8.545594,488)",
+    )
+    p.add_argument("--rate", type=float, default=10.0, help="position messages per agent per second")
+    _key_file_option(p, "$FCSWARM_SWARM_KEY, else the run folder's")
+    p.add_argument("--duration", type=float, help="stop forwarding after this long [s] (default: never)")
+
+
+def _gcs(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from fcswarm.launcher.gcs import gcs
+
+    return gcs(
+        Path(args.run_dir),
+        args.mavlink,
+        args.origin,
+        args.rate,
+        args.connect,
+        args.key_file,
+        args.credentials,
+        args.duration,
+    )
+
+
 def _add_collect(sub: _Subparsers, name: str) -> None:
     p = sub.add_parser(
         name,
@@ -1030,6 +1076,7 @@ _COMMANDS: tuple[tuple[str, _AddParser, _Handler], ...] = (
     ("hwbridge", _add_process, _process),
     ("status", _add_status, _status),
     ("estop", _add_estop, _estop),
+    ("gcs", _add_gcs, _gcs),
     ("cfemu", _add_cfemu, _cfemu),
     ("compose", _add_compose, _compose),
     ("keys", _add_keys, _keys),

@@ -146,24 +146,30 @@ def estop(
     if secret is None and (folder / "secrets" / "swarm.key").exists():
         secret = load_key(str(folder / "secrets" / "swarm.key"))
     with Watch(folder, endpoints, login) as w:
-        expected = set(w.plan["processes"]) - {LAUNCHER, ROUTER}
-        w.wait(lambda: expected <= w.alive, 3.0)  # the tokens of every linked process
-        with w.cond:
-            before = w.alive & expected
-        if not before:
-            raise FcswarmError(f"no process of swarm {w.plan['swarm']!r} is alive")
-        encoder = Encoder(LAUNCHER_SYSID, secret)
-        sent = time.monotonic()
-        deadline = sent + timeout
-        while time.monotonic() < deadline:  # repeat until every process has gone (a frame may be lost)
-            w.session.put(w.keys.estop, encoder.estop(w.keys.estop, 0.0, reason))
-            if w.wait(lambda: not (w.alive & before), 0.2):
-                break
-        with w.cond:
-            left = sorted(w.alive & before)
+        code, message = stop_swarm(w, secret, reason, timeout)
+    print(message, file=out)
+    return code
+
+
+def stop_swarm(w: Watch, secret: bytes | None, reason: str, timeout: float) -> tuple[int, str]:
+    """Publish the emergency stop on ``w``'s session until every process of its swarm has gone (at most
+    ``timeout`` s). (0 and what stopped, or 1 and who is still alive.)"""
+    expected = set(w.plan["processes"]) - {LAUNCHER, ROUTER}
+    w.wait(lambda: expected <= w.alive, 3.0)  # the tokens of every linked process
+    with w.cond:
+        before = w.alive & expected
+    if not before:
+        raise FcswarmError(f"no process of swarm {w.plan['swarm']!r} is alive")
+    encoder = Encoder(LAUNCHER_SYSID, secret)
+    sent = time.monotonic()
+    deadline = sent + timeout
+    while time.monotonic() < deadline:  # repeat until every process has gone (a frame may be lost)
+        w.session.put(w.keys.estop, encoder.estop(w.keys.estop, 0.0, reason))
+        if w.wait(lambda: not (w.alive & before), 0.2):
+            break
+    with w.cond:
+        left = sorted(w.alive & before)
     took = time.monotonic() - sent
     if left:
-        print(f"emergency stop sent; still alive after {timeout:g} s: {', '.join(left)}", file=out)
-        return 1
-    print(f"emergency stop: {len(before)} processes stopped within {took:.2f} s", file=out)
-    return 0
+        return 1, f"emergency stop sent; still alive after {timeout:g} s: {', '.join(left)}"
+    return 0, f"emergency stop: {len(before)} processes stopped within {took:.2f} s"

@@ -108,7 +108,7 @@ MAX_FRAME = 280
 """The longest MAVLink 2 frame [bytes]: 10 header + 255 payload + 2 checksum + 13 signature."""
 
 
-def _now_10us() -> int:
+def signing_time() -> int:
     """MAVLink signing time: units of 10 µs since 2015-01-01."""
     return int((time.time() - _EPOCH_2015) * 1e5)
 
@@ -261,7 +261,7 @@ class Encoder:
                 link.signing.sign_outgoing = True
                 link.signing.link_id = link_id(key)
         if self.secret is not None:
-            link.signing.timestamp = max(link.signing.timestamp, _now_10us())
+            link.signing.timestamp = max(link.signing.timestamp, signing_time())
         frame = bytes(msg.pack(link))
         link.seq = (link.seq + 1) % 256
         return frame
@@ -426,7 +426,7 @@ class Decoder:
         self._mav.robust_parsing = False
         if self.secret is not None:
             self._mav.signing.secret_key = self.secret
-            self._mav.signing.timestamp = _now_10us()
+            self._mav.signing.timestamp = signing_time()
 
     def decode(self, key: str, kind: str, frame: bytes) -> Any:
         """The sample a frame on ``key`` (of payload ``kind``) carries, or ``None`` if it is dropped."""

@@ -15,8 +15,9 @@ process            may publish (put)                       may subscribe to
 ``planner``        ``planner/{reference,scale}``, heartbeat ``agent/<l>/report`` of each leader, ``estop``
 ``world``          ``body/<i>/{state,range,health}``,       ``agent/<i>/cmd`` of every agent, ``estop``
                    ``world/tick``, heartbeat
-``launcher``       ``estop`` (the operator)                 ``world/tick``, ``estop``, every heartbeat and
-                                                            agent health table (``fcswarm status``)
+``launcher``       ``estop`` (the operator)                 ``world/tick``, ``estop``, every heartbeat,
+                                                            agent health table (``fcswarm status``) and
+                                                            agent state (``fcswarm gcs``)
 =================  =========================================================================================
 
 Liveliness: each process declares only its own ``alive/<process>`` token and sees only the tokens of
@@ -140,9 +141,9 @@ def grants(s: Scenario, swarm: str, monitored: bool = True) -> dict[str, Grant]:
             watches=tuple(k.alive(p) for p in [*(AGENT.format(n) for n in names), *others, *monitor]),
         )
     if monitored:
-        out[LAUNCHER] = Grant(  # also 'fcswarm status' and 'fcswarm estop', which log in as the launcher
+        out[LAUNCHER] = Grant(  # also 'fcswarm status', 'estop' and 'gcs', which log in as the launcher
             publishes=(k.estop,),
-            subscribes=(k.tick, k.estop, k.heartbeat("*"), k.agent_health("*")),
+            subscribes=(k.tick, k.estop, k.heartbeat("*"), k.agent_health("*"), k.agent_state("*")),
             tokens=(),
             watches=(k.alive_all,),
         )

@@ -1,0 +1,332 @@
+"""``fcswarm gcs``: a running swarm as a ground station expects to see it (``docs/gcs.md``).
+
+A session on the swarm (the operator's, like ``fcswarm status``) hears every agent's shared state and
+forwards it over UDP with MAVLink's common dialect: each agent a vehicle with its own system id (the
+scenario's ``id``) and component MAV_COMP_ID_AUTOPILOT1, sending HEARTBEAT (1 Hz), LOCAL_POSITION_NED and
+GLOBAL_POSITION_INT (``rate`` Hz), GPS_GLOBAL_ORIGIN and HOME_POSITION (every 5 s). The planner and the
+world are no vehicles and send nothing. Positions become latitude and longitude with the flat-earth
+approximation about ``origin`` (good to millimetres over a lab, to 0.1 % over kilometres).
+
+From the ground station it takes COMMAND_LONG NAV_LAND and DO_FLIGHTTERMINATION, addressed to any agent
+or to system 0, and only when MAVLink 2-signed with the ground-station key derived from the swarm key
+(:func:`gcs_passphrase`): both stop the whole swarm through the emergency stop (bridges land, simulated
+bodies stop) and are acknowledged. Unsigned or wrongly signed frames are counted and ignored; a run
+without a swarm key takes no command at all.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import math
+import os
+import select
+import socket
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+from fcswarm.config.scenario import load
+from fcswarm.errors import FcswarmError
+from fcswarm.launcher.monitor import Watch, stop_swarm
+from fcswarm.protocol.keys import AGENT
+from fcswarm.protocol.wire import Decoder, State, enu_to_ned, load_key, signing_time
+
+EARTH_RADIUS = 6_378_137.0
+"""WGS-84 equatorial radius [m], the flat-earth conversion's scale."""
+DEFAULT_ORIGIN = (47.397742, 8.545594, 488.0)
+"""Latitude [deg], longitude [deg] and altitude [m, AMSL] of the local origin when none is given: the
+default home of PX4's simulator, a place every ground station's map has tiles for."""
+HEARTBEAT_PERIOD = 1.0
+ORIGIN_PERIOD = 5.0
+COMMANDS = ("MAV_CMD_NAV_LAND", "MAV_CMD_DO_FLIGHTTERMINATION")
+"""What a ground station may ask; either stops the whole swarm (the formation has no single-vehicle land)."""
+
+
+def gcs_passphrase(swarm_key: bytes) -> str:
+    """The ground station's signing passphrase: hex HMAC-SHA256(swarm key, "fcswarm-gcs"). Its signing key
+    is SHA-256 of the passphrase (:func:`gcs_key`), MAVProxy's ``signing key PASSPHRASE`` convention."""
+    return hmac.new(swarm_key, b"fcswarm-gcs", hashlib.sha256).hexdigest()
+
+
+def gcs_key(passphrase: str) -> bytes:
+    return hashlib.sha256(passphrase.encode("ascii")).digest()
+
+
+def to_global(p_ned: tuple[float, float, float], origin: tuple[float, float, float]) -> tuple[int, int, int]:
+    """(lat, lon [1e-7 deg], alt [mm AMSL]) of a local NED position about ``origin`` (flat earth)."""
+    lat0, lon0, alt0 = origin
+    north, east, down = p_ned
+    lat = lat0 + math.degrees(north / EARTH_RADIUS)
+    lon = lon0 + math.degrees(east / (EARTH_RADIUS * math.cos(math.radians(lat0))))
+    return round(lat * 1e7), round(lon * 1e7), round((alt0 - down) * 1e3)
+
+
+def parse_endpoint(text: str) -> tuple[str, tuple[str, int]]:
+    """``udpout:HOST:PORT`` (send to a listening ground station, the default kind) or ``udpin:HOST:PORT``
+    (listen; answer whoever sent last), as in pymavlink and MAVProxy."""
+    parts = text.split(":")
+    kind, host, port = ["udpout", *parts] if len(parts) == 2 else [*parts, "", "", ""][:3]
+    if len(parts) not in (2, 3) or kind not in ("udpout", "udpin", "udp"):
+        raise FcswarmError(f"--mavlink {text!r}: expected udpout:HOST:PORT or udpin:HOST:PORT")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise FcswarmError(f"--mavlink {text!r}: expected udpout:HOST:PORT or udpin:HOST:PORT")
+    return ("udpin" if kind in ("udpin", "udp") else "udpout"), (host, int(port))
+
+
+def parse_origin(text: str) -> tuple[float, float, float]:
+    try:
+        lat, lon, alt = (float(x) for x in text.split(","))
+    except ValueError:
+        raise FcswarmError(f"--origin {text!r}: expected LAT,LON,ALT (degrees, degrees, metres)") from None
+    if not (-90 < lat < 90 and -180 <= lon <= 180 and math.isfinite(alt)):
+        raise FcswarmError(f"--origin {text!r}: latitude or longitude out of range")
+    return lat, lon, alt
+
+
+@dataclass
+class Counts:
+    forwarded: int = 0
+    accepted: int = 0
+    refused: dict[str, int] = field(default_factory=dict)
+
+    def refuse(self, why: str) -> None:
+        self.refused[why] = self.refused.get(why, 0) + 1
+
+
+class Forwarder:
+    """One UDP socket to the ground station, one common-dialect encoder per agent."""
+
+    def __init__(
+        self,
+        endpoint: tuple[str, tuple[str, int]],
+        ids: dict[str, int],
+        origin: tuple[float, float, float],
+        key: bytes | None,
+    ) -> None:
+        from pymavlink.dialects.v20 import common  # the ground station's dialect; only this process loads it
+
+        self.mav = common
+        kind, address = endpoint
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        if kind == "udpin":
+            self.sock.bind(address)
+            self.peer: tuple[str, int] | None = None
+        else:
+            self.peer = address
+        self.sock.setblocking(False)
+        self.ids, self.origin, self.key = ids, origin, key
+        self.vehicles: dict[str, Any] = {}
+        for name, sysid in ids.items():
+            m = common.MAVLink(None, srcSystem=sysid, srcComponent=common.MAV_COMP_ID_AUTOPILOT1)
+            if key is not None:
+                m.signing.secret_key, m.signing.sign_outgoing = key, True
+                m.signing.timestamp = signing_time()
+            self.vehicles[name] = m
+        self.parser = common.MAVLink(None)
+        self.parser.robust_parsing = True
+        if key is not None:  # without a callback, pymavlink refuses every frame not signed with the key
+            self.parser.signing.secret_key = key
+            self.parser.signing.timestamp = signing_time()
+        self.counts = Counts()
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def _send(self, name: str, msg: Any) -> None:
+        if self.peer is None:
+            return  # udpin: nobody to answer yet
+        try:
+            self.sock.sendto(msg.pack(self.vehicles[name]), self.peer)
+            self.counts.forwarded += 1
+        except OSError:
+            pass  # nobody listening (ICMP unreachable) or a full buffer: the next period sends again
+
+    def heartbeat(self, name: str, flying: bool) -> None:
+        c = self.mav
+        mode = c.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (c.MAV_MODE_FLAG_SAFETY_ARMED if flying else 0)
+        state = c.MAV_STATE_ACTIVE if flying else c.MAV_STATE_STANDBY
+        self._send(
+            name,
+            c.MAVLink_heartbeat_message(c.MAV_TYPE_QUADROTOR, c.MAV_AUTOPILOT_GENERIC, mode, 0, state, 3),
+        )
+
+    def origin_messages(self, name: str) -> None:
+        c = self.mav
+        lat, lon, alt = to_global((0.0, 0.0, 0.0), self.origin)
+        usec = int(time.time() * 1e6)
+        self._send(name, c.MAVLink_gps_global_origin_message(lat, lon, alt, usec))
+        q = [1.0, 0.0, 0.0, 0.0]
+        self._send(name, c.MAVLink_home_position_message(lat, lon, alt, 0, 0, 0, q, 0, 0, 0, usec))
+
+    def position(self, name: str, s: State) -> None:
+        c = self.mav
+        ms = int(s.t * 1e3) & 0xFFFFFFFF
+        p, v = enu_to_ned(s.p), enu_to_ned(s.v)
+        self._send(name, c.MAVLink_local_position_ned_message(ms, *p, *v))
+        lat, lon, alt = to_global(p, self.origin)
+        cm = [max(-32768, min(32767, round(100 * x))) for x in v]
+        relative = round(-p[2] * 1e3)
+        self._send(name, c.MAVLink_global_position_int_message(ms, lat, lon, alt, relative, *cm, 65535))
+
+    def commands(self) -> list[tuple[str, Any]]:
+        """The commands that arrived: (agent name or "" for all, COMMAND_LONG) of each signed one this
+        forwarder honours; everything else is counted under :attr:`counts`."""
+        out: list[tuple[str, Any]] = []
+        while True:
+            try:
+                data, sender = self.sock.recvfrom(4096)
+            except (BlockingIOError, InterruptedError):
+                return out
+            except OSError:
+                return out  # ICMP port unreachable from a ground station not yet listening
+            if self.peer is None:
+                self.peer = sender
+            if self.key is not None:  # a new signing stream is accepted at most a minute behind this clock
+                self.parser.signing.timestamp = max(self.parser.signing.timestamp, signing_time())
+            for msg in self.parser.parse_buffer(bytearray(data)) or []:
+                got = self._command(msg)
+                if got is not None:
+                    out.append(got)
+
+    def _command(self, msg: Any) -> tuple[str, Any] | None:
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            self.counts.refuse(
+                "unsigned or badly signed" if "signature" in str(msg.reason) else "undecodable"
+            )
+            return None
+        if kind != "COMMAND_LONG":
+            return None  # heartbeats and requests of a ground station: nothing to do
+        if self.key is None:
+            self.counts.refuse("this run does not sign")
+            return None
+        names = {sysid: name for name, sysid in self.ids.items()}
+        if msg.target_system != 0 and msg.target_system not in names:
+            return None  # for another vehicle on the same link
+        target = names.get(msg.target_system, "")
+        wanted = [getattr(self.mav, c) for c in COMMANDS]
+        if msg.command not in wanted:
+            self.ack(target or next(iter(self.ids)), msg, self.mav.MAV_RESULT_UNSUPPORTED)
+            self.counts.refuse(f"command {msg.command} not supported")
+            return None
+        return target, msg
+
+    def ack(self, name: str, command: Any, result: int) -> None:
+        c = self.mav
+        self._send(
+            name,
+            c.MAVLink_command_ack_message(
+                command.command, result, 0, 0, command.get_srcSystem(), command.get_srcComponent()
+            ),
+        )
+
+
+def passphrase_file(folder: Path, secret: bytes) -> Path:
+    """Write the ground station's passphrase beside the run's other secrets (mode 600) and return its path."""
+    path = folder / "secrets" / "gcs.passphrase"
+    path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(gcs_passphrase(secret) + "\n")
+    return path
+
+
+def gcs(
+    folder: Path,
+    mavlink: str = "udpout:127.0.0.1:14550",
+    origin: str | None = None,
+    rate: float = 10.0,
+    endpoints: list[str] | None = None,
+    key_file: str | None = None,
+    login: str | None = None,
+    duration: float | None = None,
+    out: TextIO | None = None,
+) -> int:
+    """Forward the swarm of run folder ``folder`` until it has gone, Ctrl-C, or ``duration`` s."""
+    out = out or sys.stdout
+    endpoint = parse_endpoint(mavlink)
+    where = parse_origin(origin) if origin else DEFAULT_ORIGIN
+    if not (math.isfinite(rate) and 0.1 <= rate <= 100.0):
+        raise FcswarmError(f"--rate {rate:g}: expected 0.1 to 100 Hz")
+    scenario = folder / "scenario.toml"
+    if not scenario.exists():
+        raise FcswarmError(f"{folder}: no scenario.toml (not the run folder of a running swarm?)")
+    ids = {a.name: a.id for a in load(str(scenario)).agents}
+    secret = load_key(key_file)
+    if secret is None and (folder / "secrets" / "swarm.key").exists():
+        secret = load_key(str(folder / "secrets" / "swarm.key"))
+    key = gcs_key(gcs_passphrase(secret)) if secret is not None else None
+    if secret is not None:
+        print(f"ground-station signing passphrase in {passphrase_file(folder, secret)}", file=out)
+    else:
+        print("this run does not sign: commands from the ground station are ignored", file=out)
+    fwd = Forwarder(endpoint, ids, where, key)
+    newest: dict[str, State] = {}
+    decoder = Decoder(secret)
+    try:
+        with Watch(folder, endpoints, login) as w:
+            keys = {w.keys.agent_state(n): n for n in ids}
+
+            def on_state(sample: Any) -> None:
+                name = keys.get(str(sample.key_expr))
+                if name is None:
+                    return
+                st = decoder.decode(str(sample.key_expr), "agent_state", sample.payload.to_bytes())
+                if st is not None and st.sysid == ids[name]:
+                    with w.cond:
+                        newest[name] = st
+
+            w.session.declare_subscriber(w.keys.agent_state("*"), on_state)
+            print(
+                f"forwarding {len(ids)} agents of swarm {w.plan['swarm']} to {endpoint[0]}:"
+                f"{endpoint[1][0]}:{endpoint[1][1]} (system ids {', '.join(map(str, ids.values()))})",
+                file=out,
+                flush=True,
+            )
+            started = time.monotonic()
+            last_beat = last_origin = -math.inf
+            seen_alive = False
+            while duration is None or time.monotonic() - started < duration:
+                now = time.monotonic()
+                with w.cond:
+                    states, alive = dict(newest), set(w.alive)
+                seen_alive = seen_alive or bool(alive)
+                if seen_alive and not alive:
+                    print("the swarm has gone", file=out)
+                    break
+                beat, send_origin = now - last_beat >= HEARTBEAT_PERIOD, now - last_origin >= ORIGIN_PERIOD
+                for name in ids:
+                    if beat:
+                        fwd.heartbeat(name, AGENT.format(name) in alive)
+                    if send_origin:
+                        fwd.origin_messages(name)
+                    if name in states:
+                        fwd.position(name, states[name])
+                last_beat = now if beat else last_beat
+                last_origin = now if send_origin else last_origin
+                for target, command in fwd.commands():
+                    what = fwd.mav.enums["MAV_CMD"][command.command].name
+                    print(
+                        f"signed {what} from system {command.get_srcSystem()}: stopping the swarm", file=out
+                    )
+                    fwd.ack(target or next(iter(ids)), command, fwd.mav.MAV_RESULT_IN_PROGRESS)
+                    code, message = stop_swarm(w, secret, "operator", 5.0)
+                    result = fwd.mav.MAV_RESULT_ACCEPTED if code == 0 else fwd.mav.MAV_RESULT_FAILED
+                    fwd.ack(target or next(iter(ids)), command, result)
+                    fwd.counts.accepted += 1
+                    print(message, file=out, flush=True)
+                select.select([fwd.sock], [], [], max(0.0, 1.0 / rate - (time.monotonic() - now)))
+    except KeyboardInterrupt:
+        pass
+    finally:
+        fwd.close()
+    dropped = ", ".join(f"{n} {why}" for why, n in fwd.counts.refused.items()) or "none"
+    print(
+        f"forwarded {fwd.counts.forwarded} frames; commands accepted {fwd.counts.accepted}; "
+        f"dropped from the ground station: {dropped}",
+        file=out,
+    )
+    return 0
