@@ -783,6 +783,24 @@ def _gcs(args: argparse.Namespace) -> int:
     )
 
 
+def _add_dialect(sub: _Subparsers, name: str) -> None:
+    p = sub.add_parser(
+        name,
+        help="make fcswarm's MAVLink dialect available to pymavlink tools (mavlogdump.py --dialect fcswarm)",
+        description="Copy fcswarm's generated MAVLink 2 dialect module into the installed pymavlink as "
+        "dialect 'fcswarm', so that mavlogdump.py, MAVProxy and mavutil decode a run's run.tlog with "
+        "'--dialect fcswarm', fcswarm's own messages included. Prints the installed module's path.",
+    )
+    p.add_argument("action", choices=("install",), help="install: copy the module (again if it changed)")
+
+
+def _dialect(args: argparse.Namespace) -> int:
+    from fcswarm.protocol.dialect import install
+
+    print(install())
+    return 0
+
+
 def _add_collect(sub: _Subparsers, name: str) -> None:
     p = sub.add_parser(
         name,
@@ -1077,6 +1095,7 @@ _COMMANDS: tuple[tuple[str, _AddParser, _Handler], ...] = (
     ("status", _add_status, _status),
     ("estop", _add_estop, _estop),
     ("gcs", _add_gcs, _gcs),
+    ("dialect", _add_dialect, _dialect),
     ("cfemu", _add_cfemu, _cfemu),
     ("compose", _add_compose, _compose),
     ("keys", _add_keys, _keys),

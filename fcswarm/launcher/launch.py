@@ -38,7 +38,7 @@ from fcswarm.results import metrics
 from fcswarm.results.progress import Progress
 from fcswarm.results.runfolder import new_folder, write_json, write_run
 from fcswarm.results.trajectory import Trajectory
-from fcswarm.runtime import bus
+from fcswarm.runtime import bus, tlog
 from fcswarm.runtime.faults import Fault, load_faults
 from fcswarm.runtime.node import read_records, serve
 from fcswarm.security import operator
@@ -351,6 +351,7 @@ def collect(
     served = served or worlds(s)
     tr, links = assemble(s, folder, processes, interrupted, served)
     write_json(folder / "links.json", {**links, "exit_codes": codes, "swarm": swarm})
+    tlog.merge(sorted((folder / "records").glob("*.tlog")), folder / "run.tlog")  # every frame sent
     last = round(s.run.duration / s.bodies.dt)
     if len(tr.t) == 0:  # name the first records file that gave no usable tick (missing, empty or junk)
         need = {

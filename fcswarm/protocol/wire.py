@@ -42,6 +42,7 @@ import numpy as np
 from fcswarm.config.scenario import BEAM_DIRECTIONS
 from fcswarm.errors import FcswarmError
 from fcswarm.protocol.dialect import fcswarm_v20 as mav
+from fcswarm.protocol.keys import PLANNER_SYSID
 
 KEY_ENV = "FCSWARM_SWARM_KEY"
 """Environment variable that may hold the swarm key (64 hex digits)."""
@@ -339,8 +340,11 @@ class Encoder:
         return self._pack(key, msg)
 
     def heartbeat(self, key: str, active: bool = True) -> bytes:
+        """HEARTBEAT: an agent (system id 1..250) is a quadrotor; the planner, the world, a bridge and the
+        operator are onboard controllers, which no ground station takes for a vehicle."""
+        vehicle = self.sysid < PLANNER_SYSID  # agents use 1..250
         msg = mav.MAVLink_heartbeat_message(
-            mav.MAV_TYPE_QUADROTOR,
+            mav.MAV_TYPE_QUADROTOR if vehicle else mav.MAV_TYPE_ONBOARD_CONTROLLER,
             mav.MAV_AUTOPILOT_INVALID,
             0,
             0,

@@ -29,6 +29,7 @@ from fcswarm.protocol.wire import ESTOP_REASONS, Decoder, Encoder, Estop, load_k
 from fcswarm.runtime import bus
 from fcswarm.runtime.faults import Injector, load_faults
 from fcswarm.runtime.health import LinkRow, link_state
+from fcswarm.runtime.tlog import Tlog
 from fcswarm.security import operator
 from fcswarm.security.credentials import load as load_credentials
 
@@ -151,6 +152,7 @@ class Node:
         self.log = logging.getLogger(f"fcswarm.{name}")
         try:
             self.records = Records(options.run_dir / "records" / f"{name}.msgpack")
+            self.tlog = Tlog(options.run_dir / "records" / f"{name}.tlog")
         except OSError as exc:
             raise FcswarmError(f"{options.run_dir}: cannot write records: {exc.strerror or exc}") from None
         receiver = VIRTUAL_LEADER if name == PLANNER else name.removeprefix("agent-")
@@ -208,6 +210,7 @@ class Node:
                 self.session = None
         finally:
             self.records.close()
+            self.tlog.close()
 
     def _on_token(self, sample: zenoh.Sample) -> None:
         name, put = bus.token_change(sample)
@@ -307,6 +310,7 @@ class Node:
         if pub is None:
             pub = self._publishers[key] = self.session.declare_publisher(key)
         pub.put(frame)
+        self.tlog.write(frame)
         self.heartbeat()
 
     def heartbeat(self) -> None:
@@ -315,7 +319,9 @@ class Node:
             self._last_heartbeat = now
             key = self.keys.heartbeat(self.name)
             assert self.session is not None
-            self.session.put(key, self.encoder.heartbeat(key))
+            frame = self.encoder.heartbeat(key)
+            self.session.put(key, frame)
+            self.tlog.write(frame)
 
     # -- link health -------------------------------------------------------------------------------
 

@@ -1,0 +1,82 @@
+"""MAVLink telemetry logs (``.tlog``): every frame a process publishes, as it went on the wire.
+
+The format is the one QGroundControl, MAVProxy and pymavlink's ``mavlogdump.py`` read: each frame
+preceded by its time as a big-endian unsigned 64-bit count of microseconds since the Unix epoch, nothing
+else. Each process writes ``records/<process>.tlog``; the launcher merges them by time into the run
+folder's ``run.tlog`` (:func:`merge`). ``fcswarm dialect install`` puts fcswarm's dialect where
+``mavlogdump.py --dialect fcswarm`` finds it (``docs/gcs.md`` §5).
+"""
+
+from __future__ import annotations
+
+import heapq
+import struct
+import time
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+
+_STAMP = struct.Struct(">Q")
+_V2, _V1 = 0xFD, 0xFE
+_SIGNED = 0x01
+
+
+class Tlog:
+    """An append-only tlog, flushed every ``every`` frames and on close (a killed process keeps all up to
+    its last flush, like its records)."""
+
+    def __init__(self, path: Path, every: int = 200) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = path.open("ab")
+        self._every = every
+        self._pending = 0
+
+    def write(self, frame: bytes, usec: int | None = None) -> None:
+        stamp = int(time.time() * 1e6) if usec is None else usec
+        self._file.write(_STAMP.pack(stamp) + frame)
+        self._pending += 1
+        if self._pending >= self._every:
+            self._file.flush()
+            self._pending = 0
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self._file.flush()
+            self._file.close()
+
+
+def frame_length(data: bytes, at: int) -> int | None:
+    """The length of the MAVLink frame starting at ``data[at]``, or ``None`` if no whole frame starts
+    there (a torn tail, or not a frame)."""
+    if at + 3 > len(data):
+        return None
+    if data[at] == _V2:
+        n = 10 + data[at + 1] + 2 + (13 if data[at + 2] & _SIGNED else 0)
+    elif data[at] == _V1:
+        n = 6 + data[at + 1] + 2
+    else:
+        return None
+    return n if at + n <= len(data) else None
+
+
+def frames(path: Path) -> Iterator[tuple[int, bytes]]:
+    """(time [µs since the epoch], frame) of each whole entry of a tlog, in file order; reading stops at
+    a torn or corrupt tail (a kill mid-write), keeping what came before."""
+    data = path.read_bytes()
+    at = 0
+    while at + _STAMP.size < len(data):
+        (stamp,) = _STAMP.unpack_from(data, at)
+        n = frame_length(data, at + _STAMP.size)
+        if n is None:
+            return
+        yield stamp, data[at + _STAMP.size : at + _STAMP.size + n]
+        at += _STAMP.size + n
+
+
+def merge(paths: Iterable[Path], out: Path) -> int:
+    """Merge tlogs (each in time order) into one at ``out``, in time order; the number of frames."""
+    count = 0
+    with out.open("wb") as f:
+        for stamp, frame in heapq.merge(*(frames(p) for p in paths if p.exists()), key=lambda e: e[0]):
+            f.write(_STAMP.pack(stamp) + frame)
+            count += 1
+    return count
