@@ -240,3 +240,17 @@ def test_generated_scenarios_round_trip_with_numpy_floats():
     s = sphere_swarm(10)
     assert "np.float64" not in to_toml(s)
     assert loads(to_toml(s)) == s
+
+
+def test_the_toml_writer_quotes_keys_toml_needs_quoted_and_reads_back_equal():
+    import tomllib
+
+    from fcswarm.config.tomlio import dumps
+
+    data = {
+        "name": "Ünïcode ✓",
+        "é": 1,
+        "a b": {"ü": "x\ty\n\"z\"", "nested": {"k": [1.5, float("inf"), -2]}},
+        "faults": [{"kind": "loss", "fraction": 0.2}, {"kind": "kill", "process": "F1"}],
+    }
+    assert tomllib.loads(dumps(data)) == data
