@@ -250,7 +250,7 @@ def test_the_toml_writer_quotes_keys_toml_needs_quoted_and_reads_back_equal():
     data = {
         "name": "Ünïcode ✓",
         "é": 1,
-        "a b": {"ü": "x\ty\n\"z\"", "nested": {"k": [1.5, float("inf"), -2]}},
+        "a b": {"ü": 'x\ty\n"z"', "nested": {"k": [1.5, float("inf"), -2]}},
         "faults": [{"kind": "loss", "fraction": 0.2}, {"kind": "kill", "process": "F1"}],
     }
     assert tomllib.loads(dumps(data)) == data
