@@ -10,6 +10,7 @@ Layout::
         fig5_positions.png positions at t = 0 and t = T with the leaders' hull (Fig. 5 analogue)
     and, for scenarios with a goal:
         events.json        the planner's mode timeline
+        run.mcap           the run for Foxglove: 3-D scene, poses, errors, planner (fcswarm.results.foxglove)
         fig9_trajectories.png  x-y trajectories with obstacles and the formation at mode changes
         fig11_errors.png   formation and containment errors and v_x against time, modes marked
         view3d.png         a 3-D view with the obstacle boxes
@@ -28,7 +29,7 @@ import numpy as np
 
 from fcswarm.config.scenario import Scenario, to_toml
 from fcswarm.errors import FcswarmError
-from fcswarm.results import plots
+from fcswarm.results import foxglove, plots
 from fcswarm.results.trajectory import Trajectory
 
 DEFAULT_ROOT = Path("runs")
@@ -68,6 +69,7 @@ def write_run(
     write_json(folder / "metrics.json", metrics)
     if s.goal is not None:
         write_json(folder / "events.json", tr.events)
+    foxglove.write(folder / "run.mcap", s, tr)
     if with_plots:
         with plots.LOCK:  # matplotlib is not thread-safe (runs launched from threads share it)
             _plots(folder, s, tr)
