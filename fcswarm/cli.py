@@ -116,7 +116,8 @@ def _listen_option(p: argparse.ArgumentParser) -> None:
         "--listen",
         action="append",
         default=[],
-        help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447",
+        help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (any Zenoh locator: tcp, tls, udp, quic, "
+        "ws, unixsock-stream, ...)",
     )
 
 
@@ -126,10 +127,25 @@ def _connect_option(p: argparse.ArgumentParser, help: str = "Zenoh endpoint to c
 
 def _zenoh_options(p: argparse.ArgumentParser) -> None:
     """The Zenoh session of one process: mode, endpoints and configuration."""
-    p.add_argument("-m", "--mode", choices=("peer", "client"), default="peer", help="Zenoh session mode")
+    p.add_argument(
+        "-m",
+        "--mode",
+        choices=("peer", "client"),
+        help="Zenoh session mode (default: the -c file's, else peer)",
+    )
     _listen_option(p)
     _connect_option(p)
-    p.add_argument("-c", "--config", help="a Zenoh configuration file (JSON5) to start from")
+    _config_options(p)
+
+
+def _config_options(p: argparse.ArgumentParser) -> None:
+    """zenoh-python's -c FILE and --cfg KEY:VALUE (fcswarm.runtime.bus.config applies them in its order)."""
+    p.add_argument(
+        "-c",
+        "--config",
+        help="a Zenoh configuration file (JSON5) to start from: -m, -l, -e and --cfg apply on top, and "
+        "fcswarm's defaults (no scouting, a 1 s lease) only where it leaves Zenoh's",
+    )
     p.add_argument(
         "--cfg",
         action="append",
@@ -585,6 +601,7 @@ def _add_router(sub: _Subparsers, name: str) -> None:
     _secrets_option(p, "passwords.txt; with --tls ca.pem, router.pem/.key")
     _tls_option(p, "a client needs a certificate of the swarm CA")
     _no_acl_option(p)
+    _config_options(p)
 
 
 def _router(args: argparse.Namespace) -> int:
@@ -599,7 +616,9 @@ def _router(args: argparse.Namespace) -> int:
     from fcswarm.runtime.lifetime import SwarmWatch, tie
 
     tie()
-    listen = [e for item in args.listen for e in item.split(",") if e] or ["tcp/127.0.0.1:7447"]
+    given = [e for item in args.listen for e in item.split(",") if e]
+    # no -l: the -c file's endpoints (or Zenoh's router default), else loopback port 7447
+    listen = given or (None if args.config else ["tcp/127.0.0.1:7447"])
     if args.swarm is not None and not valid_swarm_name(args.swarm):
         raise FcswarmError(f"--swarm {args.swarm!r}: use 1-64 letters, digits, '-' or '_'")
     entries: list[str] = []
@@ -616,14 +635,16 @@ def _router(args: argparse.Namespace) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    with bus.open_session(bus.config(listen, [], mode="router", entries=entries)) as session:
+    conf = bus.config(listen, [], mode="router", base=args.config, entries=[*entries, *args.cfg])
+    with bus.open_session(conf) as session:
         token = session.liveliness().declare_token(Keys(args.swarm).alive("router")) if args.swarm else None
         watch = SwarmWatch(session, args.swarm) if args.swarm else None
         access = (
             "open, no ACL" if not args.access else f"ACL of {args.scenario}" + (", mTLS" if args.tls else "")
         )
         print(
-            f"fcswarm router listening on {', '.join(listen)} for swarm {args.swarm or '(any)'} ({access})",
+            f"fcswarm router listening on {conf.get_json('listen/endpoints')} for swarm "
+            f"{args.swarm or '(any)'} ({access})",
             flush=True,
         )
         if watch is None:

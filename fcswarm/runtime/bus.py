@@ -41,41 +41,67 @@ MAX_RECORD = 64 * 1024
 """The largest msgpack record (health table, bridge ready record) a subscriber decodes [bytes]."""
 
 
+ENDPOINT = re.compile(r"[a-z][a-z0-9-]*/\S+")
+"""A Zenoh locator: ``<protocol>/<address>``, optionally ``#config`` or ``?metadata`` (tcp, tls, udp, quic,
+ws, unixsock-stream, unixpipe, serial, vsock: whatever the Zenoh library was built with, which
+:func:`open_session` reports in one line if it does not know the protocol)."""
+
+
 def config(
-    listen: list[str],
-    connect: list[str],
-    mode: str = "peer",
+    listen: list[str] | None,
+    connect: list[str] | None,
+    mode: str | None = "peer",
     base: str | None = None,
     entries: list[str] | None = None,
     connect_timeout: float | None = None,
 ) -> zenoh.Config:
-    """A session config with explicit endpoints only: no multicast, no gossip, fast reconnects. The
-    launcher and the tests use loopback endpoints only; deployments name their hosts."""
-    for endpoint in [*listen, *connect]:
-        if not re.fullmatch(r"(tcp|tls)/[A-Za-z0-9_.\-\[\]:]+:\d+", endpoint):
-            raise FcswarmError(f"endpoint {endpoint!r}: expected tcp/HOST:PORT or tls/HOST:PORT")
+    """A session config in zenoh-python's order: the ``base`` file (``-c``) first, then what is given
+    (``mode``, ``listen``, ``connect``; ``None`` keeps the file's, or Zenoh's; an empty list with a file
+    keeps the file's endpoints, without one means none), then fcswarm's defaults
+    (no multicast, no gossip, fast reconnects, the lease, the message bound) wherever the file leaves
+    Zenoh's own default, then ``entries`` (``--cfg``). Without a file, endpoints are explicit only: a
+    process listens and dials exactly what it is given. The launcher and the tests use loopback endpoints
+    only; deployments name their hosts."""
+    for endpoint in [*(listen or []), *(connect or [])]:
+        if not ENDPOINT.fullmatch(endpoint):
+            raise FcswarmError(
+                f"endpoint {endpoint!r}: expected PROTOCOL/ADDRESS, e.g. tcp/127.0.0.1:7447 or "
+                "udp/127.0.0.1:7447"
+            )
     try:
         c = zenoh.Config.from_file(base) if base else zenoh.Config()
     except Exception as exc:  # zenoh raises its own error types for unreadable or invalid files
         raise FcswarmError(f"-c {base}: cannot use this Zenoh configuration: {exc}") from None
-    c.insert_json5("mode", json.dumps(mode))
-    if mode != "client":
-        c.insert_json5("listen/endpoints", json.dumps(listen))
-    c.insert_json5("connect/endpoints", json.dumps(connect))
-    if listen + connect and all(e.startswith("tls/") for e in listen + connect):
+    zenoh_default = zenoh.Config()
+
+    def default(key: str, value: Any) -> None:
+        """fcswarm's value for ``key``, unless the file set it to something other than Zenoh's default."""
+        if base is None or c.get_json(key) == zenoh_default.get_json(key):
+            c.insert_json5(key, json.dumps(value))
+
+    if mode is not None:
+        c.insert_json5("mode", json.dumps(mode))
+    else:
+        default("mode", "peer")
+    effective = json.loads(c.get_json("mode"))
+    if listen is not None and effective != "client":
+        if listen or base is None:
+            c.insert_json5("listen/endpoints", json.dumps(listen))
+        else:
+            default("listen/endpoints", [])
+    if connect is not None and (connect or base is None):
+        c.insert_json5("connect/endpoints", json.dumps(connect))
+    given = [*(listen or []), *(connect or [])]
+    if given and all(e.startswith("tls/") for e in given):
         c.insert_json5("transport/link/protocols", json.dumps(["tls"]))  # no plain-TCP link at all
     # peers retry in the background; a client waits at most connect_timeout (default: 60 s) in open()
-    timeout_ms = -1 if mode != "client" else round(1000 * (connect_timeout or 60.0))
-    c.insert_json5("connect/timeout_ms", json.dumps(timeout_ms))
-    c.insert_json5(
-        "connect/retry",
-        json.dumps({"period_init_ms": 50, "period_max_ms": 250, "period_increase_factor": 1.5}),
-    )
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("scouting/gossip/enabled", "false")
-    c.insert_json5("scouting/delay", json.dumps(0))
-    c.insert_json5("transport/link/tx/lease", json.dumps(LEASE_MS))
-    c.insert_json5("transport/link/rx/max_message_size", json.dumps(MAX_MESSAGE))
+    default("connect/timeout_ms", -1 if effective != "client" else round(1000 * (connect_timeout or 60.0)))
+    default("connect/retry", {"period_init_ms": 50, "period_max_ms": 250, "period_increase_factor": 1.5})
+    default("scouting/multicast/enabled", False)
+    default("scouting/gossip/enabled", False)
+    default("scouting/delay", 0)
+    default("transport/link/tx/lease", LEASE_MS)
+    default("transport/link/rx/max_message_size", MAX_MESSAGE)
     for entry in entries or []:
         key, sep, value = entry.partition(":")
         if not sep or not key:

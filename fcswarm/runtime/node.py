@@ -45,8 +45,9 @@ class NodeOptions:
     links: int
     run_dir: Path
     clock: str = "lockstep"
-    mode: str = "peer"
-    """Zenoh session mode: ``peer`` (mesh profile) or ``client`` (router profile)."""
+    mode: str | None = "peer"
+    """Zenoh session mode: ``peer`` (mesh profile) or ``client`` (router profile); ``None``: the ``-c``
+    file's (else peer)."""
     peers: tuple[str, ...] = field(default=())
     """Process names this one shares a link with (it waits for their ``alive`` tokens)."""
     zenoh_config: str | None = None
