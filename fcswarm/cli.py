@@ -643,7 +643,7 @@ def _router(args: argparse.Namespace) -> int:
             "open, no ACL" if not args.access else f"ACL of {args.scenario}" + (", mTLS" if args.tls else "")
         )
         print(
-            f"fcswarm router listening on {conf.get_json('listen/endpoints')} for swarm "
+            f"fcswarm router listening on {_endpoints(conf.get_json('listen/endpoints'))} for swarm "
             f"{args.swarm or '(any)'} ({access})",
             flush=True,
         )
@@ -654,6 +654,12 @@ def _router(args: argparse.Namespace) -> int:
         if token is not None:
             token.undeclare()  # type: ignore[no-untyped-call]
     return 0
+
+
+def _endpoints(value: str) -> str:
+    """A config's ``listen/endpoints`` (JSON) for a message: a list joined, Zenoh's per-mode default as is."""
+    endpoints = json.loads(value)
+    return ", ".join(endpoints) if isinstance(endpoints, list) else value
 
 
 def _add_plan(sub: _Subparsers, name: str) -> None:
