@@ -494,25 +494,38 @@ def _add_compose(sub: _Subparsers, name: str) -> None:
     p = sub.add_parser(
         name,
         help="write a docker-compose file for the router profile (one service per process)",
-        description="Write into a new folder docker-compose.yml (router profile, lockstep: the "
-        "eclipse/zenoh router image and one fcswarm service per process built from deploy/Dockerfile), the "
-        "resolved scenario and plan.json. 'docker compose up' there runs the mission; 'fcswarm collect "
-        "FOLDER' then writes metrics and plots.",
+        description="Write into a new folder docker-compose.yml (router profile: the eclipse/zenoh router "
+        "image, its port published on the host, and one fcswarm service per process, all from one image "
+        "built once from deploy/Dockerfile), the resolved scenario and plan.json. 'docker compose up' there "
+        "runs the mission; 'fcswarm status FOLDER' and 'fcswarm estop FOLDER' reach it from the host through "
+        "the published port; 'fcswarm collect FOLDER' then writes metrics and plots.",
     )
     _scenario_args(p)
     _out_option(p, "folder to write (must be new or empty; default runs/NAME-compose-TIME)")
     _no_acl_option(p)
     _tls_option(p, "between the services and the router")
+    p.add_argument(
+        "--clock", choices=("lockstep", "wall"), default="lockstep", help="the run's clock (default lockstep)"
+    )
+    p.add_argument(
+        "--publish",
+        default="127.0.0.1:7447",
+        metavar="HOST:PORT",
+        help="where the host publishes the router's port (default 127.0.0.1:7447, this machine only)",
+    )
 
 
 def _compose(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from fcswarm.launcher.compose import compose
+    from fcswarm.launcher.compose import compose, parse_publish
 
     if args.tls and not args.access:
         raise FcswarmError("--tls needs access control (drop --no-acl)")
-    folder = compose(_load(args), args.out, Path.cwd(), access=args.access, tls=args.tls)
+    publish = parse_publish(args.publish)
+    folder = compose(
+        _load(args), args.out, Path.cwd(), access=args.access, tls=args.tls, clock=args.clock, publish=publish
+    )
     compose_file = folder / "docker-compose.yml"
     print(f"wrote {compose_file}; run 'docker compose up' there, then 'fcswarm collect {folder}'")
     return 0

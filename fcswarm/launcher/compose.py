@@ -1,8 +1,11 @@
-"""``fcswarm compose``: a docker-compose file for a router-profile lockstep run.
+"""``fcswarm compose``: a docker-compose file for a router-profile run (lockstep, or the wall clock).
 
 One service per process: the Zenoh router (the eclipse/zenoh image, pinned to the Zenoh release fcswarm is
-built against), the world, the planner and one per agent, all from the image ``deploy/Dockerfile`` builds,
-sharing the run folder as a volume. Frames are signed with a swarm key written to ``secrets/swarm.key``
+built against), the world, the planner and one per agent, all from the one image ``deploy/Dockerfile``
+builds (built once, by the first service), sharing the run folder as a volume, each under ``init`` so a
+stop reaches Python as SIGTERM. The router's port is published on the host (127.0.0.1:7447 unless told
+otherwise) and ``plan.json`` names that address, so ``fcswarm status`` and ``estop`` run from the host.
+Frames are signed with a swarm key written to ``secrets/swarm.key``
 ($FCSWARM_SWARM_KEY if set, else a new one). The planner serves the scenario to late joiners, signed with the
 operator's key (``secrets/operator.key``, given to the planner only; every service checks it with
 ``operator.pub``, :mod:`fcswarm.security.operator`). The file is written as JSON, which is valid YAML.
@@ -19,10 +22,12 @@ from __future__ import annotations
 import json
 import os
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from fcswarm.config.scenario import Scenario, to_toml
+from fcswarm.errors import FcswarmError
 from fcswarm.graph.topology import analyse
 from fcswarm.launcher.mesh import ROUTER, command, make_plan, write_plan
 from fcswarm.protocol.keys import PLANNER, swarm_name
@@ -33,13 +38,35 @@ from fcswarm.security.credentials import PASSWORDS, tls_entries, write_folder
 from fcswarm.security.operator import new_signer, write_signer
 
 ZENOH_IMAGE = "eclipse/zenoh:1.10.2"
-ROUTER_ENDPOINT = "tcp/router:7447"
+IMAGE = "fcswarm:local"
+"""The one image every fcswarm service runs, built from ``deploy/Dockerfile``."""
+ROUTER_PORT = 7447
+ROUTER_ENDPOINT = f"tcp/router:{ROUTER_PORT}"
 RUN = "/run"
 
 
-def compose(s: Scenario, out: str | None, repo: Path, access: bool = True, tls: bool = False) -> Path:
+def parse_publish(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` (or ``PORT``, on 127.0.0.1) where the host publishes the router's port."""
+    host, _, port = text.rpartition(":")
+    if not port.isdigit() or not 0 < int(port) < 65536:
+        raise FcswarmError(f"--publish {text!r}: expected HOST:PORT, e.g. 127.0.0.1:7447")
+    return host or "127.0.0.1", int(port)
+
+
+def compose(
+    s: Scenario,
+    out: str | None,
+    repo: Path,
+    access: bool = True,
+    tls: bool = False,
+    clock: str = "lockstep",
+    publish: tuple[str, int] = ("127.0.0.1", ROUTER_PORT),
+) -> Path:
     """Write docker-compose.yml, scenario.toml, plan.json and (with ``access``) router.json5 and the
-    services' credentials into a new folder; returns the folder."""
+    services' credentials into a new folder; returns the folder. The router's port is published on the
+    host at ``publish``, which plan.json names, so ``fcswarm status`` and ``estop`` reach the deployment."""
+    if clock not in ("lockstep", "wall"):
+        raise FcswarmError(f"--clock {clock!r}: expected lockstep or wall")
     s = s.with_controller(acceleration_feedback="delayed")
     analyse(s)
     folder = new_folder(out, f"{s.name}-compose")
@@ -47,16 +74,22 @@ def compose(s: Scenario, out: str | None, repo: Path, access: bool = True, tls: 
     (folder / "scenario.toml").write_text(to_toml(s), encoding="utf-8")
     (folder / "logs").mkdir(exist_ok=True)
     plan = make_plan(s, monitored=False, profile="router", tls=tls)
-    write_plan(folder, plan, swarm, "lockstep")
+    plan = replace(
+        plan, ports={**plan.ports, ROUTER: publish[1]}, hosts={**(plan.hosts or {}), ROUTER: publish[0]}
+    )
+    write_plan(folder, plan, swarm, clock)
     (folder / "secrets").mkdir(mode=0o700, exist_ok=True)
     write_key(folder / "secrets" / "swarm.key", load_key() or new_key())  # signing: on for the router profile
     write_signer(folder / "secrets", new_signer())  # the planner serves the scenario, signed with it
     local_router = plan.endpoint(ROUTER)
     secrets = Path(RUN) / "secrets" if access else None
+    ports = [f"{publish[0]}:{publish[1]}:{ROUTER_PORT}"]  # the host reaches the router here (plan.json)
     services: dict[str, Any] = {
         ROUTER: {
             "image": ZENOH_IMAGE,
-            "command": ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"],
+            "command": ["--listen", f"tcp/0.0.0.0:{ROUTER_PORT}", "--no-multicast-scouting"],
+            "ports": ports,
+            "init": True,
         }
     }
     if access:
@@ -70,12 +103,15 @@ def compose(s: Scenario, out: str | None, repo: Path, access: bool = True, tls: 
             "command": ["-c", f"{RUN}/router.json5"],
             "volumes": [f"./router.json5:{RUN}/router.json5:ro"],
             "secrets": _secrets(ROUTER, tls),
+            "ports": ports,
+            "init": True,
         }
     context = (
         Path(*[".."] * len(folder.resolve().relative_to(repo.resolve()).parts))
         if _inside(folder, repo)
         else repo.resolve()
     )
+    built = False
     for name in plan.processes:
         if name == ROUTER:
             continue
@@ -85,16 +121,24 @@ def compose(s: Scenario, out: str | None, repo: Path, access: bool = True, tls: 
             Path(RUN) / "scenario.toml",
             swarm,
             Path(RUN),
-            "lockstep",
+            clock,
             Path(RUN) / "secrets" / "swarm.key",
             secrets=secrets,
             operator_key=Path(RUN) / "secrets" / operator.PUBLIC,
             scenario_signer=Path(RUN) / "secrets" / operator.PRIVATE if name == PLANNER else None,
         )
         cmd = ["fcswarm", *cmd[3:]] if cmd[:3] == [sys.executable, "-m", "fcswarm"] else cmd
+        # one image, built once (by the first service); the others use it and never pull it
+        image: dict[str, Any] = (
+            {"build": {"context": str(context), "dockerfile": "deploy/Dockerfile"}}
+            if not built
+            else {"pull_policy": "never"}
+        )
+        built = True
         services[name] = {
-            "image": "fcswarm:local",
-            "build": {"context": str(context), "dockerfile": "deploy/Dockerfile"},
+            "image": IMAGE,
+            **image,
+            "init": True,  # a PID 1 that forwards SIGTERM and reaps: 'docker compose stop' is a clean stop
             "command": [_router_endpoint(tls) if part == local_router else part for part in cmd],
             # the run folder, with an empty secrets/ over it: a service sees only its own files
             "volumes": [f"./:{RUN}", {"type": "tmpfs", "target": f"{RUN}/secrets"}],

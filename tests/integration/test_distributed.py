@@ -8,6 +8,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -203,21 +204,27 @@ def test_router_profile_gives_the_same_run_with_one_link_each(tmp_path):
 
 def test_every_command_of_the_generated_compose_file_runs_as_a_local_process(tmp_path, fcswarm):
     """Containers cannot start here, so run each service's command as a process, with the service
-    name 'router' mapped to a loopback port and, in place of the zenohd image, a Python router session
-    opened from the compose folder's router.json5 (the same Zenoh config parser, with the ACL and the
-    password dictionary the services log in against)."""
+    name 'router' mapped to the router's published address and, in place of the zenohd image, a Python
+    router session opened from the compose folder's router.json5 (the same Zenoh config parser, with the
+    ACL and the password dictionary the services log in against) listening there, as Docker's port
+    publishing would. ``fcswarm status`` from the host reaches the run through plan.json alone."""
     import importlib.metadata
+    import threading
 
     from fcswarm.launcher.compose import ZENOH_IMAGE
     from fcswarm.runtime import bus
 
     out = tmp_path / "compose"
-    r = fcswarm("compose", "paper-sim", "--set", "run.duration=1", "--out", str(out))
+    port = bus.free_port()
+    r = fcswarm(
+        "compose", "paper-sim", "--set", "run.duration=6", "--out", str(out), "--publish", f"127.0.0.1:{port}"
+    )
     assert r.code == 0, r.err
     doc = json.loads((out / "docker-compose.yml").read_text())
     zenoh_version = importlib.metadata.version("eclipse-zenoh")
     assert doc["services"]["router"]["image"] == ZENOH_IMAGE == f"eclipse/zenoh:{zenoh_version}"
-    port = bus.free_port()
+    assert doc["services"]["router"]["ports"] == [f"127.0.0.1:{port}:7447"]
+    assert json.loads((out / "plan.json").read_text())["endpoints"]["router"] == f"tcp/127.0.0.1:{port}"
     env = {**os.environ, "PYTHONPATH": os.getcwd()}
 
     def local(cmd):
@@ -235,6 +242,7 @@ def test_every_command_of_the_generated_compose_file_runs_as_a_local_process(tmp
             router_json5.replace("tcp/0.0.0.0:7447", f"tcp/127.0.0.1:{port}").replace('"/run/', f'"{out}/')
         )
     )
+    seen: dict[str, object] = {}
     try:
         commands = [svc["command"] for name, svc in doc["services"].items() if name != "router"]
         late = commands[-1]  # the last agent joins by id and takes the scenario from the running swarm
@@ -246,14 +254,53 @@ def test_every_command_of_the_generated_compose_file_runs_as_a_local_process(tmp
             for cmd in commands
         ]
         assert len(procs) == 2 + 16
+
+        def watch() -> None:  # from the host, as a user would: the run folder and its secrets, nothing else
+            seen["status"] = fcswarm("status", str(out), "--once", "--timeout", "30")
+
+        watcher = threading.Thread(target=watch)
+        watcher.start()
         assert all(p.wait(timeout=240) == 0 for p in procs)
+        watcher.join(60)
     finally:
         router.close()
+    status = seen["status"]
+    assert status.code == 0 and "16 agents" in status.out, status.out + status.err  # type: ignore[attr-defined]
     r = fcswarm("collect", str(out))
     assert r.code == 0, r.err
     s = load(str(out / "scenario.toml"))
     gap = np.abs(Trajectory.load(out / "trajectory.npz").p - ReferenceRunner(s, wire=True).run().p).max()
     assert gap <= 1e-9
+
+
+def test_the_compose_file_follows_the_compose_specification(tmp_path, fcswarm):
+    """Checked by check-jsonschema against the compose specification's schema it ships; and one image,
+    built once, every service under init, the router's port published on loopback."""
+    for clock, args in (("lockstep", []), ("wall", ["--clock", "wall", "--no-acl"])):
+        out = tmp_path / clock
+        r = fcswarm("compose", "experiment1", "--out", str(out), *args)
+        assert r.code == 0, r.err
+        path = out / "docker-compose.yml"
+        checker = str(Path(sys.executable).parent / "check-jsonschema")
+        check = subprocess.run(
+            [checker, "--builtin-schema", "vendor.compose-spec", str(path)],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert check.returncode == 0, check.stdout + check.stderr
+        services = json.loads(path.read_text())["services"]
+        assert services["router"]["ports"] == ["127.0.0.1:7447:7447"]
+        assert all(svc["init"] is True for svc in services.values())
+        fcswarm_services = {n: svc for n, svc in services.items() if n != "router"}
+        assert {svc["image"] for svc in fcswarm_services.values()} == {"fcswarm:local"}
+        assert sum("build" in svc for svc in fcswarm_services.values()) == 1
+        assert all(
+            svc.get("pull_policy") == "never" for svc in fcswarm_services.values() if "build" not in svc
+        )
+        assert all(clock in svc["command"] for svc in fcswarm_services.values())
+    r = fcswarm("compose", "experiment1", "--out", str(tmp_path / "bad"), "--publish", "127.0.0.1:99999")
+    assert r.code == 2 and "--publish" in r.err
 
 
 @pytest.mark.parametrize("profile", ["router", "mesh"])
