@@ -1,9 +1,12 @@
 """PNG plots of a run: the Fig. 4 analogue (‖ξ_i‖ against time) and the Fig. 5 analogue (3-D positions
-at t = 0 and t = T with the leaders' hull drawn). matplotlib runs headless (Agg)."""
+at t = 0 and t = T with the leaders' hull drawn), and for missions Figs. 9 and 11 and a 3-D view.
+matplotlib runs headless (Agg). No label runs into another: annotations are moved apart after layout
+(:func:`declutter`), legends of stacked panels sit beside them, 3-D axes show plain tick labels."""
 
 from __future__ import annotations
 
 import threading
+from collections.abc import Sequence
 from pathlib import Path
 
 import matplotlib
@@ -13,13 +16,59 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.axes import Axes
+from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
+from matplotlib.text import Annotation
+from matplotlib.ticker import ScalarFormatter
 from scipy.spatial import ConvexHull, QhullError
 
 from fcswarm.results.trajectory import Trajectory
 
 LOCK = threading.Lock()
 """Held while a run's figures are drawn: pyplot and its mathtext parser are not thread-safe."""
+
+
+def _save(fig: Figure, path: Path, labels: Sequence[tuple[Axes, str]] = ()) -> Figure:
+    """Lay ``fig`` out, move the annotations of each (axes, direction) apart (:func:`declutter`), save it
+    and close it; the figure is returned (closed, still drawable) so tests can measure its texts."""
+    fig.tight_layout()
+    for ax, direction in labels:
+        declutter(fig, ax, direction)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return fig
+
+
+def declutter(fig: Figure, ax: Axes, direction: str = "up", tries: int = 40) -> None:
+    """Shift the annotations of ``ax`` (placed with offset-point text coordinates), in drawing order,
+    ``up`` or ``right`` by their own size until none overlaps an earlier one or the axes' legend."""
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()  # type: ignore[attr-defined]
+    legend = ax.get_legend()
+    placed = [legend.get_window_extent(renderer)] if legend is not None else []
+    for text in ax.texts:
+        if not isinstance(text, Annotation):
+            continue
+        box = text.get_window_extent(renderer)
+        for _ in range(tries):
+            if not any(box.overlaps(other) for other in placed):
+                break
+            dx, dy = text.xyann
+            points = 72.0 / fig.dpi
+            if direction == "up":
+                text.xyann = (dx, dy + (box.height + 1.0) * points)
+            else:
+                text.xyann = (dx + (box.width + 1.0) * points, dy)
+            box = text.get_window_extent(renderer)
+        placed.append(box)
+
+
+def _no_offsets(ax: Axes) -> None:
+    """Plain tick labels on every axis: an offset ("+1.5e1") would sit over the axis label of a 3-D axes."""
+    for axis in (ax.xaxis, ax.yaxis, *([ax.zaxis] if hasattr(ax, "zaxis") else [])):
+        formatter = axis.get_major_formatter()
+        if isinstance(formatter, ScalarFormatter):
+            formatter.set_useOffset(False)
 
 
 def error_norms(ax: Axes, tr: Trajectory, mask: np.ndarray, title: str, T: float) -> None:
@@ -38,16 +87,14 @@ def error_norms(ax: Axes, tr: Trajectory, mask: np.ndarray, title: str, T: float
         ax.legend(fontsize=6, ncol=2)
 
 
-def fig4(tr: Trajectory, T: float, title: str, path: Path) -> None:
+def fig4(tr: Trajectory, T: float, title: str, path: Path) -> Figure:
     """Fig. 4 analogue: formation errors of the leaders and containment errors of the followers."""
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), sharey=True)
     error_norms(axes[0], tr, tr.leaders, "formation error ‖ξ_i‖, leaders (eq. 3)", T)
     if tr.followers.any():
         error_norms(axes[1], tr, tr.followers, "containment error ‖ξ_k‖, followers (eq. 4)", T)
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return _save(fig, path)
 
 
 def _hull_edges(points: np.ndarray) -> list[tuple[int, int]]:
@@ -90,7 +137,7 @@ def _feature_edges(hull: ConvexHull, edges: set[tuple[int, int]]) -> list[tuple[
     return keep
 
 
-def fig5(tr: Trajectory, T: float, title: str, path: Path) -> None:
+def fig5(tr: Trajectory, T: float, title: str, path: Path) -> Figure:
     """Fig. 5 analogue: positions at t = 0 and at t = T; leaders' hull dashed, virtual leader a star."""
     fig = plt.figure(figsize=(10, 4.6))
     for col, time in enumerate((0.0, T)):
@@ -108,12 +155,11 @@ def fig5(tr: Trajectory, T: float, title: str, path: Path) -> None:
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
         ax.set_zlabel("z [m]")
+        _no_offsets(ax)
         if col == 0:
             ax.legend(fontsize=7, loc="upper left")
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return _save(fig, path)
 
 
 def comparison(runs: dict[str, Trajectory], T: float, path: Path) -> None:
@@ -160,7 +206,7 @@ def _formation_outline(ax: Axes, points: np.ndarray, **style: object) -> None:
 
 def fig9(
     tr: Trajectory, obstacles: list[tuple[np.ndarray, np.ndarray]], goal: np.ndarray, title: str, path: Path
-) -> None:
+) -> Figure:
     """Fig. 9 analogue: x-y trajectories of every agent with the obstacles, the formation drawn dashed at
     the start, at each mode change and at the end; triangles leaders, circles followers, star the goal."""
     fig, ax = plt.subplots(figsize=(10, 5.2))
@@ -170,8 +216,12 @@ def fig9(
         style = "-" if tr.is_leader[i] else ":"
         ax.plot(tr.p[:, i, 0], tr.p[:, i, 1], style, lw=0.9, label=name)
     ax.plot(tr.p_v[:, 0], tr.p_v[:, 1], "r--", lw=0.7, label="virtual leader")
-    for time in _snapshot_times(tr):
+    times = _snapshot_times(tr)
+    whole = [f"{tr.t[tr.index_at(time)]:.0f}" for time in times]
+    for time in times:
         k = tr.index_at(time)
+        # whole seconds, unless another snapshot rounds to the same second (8.0 s and 8.4 s)
+        label = f"{tr.t[k]:.0f} s" if whole.count(f"{tr.t[k]:.0f}") == 1 else f"{tr.t[k]:.1f} s"
         lead = tr.p[k, tr.leaders, :2]
         if len(lead) >= 3:
             _formation_outline(ax, lead, color="k", ls="--", lw=0.6)
@@ -179,7 +229,7 @@ def fig9(
         ax.scatter(lead[:, 0], lead[:, 1], marker="^", c="tab:blue", s=14, zorder=3)
         ax.scatter(foll[:, 0], foll[:, 1], marker="o", c="tab:red", s=10, zorder=3)
         where = (float(tr.p_v[k, 0]), float(tr.p_v[k, 1]))
-        ax.annotate(f"{tr.t[k]:.0f} s", where, fontsize=7, xytext=(0, 8), textcoords="offset points")
+        ax.annotate(label, where, fontsize=7, xytext=(0, 8), textcoords="offset points")
     ax.scatter(goal[0], goal[1], marker="*", c="red", s=140, zorder=4, label="goal")
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
@@ -187,12 +237,10 @@ def fig9(
     ax.set_title(title, fontsize=10)
     ax.legend(fontsize=7, ncol=4, loc="lower right")
     ax.grid(True, alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return _save(fig, path, [(ax, "up")])
 
 
-def fig11(tr: Trajectory, title: str, path: Path) -> None:
+def fig11(tr: Trajectory, title: str, path: Path) -> Figure:
     """Fig. 11 analogue: formation errors, containment errors and v_x of every agent against time, with
     the planner's mode changes marked."""
     fig, axes = plt.subplots(3, 1, figsize=(10, 7.5), sharex=True)
@@ -209,12 +257,15 @@ def fig11(tr: Trajectory, title: str, path: Path) -> None:
         for e in tr.events[1:]:
             ax.axvline(float(e["t"]), color=MODE_COLOURS.get(str(e["mode"]), "0.5"), lw=0.8, alpha=0.7)
         ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=7, ncol=4, loc="upper right")
+        # beside the axes, where no mode label or curve can run into it
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.005, 1.0), borderaxespad=0.0)
     for e in tr.events[1:]:
         axes[0].annotate(
             str(e["mode"]),
             (float(e["t"]), 1.0),
             xycoords=("data", "axes fraction"),
+            xytext=(0.0, 0.0),
+            textcoords="offset points",
             rotation=90,
             fontsize=7,
             va="top",
@@ -222,14 +273,12 @@ def fig11(tr: Trajectory, title: str, path: Path) -> None:
             color=MODE_COLOURS.get(str(e["mode"]), "0.5"),
         )
     axes[0].set_title(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return _save(fig, path, [(axes[0], "right")])
 
 
 def view3d(
     tr: Trajectory, obstacles: list[tuple[np.ndarray, np.ndarray]], goal: np.ndarray, title: str, path: Path
-) -> None:
+) -> Figure:
     """A 3-D view: obstacle boxes as wireframes, every trajectory, the formation at a few instants."""
     fig = plt.figure(figsize=(10, 6))
     ax = fig.add_subplot(1, 1, 1, projection="3d")
@@ -254,7 +303,6 @@ def view3d(
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_zlabel("z [m]")
+    _no_offsets(ax)
     ax.set_title(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return _save(fig, path)
