@@ -12,6 +12,7 @@ import platform
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from functools import partial
 
 from fcswarm.config.generate import sphere_swarm
 from simworld.reference import ReferenceRunner
@@ -80,22 +81,111 @@ def table(sizes: tuple[int, ...], neighbour_sweep: tuple[int, ...], sweep_agents
                 )
 
 
+HOPS_PER_TICK = 4
+"""The lockstep tick's critical path, one Zenoh hop each: world → leader (body state), leader → planner
+(report), planner → leader (reference and s), leader → world (command). A follower's path (world →
+leader → follower → world) is one hop shorter."""
+
+_ECHO = """
+import sys, threading
+from fcswarm.runtime import bus
+port, prefix = int(sys.argv[1]), sys.argv[2]
+done = threading.Event()
+with bus.open_session(bus.config([f"tcp/127.0.0.1:{port}"], [])) as session:
+    pong = session.declare_publisher(prefix + "/pong")
+    def on_ping(sample):
+        data = sample.payload.to_bytes()
+        if data == b"stop":
+            done.set()
+        else:
+            pong.put(data)
+    session.declare_subscriber(prefix + "/ping", on_ping)
+    print("ready", flush=True)
+    done.wait(300)
+"""
+
+
+def _longer(items: list[float], n: int) -> bool:
+    return len(items) > n
+
+
+def zenoh_floor(samples: int = 2000, size: int = 80) -> dict[str, float]:
+    """The floor under a lockstep tick: one Zenoh hop between two processes on this machine, half the
+    round trip of a ``size``-byte sample (a MAVLink frame) to an echoing process and back, with the same
+    session settings and the same callback-and-condition receive path as fcswarm's processes. Returns
+    the p50 and p99 of the hop [ms] over ``samples`` round trips."""
+    import subprocess
+    import sys
+    import threading
+
+    from fcswarm.runtime import bus
+
+    port, prefix = bus.free_port(), f"fcswarm/bench-floor-{os.getpid()}"
+    child = subprocess.Popen(
+        [sys.executable, "-c", _ECHO, str(port), prefix], stdout=subprocess.PIPE, text=True
+    )
+    hops: list[float] = []
+    try:
+        assert child.stdout is not None
+        child.stdout.readline()  # the echo's session is open
+        cond = threading.Condition()
+        arrived: list[float] = []
+
+        def on_pong(sample: object) -> None:
+            with cond:
+                arrived.append(time.perf_counter())
+                cond.notify()
+
+        with bus.open_session(bus.config([], [f"tcp/127.0.0.1:{port}"])) as session:
+            session.declare_subscriber(prefix + "/pong", on_pong)
+            ping = session.declare_publisher(prefix + "/ping")
+            payload = bytes(size)
+            for k in range(samples + 200):  # the first round trips wait for the route: not counted
+                n = len(arrived)
+                start = time.perf_counter()
+                ping.put(payload)
+                with cond:
+                    if not cond.wait_for(partial(_longer, arrived, n), 1.0):
+                        continue
+                if k >= 200:
+                    hops.append((arrived[-1] - start) / 2)
+            ping.put(b"stop")
+    finally:
+        try:
+            child.wait(10)
+        except subprocess.TimeoutExpired:
+            child.kill()
+            child.wait()
+    if not hops:
+        return {"p50": float("nan"), "p99": float("nan")}
+    hops.sort()
+    return {"p50": 1e3 * hops[len(hops) // 2], "p99": 1e3 * hops[min(len(hops) - 1, int(0.99 * len(hops)))]}
+
+
 def distributed_table(scenarios: tuple[str, ...], out_root: str) -> Iterator[str]:
     """Lines of the distributed benchmark: each scenario launched as processes (lockstep, mesh) and run
-    in the reference runner (delayed feedback, wire rounding) for the baseline."""
+    in the reference runner (delayed feedback, wire rounding) for the baseline; with the floor (one
+    Zenoh hop between two processes, :func:`zenoh_floor`) and each lockstep tick as a multiple of the
+    floor times :data:`HOPS_PER_TICK`, the figure to drive towards 1."""
     from fcswarm.config.scenario import load
     from fcswarm.launcher.launch import launch
 
+    floor = zenoh_floor()
     yield (
         f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; "
         "lockstep clock, mesh profile, loopback"
     )
+    yield (
+        f"floor: one Zenoh hop between two processes, p50 {1e3 * floor['p50']:.0f} µs, "
+        f"p99 {1e3 * floor['p99']:.0f} µs; a lockstep tick is at least {HOPS_PER_TICK} hops"
+    )
     yield ""
     yield (
-        "| scenario | agent processes | ticks | wall [s] | real-time factor | reference [s] | "
-        "distributed / reference | bytes per agent per tick | CPU s per process |"
+        "| scenario | agent processes | ticks | wall [s] | real-time factor | tick [ms] | tick / floor | "
+        "reference [s] | distributed / reference | bytes per agent per tick | CPU s per process | "
+        "CPU per agent-tick [ms] |"
     )
-    yield "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"
+    yield "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"
     for name in scenarios:
         s = load(name)
         code, folder = launch(s, f"{out_root}/{name}")
@@ -106,10 +196,14 @@ def distributed_table(scenarios: tuple[str, ...], out_root: str) -> Iterator[str
         ReferenceRunner(s.with_controller(acceleration_feedback="delayed"), wire=True).run()
         ref = time.perf_counter() - start
         ticks = round(s.run.duration / s.bodies.dt) + 1
+        tick_ms = 1e3 * d["wall_seconds"] / ticks
+        per_process = d["cpu_seconds_children"] / d["processes"]
         yield (
             f"| {name} | {len(s.agents)} | {ticks} | {d['wall_seconds']:.1f} | {d['real_time_factor']:.2f} | "
+            f"{tick_ms:.2f} | {tick_ms / (HOPS_PER_TICK * floor['p50']):.1f}× | "
             f"{ref:.2f} | {d['wall_seconds'] / ref:.0f}× | {d['bytes_per_agent_per_tick']:.0f} | "
-            f"{d['cpu_seconds_children'] / d['processes']:.1f} |" + ("" if code == 0 else f" (exit {code})")
+            f"{per_process:.1f} | {1e3 * per_process / ticks:.2f} |"
+            + ("" if code == 0 else f" (exit {code})")
         )
 
 

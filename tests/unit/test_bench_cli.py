@@ -17,3 +17,11 @@ def test_bench_prints_a_row_per_size_and_mode(fcswarm):
 def test_bench_rejects_bad_sizes(fcswarm):
     r = fcswarm("bench", "--sizes", "16,x")
     assert r.code == 2 and "comma-separated whole numbers" in r.err
+
+
+def test_the_zenoh_floor_is_a_measured_round_trip_between_two_processes():
+    """What a loaded 2-core machine still guarantees: every sample came back, well within a tick."""
+    from simworld.bench import zenoh_floor
+
+    floor = zenoh_floor(samples=200)
+    assert 0.0 < floor["p50"] <= floor["p99"] < 20.0  # [ms]; a 50 Hz tick is 20 ms
