@@ -615,6 +615,10 @@ def _add_router(sub: _Subparsers, name: str) -> None:
     _tls_option(p, "a client needs a certificate of the swarm CA")
     _no_acl_option(p)
     _config_options(p)
+    p.epilog = (
+        "Without -l the router listens on tcp/127.0.0.1:7447, or, given -c, where the file says (a file that "
+        "names no listen endpoint gets zenohd's default, tcp/[::]:7447 on every interface)."
+    )
 
 
 def _router(args: argparse.Namespace) -> int:

@@ -32,7 +32,6 @@ import dataclasses
 import time
 from typing import Any
 
-import msgpack
 import numpy as np
 
 from fcswarm.config.hardware import budget_warnings
@@ -325,4 +324,4 @@ class Flight:
 
 def _publish_health(node: Node, v: Any, now: float) -> None:
     key = node.keys.body_health(v.agent)
-    node.publish(key, msgpack.packb(health(v, now), use_bin_type=True))
+    node.publish_record(key, health(v, now))

@@ -23,6 +23,7 @@ import os
 import select
 import socket
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,6 +44,21 @@ HEARTBEAT_PERIOD = 1.0
 ORIGIN_PERIOD = 5.0
 COMMANDS = ("MAV_CMD_NAV_LAND", "MAV_CMD_DO_FLIGHTTERMINATION")
 """What a ground station may ask; either stops the whole swarm (the formation has no single-vehicle land)."""
+
+
+def _verifying(common: Any) -> Any:
+    """pymavlink's common-dialect link with the signature checked before the stream timestamp is stored:
+    pymavlink's own check records a new stream's timestamp first, so one forged frame with a far-future
+    timestamp would make it refuse every genuine command after it."""
+
+    class Verifying(common.MAVLink):  # type: ignore[misc]
+        def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+            secret = self.signing.secret_key
+            if hashlib.sha256(secret + bytes(msgbuf[:-6])).digest()[:6] != bytes(msgbuf[-6:]):
+                return False
+            return bool(super().check_signature(msgbuf, srcSystem, srcComponent))
+
+    return Verifying
 
 
 def gcs_passphrase(swarm_key: bytes) -> str:
@@ -111,11 +127,14 @@ class Forwarder:
         self.mav = common
         kind, address = endpoint
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        if kind == "udpin":
-            self.sock.bind(address)
-            self.peer: tuple[str, int] | None = None
-        else:
-            self.peer = address
+        self.peer: tuple[str, int] | None = None if kind == "udpin" else address
+        self.listening = kind == "udpin"
+        try:
+            if kind == "udpin":
+                self.sock.bind(address)
+        except OSError as exc:
+            self.sock.close()
+            raise FcswarmError(f"--mavlink udpin:{address[0]}:{address[1]}: {exc.strerror or exc}") from None
         self.sock.setblocking(False)
         self.ids, self.origin, self.key = ids, origin, key
         self.vehicles: dict[str, Any] = {}
@@ -125,7 +144,7 @@ class Forwarder:
                 m.signing.secret_key, m.signing.sign_outgoing = key, True
                 m.signing.timestamp = signing_time()
             self.vehicles[name] = m
-        self.parser = common.MAVLink(None)
+        self.parser = _verifying(common)(None)
         self.parser.robust_parsing = True
         if key is not None:  # without a callback, pymavlink refuses every frame not signed with the key
             self.parser.signing.secret_key = key
@@ -138,8 +157,11 @@ class Forwarder:
     def _send(self, name: str, msg: Any) -> None:
         if self.peer is None:
             return  # udpin: nobody to answer yet
+        vehicle = self.vehicles[name]
+        if self.key is not None:  # pymavlink only adds 1 per frame: keep it at the wall clock
+            vehicle.signing.timestamp = max(vehicle.signing.timestamp, signing_time())
         try:
-            self.sock.sendto(msg.pack(self.vehicles[name]), self.peer)
+            self.sock.sendto(msg.pack(vehicle), self.peer)
             self.counts.forwarded += 1
         except OSError:
             pass  # nobody listening (ICMP unreachable) or a full buffer: the next period sends again
@@ -182,11 +204,12 @@ class Forwarder:
                 return out
             except OSError:
                 return out  # ICMP port unreachable from a ground station not yet listening
-            if self.peer is None:
-                self.peer = sender
             if self.key is not None:  # a new signing stream is accepted at most a minute behind this clock
                 self.parser.signing.timestamp = max(self.parser.signing.timestamp, signing_time())
-            for msg in self.parser.parse_buffer(bytearray(data)) or []:
+            messages = self.parser.parse_buffer(bytearray(data)) or []
+            if self.listening and any(m.get_type() != "BAD_DATA" for m in messages):
+                self.peer = sender  # udpin: answer the ground station that last sent a valid frame
+            for msg in messages:
                 got = self._command(msg)
                 if got is not None:
                     out.append(got)
@@ -208,6 +231,9 @@ class Forwarder:
             return None  # for another vehicle on the same link
         target = names.get(msg.target_system, "")
         wanted = [getattr(self.mav, c) for c in COMMANDS]
+        if msg.command == self.mav.MAV_CMD_DO_FLIGHTTERMINATION and msg.param1 < 0.5:
+            self.ack(target or next(iter(self.ids)), msg, self.mav.MAV_RESULT_DENIED)
+            return None  # param1 below 0.5 asks not to terminate
         if msg.command not in wanted:
             self.ack(target or next(iter(self.ids)), msg, self.mav.MAV_RESULT_UNSUPPORTED)
             self.counts.refuse(f"command {msg.command} not supported")
@@ -222,6 +248,60 @@ class Forwarder:
                 command.command, result, 0, 0, command.get_srcSystem(), command.get_srcComponent()
             ),
         )
+
+
+class _Stop:
+    """The swarm's emergency stop asked by the ground station: sent from a thread (the forwarder keeps
+    sending heartbeats and positions meanwhile), acknowledged IN_PROGRESS at once and ACCEPTED (or FAILED)
+    once every process has gone. A command repeated meanwhile or afterwards gets the same answer."""
+
+    def __init__(self) -> None:
+        self.thread: threading.Thread | None = None
+        self.result: tuple[int, str] | None = None
+        self.waiting: list[tuple[str, Any]] = []
+
+    def ask(
+        self, fwd: Forwarder, w: Watch, secret: bytes | None, name: str, command: Any, out: TextIO
+    ) -> None:
+        fwd.counts.accepted += 1
+        if self.result is not None:
+            fwd.ack(
+                name,
+                command,
+                fwd.mav.MAV_RESULT_ACCEPTED if self.result[0] == 0 else fwd.mav.MAV_RESULT_FAILED,
+            )
+            return
+        fwd.ack(name, command, fwd.mav.MAV_RESULT_IN_PROGRESS)
+        self.waiting.append((name, command))
+        if self.thread is not None:
+            return
+        what = fwd.mav.enums["MAV_CMD"][command.command].name
+        print(
+            f"signed {what} from system {command.get_srcSystem()}: stopping the swarm", file=out, flush=True
+        )
+
+        def run() -> None:
+            try:
+                self.result = stop_swarm(w, secret, "operator", 5.0)
+            except FcswarmError as exc:  # nothing alive any more
+                self.result = (0, str(exc))
+
+        self.thread = threading.Thread(target=run, daemon=True)
+        self.thread.start()
+
+    def finish(self, fwd: Forwarder, out: TextIO, wait: bool = True) -> None:
+        """Send the final answers once the stop is done (``wait``: join it first, at most 10 s)."""
+        if self.thread is None or not self.waiting:
+            return
+        if wait:
+            self.thread.join(10.0)
+        if self.result is None:
+            return
+        code, message = self.result
+        for name, command in self.waiting:
+            fwd.ack(name, command, fwd.mav.MAV_RESULT_ACCEPTED if code == 0 else fwd.mav.MAV_RESULT_FAILED)
+        self.waiting = []
+        print(message, file=out, flush=True)
 
 
 def passphrase_file(folder: Path, secret: bytes) -> Path:
@@ -266,6 +346,7 @@ def gcs(
     fwd = Forwarder(endpoint, ids, where, key)
     newest: dict[str, State] = {}
     decoder = Decoder(secret)
+    stop = _Stop()
     try:
         with Watch(folder, endpoints, login) as w:
             keys = {w.keys.agent_state(n): n for n in ids}
@@ -274,9 +355,9 @@ def gcs(
                 name = keys.get(str(sample.key_expr))
                 if name is None:
                     return
-                st = decoder.decode(str(sample.key_expr), "agent_state", sample.payload.to_bytes())
-                if st is not None and st.sysid == ids[name]:
-                    with w.cond:
+                with w.cond:  # one decoder, callbacks from several links: decode one frame at a time
+                    st = decoder.decode(str(sample.key_expr), "agent_state", sample.payload.to_bytes())
+                    if st is not None and st.sysid == ids[name]:
                         newest[name] = st
 
             w.session.declare_subscriber(w.keys.agent_state("*"), on_state)
@@ -287,7 +368,7 @@ def gcs(
                 flush=True,
             )
             started = time.monotonic()
-            last_beat = last_origin = -math.inf
+            last_beat = last_origin = next_position = -math.inf
             seen_alive = False
             while duration is None or time.monotonic() - started < duration:
                 now = time.monotonic()
@@ -295,30 +376,28 @@ def gcs(
                     states, alive = dict(newest), set(w.alive)
                 seen_alive = seen_alive or bool(alive)
                 if seen_alive and not alive:
+                    stop.finish(fwd, out)
                     print("the swarm has gone", file=out)
                     break
                 beat, send_origin = now - last_beat >= HEARTBEAT_PERIOD, now - last_origin >= ORIGIN_PERIOD
+                positions = now >= next_position
                 for name in ids:
                     if beat:
                         fwd.heartbeat(name, AGENT.format(name) in alive)
                     if send_origin:
                         fwd.origin_messages(name)
-                    if name in states:
+                    if positions and name in states:
                         fwd.position(name, states[name])
                 last_beat = now if beat else last_beat
                 last_origin = now if send_origin else last_origin
+                next_position = max(next_position + 1.0 / rate, now) if positions else next_position
                 for target, command in fwd.commands():
-                    what = fwd.mav.enums["MAV_CMD"][command.command].name
-                    print(
-                        f"signed {what} from system {command.get_srcSystem()}: stopping the swarm", file=out
-                    )
-                    fwd.ack(target or next(iter(ids)), command, fwd.mav.MAV_RESULT_IN_PROGRESS)
-                    code, message = stop_swarm(w, secret, "operator", 5.0)
-                    result = fwd.mav.MAV_RESULT_ACCEPTED if code == 0 else fwd.mav.MAV_RESULT_FAILED
-                    fwd.ack(target or next(iter(ids)), command, result)
-                    fwd.counts.accepted += 1
-                    print(message, file=out, flush=True)
-                select.select([fwd.sock], [], [], max(0.0, 1.0 / rate - (time.monotonic() - now)))
+                    stop.ask(fwd, w, secret, target or next(iter(ids)), command, out)
+                stop.finish(fwd, out, wait=False)
+                select.select(
+                    [fwd.sock], [], [], max(0.0, min(next_position, last_beat + 1.0) - time.monotonic())
+                )
+            stop.finish(fwd, out)
     except KeyboardInterrupt:
         pass
     finally:

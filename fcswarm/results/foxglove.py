@@ -3,9 +3,10 @@ and plots (``docs/gcs.md`` §6).
 
 Topics (all JSON; time is mission time, so a run starts at the epoch):
 
-- ``/scene`` (``foxglove.SceneUpdate``): the obstacles (boxes, once), then at every sample the bodies
-  (leaders blue, followers orange), the virtual leader (black), the leaders' formation outline and the
-  planner's mode as text above V;
+- ``/obstacles`` (``foxglove.SceneUpdate``): the obstacle boxes, once (a panel shows a topic's latest
+  message, so they stay at any time of the timeline);
+- ``/scene`` (``foxglove.SceneUpdate``): at every sample the bodies (leaders blue, followers orange), the
+  virtual leader (black), the leaders' formation outline and the planner's mode as text above V;
 - ``/agents/<name>/pose`` (``foxglove.PoseInFrame``): each body, for the 3-D panel's pose layers;
 - ``/agents/<name>/errors`` (``fcswarm.AgentErrors``): ‖ξ_i‖, ‖ζ_i‖ of eqs. (3)-(6) and the command, for
   the Plot panel;
@@ -68,10 +69,15 @@ _ENTITY = {
         "id": {"type": "string"},
         "lifetime": _TIME,
         "frame_locked": {"type": "boolean"},
+        "metadata": {"type": "array"},
+        "arrows": {"type": "array"},
         "cubes": {"type": "array", "items": _SHAPE},
         "spheres": {"type": "array", "items": _SHAPE},
+        "cylinders": {"type": "array"},
         "lines": {"type": "array", "items": _LINE},
+        "triangles": {"type": "array"},
         "texts": {"type": "array", "items": _TEXT},
+        "models": {"type": "array"},
     },
 }
 SCHEMAS: dict[str, dict[str, Any]] = {
@@ -178,6 +184,7 @@ def write(path: Path, s: Scenario, tr: Trajectory, rate: float = RATE) -> int:
             return int(w.register_channel(topic=topic, message_encoding="json", schema_id=ids[schema]))
 
         scene = channel("/scene", "foxglove.SceneUpdate")
+        static = channel("/obstacles", "foxglove.SceneUpdate")  # its own topic: a panel keeps it at any time
         poses = {n: channel(f"/agents/{n}/pose", "foxglove.PoseInFrame") for n in tr.names}
         errors = {n: channel(f"/agents/{n}/errors", "fcswarm.AgentErrors") for n in tr.names}
         planner = channel("/planner", "fcswarm.Planner")
@@ -197,7 +204,7 @@ def write(path: Path, s: Scenario, tr: Trajectory, rate: float = RATE) -> int:
             for o in s.obstacles
         ]
         t0 = float(tr.t[0]) if len(tr.t) else 0.0
-        put(scene, t0, {"deletions": [], "entities": [_entity(t0, "obstacles", cubes=boxes)]})
+        put(static, t0, {"deletions": [], "entities": [_entity(t0, "obstacles", cubes=boxes)]})
         for k in samples(tr, rate):
             t = float(tr.t[k])
             entities = [

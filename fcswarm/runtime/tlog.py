@@ -26,11 +26,18 @@ class Tlog:
 
     def __init__(self, path: Path, every: int = 200) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
+        if path.exists():  # a restarted process: cut a torn last entry, or its frames would hide ours
+            whole = whole_length(path.read_bytes())
+            with path.open("r+b") as f:
+                f.truncate(whole)
         self._file = path.open("ab")
         self._every = every
         self._pending = 0
 
     def write(self, frame: bytes, usec: int | None = None) -> None:
+        """Append one MAVLink frame (anything else, a msgpack record, is not telemetry: skipped)."""
+        if not frame or frame[0] not in (_V2, _V1):
+            return
         stamp = int(time.time() * 1e6) if usec is None else usec
         self._file.write(_STAMP.pack(stamp) + frame)
         self._pending += 1
@@ -58,22 +65,37 @@ def frame_length(data: bytes, at: int) -> int | None:
     return n if at + n <= len(data) else None
 
 
-def frames(path: Path) -> Iterator[tuple[int, bytes]]:
-    """(time [µs since the epoch], frame) of each whole entry of a tlog, in file order; reading stops at
-    a torn or corrupt tail (a kill mid-write), keeping what came before."""
-    data = path.read_bytes()
+def _entries(data: bytes) -> Iterator[tuple[int, int, int]]:
+    """(offset, stamp, frame length) of each whole entry from the start, up to a torn or corrupt tail."""
     at = 0
     while at + _STAMP.size < len(data):
         (stamp,) = _STAMP.unpack_from(data, at)
         n = frame_length(data, at + _STAMP.size)
         if n is None:
             return
-        yield stamp, data[at + _STAMP.size : at + _STAMP.size + n]
+        yield at, stamp, n
         at += _STAMP.size + n
 
 
+def whole_length(data: bytes) -> int:
+    """The length of the whole entries at the start of a tlog's bytes."""
+    end = 0
+    for at, _, n in _entries(data):
+        end = at + _STAMP.size + n
+    return end
+
+
+def frames(path: Path) -> Iterator[tuple[int, bytes]]:
+    """(time [µs since the epoch], frame) of each whole entry of a tlog, in file order; reading stops at
+    a torn or corrupt tail (a kill mid-write), keeping what came before."""
+    data = path.read_bytes()
+    for at, stamp, n in _entries(data):
+        yield stamp, data[at + _STAMP.size : at + _STAMP.size + n]
+
+
 def merge(paths: Iterable[Path], out: Path) -> int:
-    """Merge tlogs (each in time order) into one at ``out``, in time order; the number of frames."""
+    """Merge tlogs (each in time order) into one at ``out``, in time order (each file's own order kept
+    where its clock stepped back); the number of frames."""
     count = 0
     with out.open("wb") as f:
         for stamp, frame in heapq.merge(*(frames(p) for p in paths if p.exists()), key=lambda e: e[0]):

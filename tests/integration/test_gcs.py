@@ -178,6 +178,19 @@ def test_a_ground_station_sees_each_agent_and_only_a_signed_land_stops_the_swarm
             assert sw.thread.is_alive(), "an unsigned land stopped the swarm"
 
             gs.setup_signing(gcs_key(sw.passphrase()), sign_outgoing=True)
+            # a forged frame on the ground station's own signing stream, stamped far in the future: it
+            # must not make the forwarder refuse the genuine command after it as "old"
+            from pymavlink.dialects.v20 import common
+
+            from fcswarm.protocol.wire import signing_time
+
+            forger = common.MAVLink(None, srcSystem=gs.mav.srcSystem, srcComponent=gs.mav.srcComponent)
+            forger.signing.secret_key, forger.signing.sign_outgoing = bytes(32), True
+            forger.signing.link_id = gs.mav.signing.link_id
+            forger.signing.timestamp = signing_time() + 10**10
+            gs.write(common.MAVLink_command_long_message(0, 0, 21, 0, 0, 0, 0, 0, 0, 0, 0).pack(forger))
+            time.sleep(0.5)
+            assert sw.thread.is_alive(), "a forged land stopped the swarm"
             gs.mav.command_long_send(0, 0, 21, 0, 0, 0, 0, 0, 0, 0, 0)  # the same, signed
             ack = None
             until = time.monotonic() + 15
@@ -191,7 +204,7 @@ def test_a_ground_station_sees_each_agent_and_only_a_signed_land_stops_the_swarm
             text, _ = sw.forwarder.communicate(timeout=30)
     finally:
         gs.close()
-    assert "commands accepted 1;" in text and "1 unsigned or badly signed" in text, text
+    assert "commands accepted 1;" in text and "2 unsigned or badly signed" in text, text
     folder = _stopped_by_the_operator(sw)
     worst = 0.0
     for msg in local:  # the run's own record of each agent's state at the tick a frame was stamped with

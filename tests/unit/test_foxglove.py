@@ -33,13 +33,14 @@ def test_the_mcap_holds_the_scene_poses_errors_and_planner_of_the_run(tmp_path):
     by_topic: dict[str, list] = {}
     for topic, ns, data in messages:
         by_topic.setdefault(topic, []).append((ns, data))
-    scene = by_topic["/scene"]
-    (obstacles,) = scene[0][1]["entities"]
+    ((_, static),) = by_topic["/obstacles"]
+    (obstacles,) = static["entities"]
     assert obstacles["id"] == "obstacles" and len(obstacles["cubes"]) == len(s.obstacles)
     o = s.obstacles[0]
     assert obstacles["cubes"][0]["size"]["x"] == o.max[0] - o.min[0]
-    assert len(scene) == 1 + len(ks)
-    for (ns, update), k in zip(scene[1:], ks, strict=True):
+    scene = by_topic["/scene"]
+    assert len(scene) == len(ks)
+    for (ns, update), k in zip(scene, ks, strict=True):
         assert ns == round(tr.t[k] * 1e9)
         entities = {e["id"]: e for e in update["entities"]}
         for i, name in enumerate(tr.names):

@@ -41,3 +41,19 @@ def test_merge_orders_frames_by_time_across_processes(tmp_path):
     assert merge([a, b, tmp_path / "missing.tlog"], out) == 8
     stamps = [t for t, _ in frames(out)]
     assert stamps == sorted(stamps) == [0, 5, 10, 15, 20, 25, 30, 35]
+
+
+def test_a_restarted_process_cuts_the_torn_entry_its_kill_left_and_its_frames_follow(tmp_path):
+    path = tmp_path / "agent-F1.tlog"
+    first, second = _frames(1, 3, signed=True), _frames(1, 2, signed=False)
+    log = Tlog(path)
+    for k, frame in enumerate(first):
+        log.write(frame, usec=k)
+    log.close()
+    path.write_bytes(path.read_bytes()[:-5])  # SIGKILL in the middle of the last entry
+    log = Tlog(path)  # the restart
+    for k, frame in enumerate(second):
+        log.write(frame, usec=10 + k)
+    log.write(b"\x81\xa4not a frame", usec=20)  # a msgpack record is not telemetry
+    log.close()
+    assert [f for _, f in frames(path)] == first[:-1] + second
