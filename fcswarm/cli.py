@@ -445,6 +445,13 @@ def _add_launch(sub: _Subparsers, name: str) -> None:
         "freeze, restart: fcswarm/runtime/faults.py); wall clock",
     )
     p.add_argument(
+        "--plots",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="draw the figures when the run ends (default on; --no-plots: data, metrics, logs and "
+        "run.mcap only)",
+    )
+    p.add_argument(
         "--netns",
         action="store_true",
         help="run each process in its own network namespace with its own address (mesh profile, root, "
@@ -483,6 +490,7 @@ def _launch(args: argparse.Namespace) -> int:
         access=args.access,
         secrets_dir=args.secrets,
         tls=args.tls,
+        plots=args.plots,
     )
     code, folder = launch(s, args.out, options)
     m = json.loads((folder / "metrics.json").read_text(encoding="utf-8"))

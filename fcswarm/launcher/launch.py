@@ -89,6 +89,8 @@ class LaunchOptions:
     tls: bool = False
     bodies: str = "sim"
     cfemu_port: int | None = None
+    plots: bool = True
+    """Draw the run's figures when it ends (``--no-plots``: data, metrics and logs only, seconds sooner)."""
 
 
 def launch(s: Scenario, out: str | None, options: LaunchOptions | None = None) -> tuple[int, Path]:
@@ -284,7 +286,18 @@ def launch(s: Scenario, out: str | None, options: LaunchOptions | None = None) -
         "estop": stopped[0] if stopped else None,
     }
     killed = {n for n, e in injected.items() if e["kind"] == "kill" and "restarted_t" not in e}
-    code = collect(s, folder, plan.processes, swarm, codes, interrupted, extra, ignore=killed, served=served)
+    code = collect(
+        s,
+        folder,
+        plan.processes,
+        swarm,
+        codes,
+        interrupted,
+        extra,
+        ignore=killed,
+        served=served,
+        plots=o.plots,
+    )
     return code, folder
 
 
@@ -344,6 +357,7 @@ def collect(
     extra: dict[str, Any] | None = None,
     ignore: set[str] | None = None,
     served: dict[str, tuple[str, ...]] | None = None,
+    plots: bool = True,
 ) -> int:
     """Turn the processes' records into the run folder's trajectory, metrics, plots and links.json;
     the exit code: 0, 1 if a process or the mission failed, 130 if interrupted. ``served``: the body
@@ -409,7 +423,7 @@ def collect(
         "sense_to_act_latency_ms": _percentiles(latency),
         "missed_tick_fraction": None if missed is None else missed / (len(s.agents) * max(1, ticks_served)),
     }
-    write_run(folder, s, tr, m)
+    write_run(folder, s, tr, m, with_plots=plots)
     if interrupted:
         return 130
     # None: not known here; ``ignore``: processes a fault killed on purpose

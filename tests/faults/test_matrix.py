@@ -107,7 +107,10 @@ def _run(row: Row, tmp_path: Path) -> Outcome:
     base = PAPER if row.scenario == "paper-sim" else EXP1
     s = load(row.scenario, [*base, *row.overrides])
     code, folder = launch(
-        s, str(tmp_path / "run"), LaunchOptions(clock="wall", faults=str(path) if row.faults else None)
+        s,
+        str(tmp_path / "run"),
+        # no figures: the row reads the data, and drawing would load the machine beside the other row
+        LaunchOptions(clock="wall", faults=str(path) if row.faults else None, plots=False),
     )
     dt = s.bodies.dt
     modes, tables = {}, {}

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from fcswarm.config.scenario import load
-from fcswarm.launcher.launch import launch
+from fcswarm.launcher.launch import LaunchOptions, launch
 
 pytestmark = pytest.mark.slow
 
@@ -35,8 +35,10 @@ def _dump(tlog: Path, kind: str) -> list[dict]:  # type: ignore[type-arg]
 
 def test_mavlogdump_decodes_the_run_tlog_into_the_recorded_states(tmp_path, fcswarm):
     s = load("experiment1", ["run.duration=3"])
-    _, folder = launch(s, str(tmp_path / "run"))  # 3 s: too short for the goal, long enough for 150 ticks
-    assert (folder / "trajectory.npz").exists()
+    # 3 s: too short for the goal, long enough for 150 ticks; no figures (--no-plots): data only
+    _, folder = launch(s, str(tmp_path / "run"), LaunchOptions(plots=False))
+    assert (folder / "trajectory.npz").exists() and (folder / "run.mcap").exists()
+    assert not list(folder.glob("*.png"))
     r = fcswarm("dialect", "install")
     assert r.code == 0 and r.out.strip().endswith("fcswarm.py")
     tr = np.load(folder / "trajectory.npz")
