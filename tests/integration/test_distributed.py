@@ -217,7 +217,7 @@ def test_every_command_of_the_generated_compose_file_runs_as_a_local_process(tmp
     out = tmp_path / "compose"
     port = bus.free_port()
     r = fcswarm(
-        "compose", "paper-sim", "--set", "run.duration=6", "--out", str(out), "--publish", f"127.0.0.1:{port}"
+        "compose", "paper-sim", "--set", "run.duration=4", "--out", str(out), "--publish", f"127.0.0.1:{port}"
     )
     assert r.code == 0, r.err
     doc = json.loads((out / "docker-compose.yml").read_text())

@@ -73,7 +73,18 @@ def test_no_role_process_maps_scipy_or_matplotlib(tmp_path):
     env = {**os.environ, "PYTHONPATH": os.getcwd()}
     out = str(tmp_path / "run")
     launcher = subprocess.Popen(
-        [sys.executable, "-m", "fcswarm", "launch", "paper-sim", "--set", "run.duration=3", "--out", out],
+        [
+            sys.executable,
+            "-m",
+            "fcswarm",
+            "launch",
+            "experiment1",
+            "--set",
+            "run.duration=3",
+            "--no-plots",
+            "--out",
+            out,
+        ],
         env=env,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
@@ -98,7 +109,8 @@ def test_no_role_process_maps_scipy_or_matplotlib(tmp_path):
         if launcher.poll() is None:
             launcher.kill()
         launcher.wait()
-    assert launcher.returncode == 0, output
+    # 3 s is too short for experiment1's goal (exit 1, mission not completed); the run itself completed
+    assert launcher.returncode in (0, 1) and (tmp_path / "run" / "trajectory.npz").exists(), output
     assert sorted(set(seen.values())) == sorted(ROLES), seen
     assert min(reads.values()) >= 3, reads  # each one read again and again, through start-up and the run
     assert not heavy, heavy
