@@ -226,8 +226,8 @@ def test_zenoh_config_flags_are_checked():
         bus.config([], [], entries=["nonsense"])
     with pytest.raises(FcswarmError, match="no/such/key"):
         bus.config([], [], entries=["no/such/key:1"])
-    with pytest.raises(FcswarmError, match="expected tcp/HOST:PORT"):
-        bus.config(["udp/whatever"], [])
+    with pytest.raises(FcswarmError, match="expected PROTOCOL/ADDRESS"):
+        bus.config(["127.0.0.1:7447"], [])  # no protocol (udp/, quic/, ws/... are locators too)
     with pytest.raises(FcswarmError, match="cannot use this Zenoh configuration"):
         bus.config([], [], base="/nonexistent/zenoh.json5")
 
