@@ -23,13 +23,16 @@ from typing import Any
 import pytest
 
 from fcswarm.runtime import bus
-from fcswarm.runtime.lifetime import ENV, SWARM_GRACE
+from fcswarm.runtime.lifetime import ENV, ORPHAN_GRACE, SWARM_GRACE
 
 SCENARIO = "experiment1"
 UP_TIMEOUT = 60.0
 """How long the swarm may take to start ticking (about 10 s on an idle two-core machine)."""
-GONE_WITHIN = 10.0
-"""How soon after its launcher's end no process of a run may be left."""
+GONE_WITHIN = ORPHAN_GRACE + 5.0
+"""How soon after its launcher's end no process of a run may be left: a child stops within
+ORPHAN_GRACE or exits hard at its end (a Zenoh close that hangs once the router has gone too), and a
+loaded machine may take a few seconds more to schedule that exit and reap it. The graceful stop usually
+takes 0.1-1 s; the log line "not stopped within" says when the hard exit was needed."""
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="scans /proc")
 
