@@ -86,5 +86,7 @@ def test_signed_frames_relayed_onto_other_keys_change_nothing(tmp_path):
     distributed = Trajectory.load(out / "trajectory.npz")
     reference = ReferenceRunner(s, wire=True).run()
     assert float(np.abs(distributed.p - reference.p).max()) <= 1e-9
-    assert float(np.abs(distributed.u - reference.u).max()) <= 1e-9
+    # every applied command (the last tick's are only recorded, and may not have arrived: the world's log
+    # says "tick N (the last): ... ended before their commands arrived")
+    assert float(np.abs(distributed.u[:-1] - reference.u[:-1]).max()) <= 1e-9
     assert float(np.linalg.norm(distributed.u, axis=-1).max()) <= s.controller.u_max * (1 + 1e-6)

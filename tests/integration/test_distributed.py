@@ -49,7 +49,9 @@ def test_distributed_experiment1_equals_the_reference_tick_for_tick(experiment1_
     gap = float(np.abs(distributed.p - reference.p).max())
     print(f"experiment1: max position difference distributed vs reference = {gap:.3g} m")
     assert gap <= 1e-9  # docs/runtime.md §5.3: 1.2e-15 m
-    assert np.abs(distributed.u - reference.u).max() <= 1e-9
+    # every applied command; the last tick's are only recorded, and an agent may end before the world
+    # hears its last one (the world then records the one it held: simworld/process.py)
+    assert np.abs(distributed.u[:-1] - reference.u[:-1]).max() <= 1e-9
     assert np.abs(distributed.xi - reference.xi).max() <= 1e-9
     assert [e["mode"] for e in distributed.events] == [e["mode"] for e in reference.events]
 

@@ -52,5 +52,6 @@ def test_a_noisy_distributed_run_equals_the_reference_tick_for_tick(tmp_path):
     gap = float(np.abs(distributed.p - reference.p).max())
     print(f"paper-sim with noise: distributed vs reference {gap:.3g} m")
     assert gap <= 1e-9
-    assert float(np.abs(distributed.u - reference.u).max()) <= 1e-9
+    # every applied command (the last tick's are only recorded, and may not have arrived)
+    assert float(np.abs(distributed.u[:-1] - reference.u[:-1]).max()) <= 1e-9
     assert float(np.abs(distributed.u - noiseless.u).max()) > 1e-3  # the noise really acted
