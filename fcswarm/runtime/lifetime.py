@@ -207,10 +207,32 @@ def _launcher_gone(launcher: int) -> None:
         os.kill(os.getpid(), signal.SIGTERM)
 
 
+_flushers: list[Callable[[], None]] = []
+
+
+def on_hard_exit(flush: Callable[[], None]) -> None:
+    """Call ``flush`` (write buffered records to disk) before a hard exit, so what a process recorded is
+    not lost when its stop hangs. Each gets at most :data:`FLUSH_WITHIN` s, on a thread of its own: a flush
+    that blocks (the main thread stuck inside a write) cannot hold the exit back."""
+    _flushers.append(flush)
+
+
+FLUSH_WITHIN = 1.0
+
+
 def _hard_exit() -> None:
     _told.clear()
     _tell(f"fcswarm: not stopped within {ORPHAN_GRACE:g} s of the launcher's end; exiting")
+    for flush in list(_flushers):
+        worker = threading.Thread(target=_quietly, args=(flush,), daemon=True)
+        worker.start()
+        worker.join(FLUSH_WITHIN)
     os._exit(EXIT_ORPHANED)
+
+
+def _quietly(flush: Callable[[], None]) -> None:
+    with contextlib.suppress(Exception):  # a closed or broken file: nothing more to save; the exit goes on
+        flush()
 
 
 def _at_exit() -> None:

@@ -26,7 +26,7 @@ from fcswarm.config.scenario import VIRTUAL_LEADER, Scenario, load, to_toml
 from fcswarm.errors import FcswarmError
 from fcswarm.protocol.keys import PLANNER, PLANNER_SYSID, WORLD_SYSID, Keys, is_world
 from fcswarm.protocol.wire import ESTOP_REASONS, Decoder, Encoder, Estop, load_key, swarm_tag
-from fcswarm.runtime import bus
+from fcswarm.runtime import bus, lifetime
 from fcswarm.runtime.faults import Injector, load_faults
 from fcswarm.runtime.health import LinkRow, link_state
 from fcswarm.runtime.tlog import Tlog
@@ -154,6 +154,8 @@ class Node:
         try:
             self.records = Records(options.run_dir / "records" / f"{name}.msgpack")
             self.tlog = Tlog(options.run_dir / "records" / f"{name}.tlog")
+            lifetime.on_hard_exit(self.records.flush)  # an orphan whose stop hangs keeps what it recorded
+            lifetime.on_hard_exit(self.tlog.flush)
         except OSError as exc:
             raise FcswarmError(f"{options.run_dir}: cannot write records: {exc.strerror or exc}") from None
         receiver = VIRTUAL_LEADER if name == PLANNER else name.removeprefix("agent-")

@@ -45,6 +45,10 @@ class Tlog:
             self._file.flush()
             self._pending = 0
 
+    def flush(self) -> None:
+        self._file.flush()
+        self._pending = 0
+
     def close(self) -> None:
         if not self._file.closed:
             self._file.flush()

@@ -294,3 +294,36 @@ def test_a_child_whose_launcher_died_before_it_was_tied_stops_at_once(tmp_path):
         os.close(write)
     assert child.returncode == -signal.SIGTERM
     assert f"the launcher (pid {gone.pid}) has gone".encode() in child.stderr
+
+
+HUNG_CHILD = """
+import os, sys, time
+from fcswarm.runtime import lifetime
+lifetime.ORPHAN_GRACE = 1.0  # the hard exit comes after 1 s instead of 10
+buffered = open(sys.argv[1], "w")
+buffered.write("recorded before the hang")  # still in the file object's buffer
+lifetime.on_hard_exit(buffered.flush)
+lifetime.interrupt_on_signals()  # as a role process does: SIGTERM becomes the Ctrl-C path
+lifetime.tie()
+open(sys.argv[2], "w").write(str(os.getpid()))
+while True:  # a stop that hangs: the SIGTERM of the launcher's end is swallowed
+    try:
+        time.sleep(120)
+    except BaseException:
+        pass
+"""
+
+
+def test_an_orphan_whose_stop_hangs_exits_hard_and_keeps_what_it_recorded(tmp_path, reaper):
+    records, pidfile = tmp_path / "records.txt", tmp_path / "child.pid"
+    fake = reaper.popen(
+        [sys.executable, "-c", FAKE_LAUNCHER, sys.executable, "-c", HUNG_CHILD, str(records), str(pidfile)]
+    )
+    assert _until(lambda: pidfile.exists() and pidfile.read_text(), 30)
+    child = int(pidfile.read_text())
+    reaper.pids.append(child)
+    assert records.read_text() == ""  # nothing flushed while it runs
+    fake.kill()
+    fake.wait()
+    assert _until(lambda: not _alive(child), 10)
+    assert records.read_text() == "recorded before the hang"
