@@ -33,7 +33,7 @@ from fcswarm.config.scenario import load
 from fcswarm.errors import FcswarmError
 from fcswarm.launcher.monitor import Watch, stop_swarm
 from fcswarm.protocol.keys import AGENT
-from fcswarm.protocol.wire import Decoder, State, enu_to_ned, load_key, signing_time
+from fcswarm.protocol.wire import Decoder, State, enu_to_ned, load_key, signature_matches, signing_time
 
 EARTH_RADIUS = 6_378_137.0
 """WGS-84 equatorial radius [m], the flat-earth conversion's scale."""
@@ -53,8 +53,7 @@ def _verifying(common: Any) -> Any:
 
     class Verifying(common.MAVLink):  # type: ignore[misc]
         def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
-            secret = self.signing.secret_key
-            if hashlib.sha256(secret + bytes(msgbuf[:-6])).digest()[:6] != bytes(msgbuf[-6:]):
+            if not signature_matches(self.signing.secret_key, msgbuf):
                 return False
             return bool(super().check_signature(msgbuf, srcSystem, srcComponent))
 
@@ -137,6 +136,8 @@ class Forwarder:
             raise FcswarmError(f"--mavlink udpin:{address[0]}:{address[1]}: {exc.strerror or exc}") from None
         self.sock.setblocking(False)
         self.ids, self.origin, self.key = ids, origin, key
+        self.names = {sysid: name for name, sysid in ids.items()}
+        self.wanted = {getattr(common, c) for c in COMMANDS}
         self.vehicles: dict[str, Any] = {}
         for name, sysid in ids.items():
             m = common.MAVLink(None, srcSystem=sysid, srcComponent=common.MAV_COMP_ID_AUTOPILOT1)
@@ -226,15 +227,14 @@ class Forwarder:
         if self.key is None:
             self.counts.refuse("this run does not sign")
             return None
-        names = {sysid: name for name, sysid in self.ids.items()}
+        names = self.names
         if msg.target_system != 0 and msg.target_system not in names:
             return None  # for another vehicle on the same link
         target = names.get(msg.target_system, "")
-        wanted = [getattr(self.mav, c) for c in COMMANDS]
         if msg.command == self.mav.MAV_CMD_DO_FLIGHTTERMINATION and msg.param1 < 0.5:
             self.ack(target or next(iter(self.ids)), msg, self.mav.MAV_RESULT_DENIED)
             return None  # param1 below 0.5 asks not to terminate
-        if msg.command not in wanted:
+        if msg.command not in self.wanted:
             self.ack(target or next(iter(self.ids)), msg, self.mav.MAV_RESULT_UNSUPPORTED)
             self.counts.refuse(f"command {msg.command} not supported")
             return None

@@ -376,6 +376,11 @@ _EXPECTED = {
 }
 
 
+def signature_matches(secret: bytes, msgbuf: bytearray) -> bool:
+    """Whether a signed MAVLink 2 frame's 6-byte signature is SHA-256(secret, frame without it)[:6]."""
+    return hashlib.sha256(secret + bytes(msgbuf[:-6])).digest()[:6] == bytes(msgbuf[-6:])
+
+
 class _Verifying(mav.MAVLink):  # type: ignore[misc]
     """pymavlink's link with the signature checked before the stream timestamp is stored, against the
     secret and link id of the key the frame arrived on (:attr:`key` and :attr:`link`, set before each
@@ -390,7 +395,7 @@ class _Verifying(mav.MAVLink):  # type: ignore[misc]
             self.reject = "wrong key"  # signed for another key's stream
             return False
         secret = self.signing.secret_key
-        if hashlib.sha256(secret + bytes(msgbuf[:-6])).digest()[:6] != bytes(msgbuf[-6:]):
+        if not signature_matches(secret, msgbuf):
             self.reject = "forged"
             return False
         low, high = self.mav_sign_unpacker.unpack(msgbuf[-12:-6])
