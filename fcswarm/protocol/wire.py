@@ -1,4 +1,6 @@
-"""The wire: MAVLink 2 frames built and parsed with pymavlink used as a codec (no port, no mavutil).
+"""The wire: MAVLink 2 frames of the pymavlink-generated dialect (no port, no mavutil), packed and, when
+well-formed, parsed with its layouts as precompiled structs (:mod:`fcswarm.protocol.frames`); any other frame
+is handed to pymavlink's ``decode()``, which names its fault (docs/wire.md §1.7).
 
 Every telemetry sample on a key of :mod:`fcswarm.protocol.keys` is exactly one frame. The controller works in
 one world frame (ENU, z up); this module is the only place that converts to and from MAVLink's local NED
@@ -41,6 +43,7 @@ import numpy as np
 
 from fcswarm.config.scenario import BEAM_DIRECTIONS
 from fcswarm.errors import FcswarmError
+from fcswarm.protocol import frames
 from fcswarm.protocol.dialect import fcswarm_v20 as mav
 from fcswarm.protocol.keys import PLANNER_SYSID
 
@@ -251,60 +254,95 @@ class Encoder:
             raise ValueError(f"MAVLink system id must be 1..255, got {sysid}")
         self.sysid = sysid
         self.secret = secret
-        self._links: dict[str, mav.MAVLink] = {}
+        self._streams: dict[str, _Stream] = {}
 
-    def _pack(self, key: str, msg: Any) -> bytes:
-        link = self._links.get(key)
-        if link is None:
-            link = self._links[key] = mav.MAVLink(None, srcSystem=self.sysid, srcComponent=COMPONENT)
-            if self.secret is not None:  # one signing stream per key, bound to the key
-                link.signing.secret_key = stream_secret(self.secret, key)
-                link.signing.sign_outgoing = True
-                link.signing.link_id = link_id(key)
-        if self.secret is not None:
-            link.signing.timestamp = max(link.signing.timestamp, signing_time())
-        frame = bytes(msg.pack(link))
-        link.seq = (link.seq + 1) % 256
+    def _pack(self, key: str, msgtype: Any, *fields: Any) -> bytes:
+        """One frame of ``msgtype`` (a dialect message class; ``fields`` in its constructor's order) on
+        ``key``'s stream: its sequence number and, when signing, its secret, link id and timestamp."""
+        stream = self._streams.get(key)
+        if stream is None:
+            stream = self._streams[key] = _Stream(key, self.secret)
+        signing = None
+        if stream.secret is not None:  # one signing stream per key, bound to the key
+            stream.timestamp = max(stream.timestamp, signing_time())
+            signing = (stream.secret, stream.link, stream.timestamp)
+            stream.timestamp += 1
+        frame = frames.pack(frames.layout(msgtype), fields, stream.seq, self.sysid, COMPONENT, signing)
+        stream.seq = (stream.seq + 1) % 256
         return frame
 
     def state(self, key: str, t: float, p: Any, v: Any, a: Any) -> bytes:
         """LOCAL_POSITION_NED_COV: an agent's shared state or a body's estimate."""
-        cov = [math.nan] + [0.0] * 44
-        msg = mav.MAVLink_local_position_ned_cov_message(
-            usec(t), 0, *enu_to_ned(p), *enu_to_ned(v), *enu_to_ned(a), cov
+        return self._pack(
+            key,
+            mav.MAVLink_local_position_ned_cov_message,
+            usec(t),
+            0,
+            *enu_to_ned(p),
+            *enu_to_ned(v),
+            *enu_to_ned(a),
+            _NO_COVARIANCE,
         )
-        return self._pack(key, msg)
 
     def command(self, key: str, t: float, u: Any, target: int) -> bytes:
         """SET_POSITION_TARGET_LOCAL_NED carrying only an acceleration command u_i."""
-        msg = mav.MAVLink_set_position_target_local_ned_message(
-            msec(t), target, 1, mav.MAV_FRAME_LOCAL_NED, ACCEL_ONLY, 0, 0, 0, 0, 0, 0, *enu_to_ned(u), 0, 0
+        return self._pack(
+            key,
+            mav.MAVLink_set_position_target_local_ned_message,
+            msec(t),
+            target,
+            1,
+            mav.MAV_FRAME_LOCAL_NED,
+            ACCEL_ONLY,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            *enu_to_ned(u),
+            0,
+            0,
         )
-        return self._pack(key, msg)
 
     def reference(self, key: str, t: float, p: Any, v: Any, a: Any) -> bytes:
         """POSITION_TARGET_LOCAL_NED: the virtual leader's p, v_ref, a_ref."""
-        msg = mav.MAVLink_position_target_local_ned_message(
-            msec(t), mav.MAV_FRAME_LOCAL_NED, 0, *enu_to_ned(p), *enu_to_ned(v), *enu_to_ned(a), 0, 0
+        return self._pack(
+            key,
+            mav.MAVLink_position_target_local_ned_message,
+            msec(t),
+            mav.MAV_FRAME_LOCAL_NED,
+            0,
+            *enu_to_ned(p),
+            *enu_to_ned(v),
+            *enu_to_ned(a),
+            0,
+            0,
         )
-        return self._pack(key, msg)
 
     def range(self, key: str, t: float, beam: str, distance: float | None, max_range: float) -> bytes:
         """DISTANCE_SENSOR for one beam; 'nothing in range' is max_distance + 1 cm."""
         top = round(max_range * 100)
         cm = top + 1 if distance is None else min(round(distance * 100), top)
-        msg = mav.MAVLink_distance_sensor_message(
-            msec(t), 1, top, cm, mav.MAV_DISTANCE_SENSOR_LASER, 0, ORIENTATION[beam], 255
+        return self._pack(
+            key,
+            mav.MAVLink_distance_sensor_message,
+            msec(t),
+            1,
+            top,
+            cm,
+            mav.MAV_DISTANCE_SENSOR_LASER,
+            0,
+            ORIENTATION[beam],
+            255,
         )
-        return self._pack(key, msg)
 
     def scale(self, key: str, t: float, tick: int, s: Any, rate: Any, mode: str) -> bytes:
         if mode not in MODES:
             raise ValueError(f"planner mode {mode!r} is not one of {', '.join(MODES)}")
-        msg = mav.MAVLink_fcswarm_scale_message(
-            usec(t), tick, list(_swap(s)), list(_swap(rate)), MODES.index(mode)
+        return self._pack(
+            key, mav.MAVLink_fcswarm_scale_message, usec(t), tick, _swap(s), _swap(rate), MODES.index(mode)
         )
-        return self._pack(key, msg)
 
     def report(
         self, key: str, t: float, tick: int, p: Any, ranges: dict[str, float | None] | None, error: float
@@ -312,19 +350,27 @@ class Encoder:
         """FCSWARM_LEADER_REPORT; ``ranges`` ``None`` when there is no new sensor sample this tick."""
         given = ranges or {}
         values = [math.nan if given.get(b) is None else float(given[b]) for b in BEAMS]  # type: ignore[arg-type]
-        msg = mav.MAVLink_fcswarm_leader_report_message(
-            usec(t), tick, list(enu_to_ned(p)), values, error, int(ranges is not None)
+        return self._pack(
+            key,
+            mav.MAVLink_fcswarm_leader_report_message,
+            usec(t),
+            tick,
+            enu_to_ned(p),
+            values,
+            error,
+            int(ranges is not None),
         )
-        return self._pack(key, msg)
 
     def tick(self, key: str, t: float, tick: int) -> bytes:
-        return self._pack(key, mav.MAVLink_fcswarm_tick_message(usec(t), tick))
+        return self._pack(key, mav.MAVLink_fcswarm_tick_message, usec(t), tick)
 
     def estop(self, key: str, t: float, reason: str = "operator") -> bytes:
         """COMMAND_LONG MAV_CMD_DO_FLIGHTTERMINATION: param1 = 1 (terminate), param2 = reason code,
         param3 = the sender's mission time [s] (0 when it does not know it, as for ``fcswarm estop``),
         param4 = :func:`swarm_tag` of the key."""
-        msg = mav.MAVLink_command_long_message(
+        return self._pack(
+            key,
+            mav.MAVLink_command_long_message,
             0,
             0,
             mav.MAV_CMD_DO_FLIGHTTERMINATION,
@@ -337,13 +383,14 @@ class Encoder:
             0,
             0,
         )
-        return self._pack(key, msg)
 
     def heartbeat(self, key: str, active: bool = True) -> bytes:
         """HEARTBEAT: an agent (system id 1..250) is a quadrotor; the planner, the world, a bridge and the
         operator are onboard controllers, which no ground station takes for a vehicle."""
         vehicle = self.sysid < PLANNER_SYSID  # agents use 1..250
-        msg = mav.MAVLink_heartbeat_message(
+        return self._pack(
+            key,
+            mav.MAVLink_heartbeat_message,
             mav.MAV_TYPE_QUADROTOR if vehicle else mav.MAV_TYPE_ONBOARD_CONTROLLER,
             mav.MAV_AUTOPILOT_INVALID,
             0,
@@ -351,7 +398,21 @@ class Encoder:
             mav.MAV_STATE_ACTIVE if active else mav.MAV_STATE_STANDBY,
             3,
         )
-        return self._pack(key, msg)
+
+
+class _Stream:
+    """What a key's frames share: a sequence counter and, when signing, the stream's secret, link id and
+    last timestamp."""
+
+    def __init__(self, key: str, secret: bytes | None) -> None:
+        self.seq = 0
+        self.secret = None if secret is None else stream_secret(secret, key)
+        self.link = link_id(key)
+        self.timestamp = 0
+
+
+_NO_COVARIANCE = (math.nan,) + (0.0,) * 44
+"""LOCAL_POSITION_NED_COV.covariance: NaN first means "unknown"."""
 
 
 def _swap(s: Any) -> tuple[float, float, float]:
@@ -438,17 +499,40 @@ class Decoder:
             self._mav.signing.timestamp = signing_time()
 
     def decode(self, key: str, kind: str, frame: bytes) -> Any:
-        """The sample a frame on ``key`` (of payload ``kind``) carries, or ``None`` if it is dropped."""
+        """The sample a frame on ``key`` (of payload ``kind``) carries, or ``None`` if it is dropped.
+
+        A well-formed MAVLink 2 frame of the expected message is parsed with precompiled structs
+        (:mod:`fcswarm.protocol.frames`); anything else goes through pymavlink, which names its fault."""
         if len(frame) > MAX_FRAME:
             self.dropped["oversized"] += 1
             return None
+        parsed = frames.parse(frame)
+        if parsed is None or not parsed.crc_ok or frames.LAYOUTS[parsed.msgid].name != _EXPECTED.get(kind):
+            return self._decode_pymavlink(key, kind, frame)
+        if self.secret is not None:
+            if not parsed.signed:
+                self.dropped["unsigned"] += 1
+                return None
+            self._use_stream(key)
+            if not self._mav.check_signature(frame, parsed.sysid, parsed.compid):
+                self.dropped[self._mav.reject] += 1
+                return None
+        fields = frames.LAYOUTS[parsed.msgid].fields(parsed.payload)
+        return self._accept(key, kind, fields, parsed.seq, parsed.sysid)
+
+    def _use_stream(self, key: str) -> None:
+        """Check signatures against the secret and link id of ``key``'s stream."""
+        assert self.secret is not None
+        stream = self._streams.get(key)
+        if stream is None:
+            stream = self._streams[key] = (stream_secret(self.secret, key), link_id(key))
+        self._mav.signing.secret_key, self._mav.link = stream
+        self._mav.key = key
+
+    def _decode_pymavlink(self, key: str, kind: str, frame: bytes) -> Any:
         self._mav.reject = None
         if self.secret is not None:
-            stream = self._streams.get(key)
-            if stream is None:
-                stream = self._streams[key] = (stream_secret(self.secret, key), link_id(key))
-            self._mav.signing.secret_key, self._mav.link = stream
-            self._mav.key = key
+            self._use_stream(key)
         try:
             msg = self._mav.decode(bytearray(frame))
         except Exception as exc:  # pymavlink raises MAVError, IndexError, struct.error … on garbage
@@ -465,20 +549,25 @@ class Decoder:
         if msg.get_type() != _EXPECTED.get(kind):
             self.dropped["wrong type for key"] += 1
             return None
+        fields = {name: getattr(msg, name) for name in msg.get_fieldnames()}
+        return self._accept(key, kind, fields, msg.get_seq(), msg.get_srcSystem())
+
+    def _accept(self, key: str, kind: str, fields: dict[str, Any], seq: int, sysid: int) -> Any:
+        """The sample of a frame that got through, its sequence number counted; ``None`` (counted) if
+        its values are not acceptable."""
         try:
-            sample = _convert(kind, msg)
+            sample = _convert(kind, fields, sysid)
         except (ValueError, KeyError, TypeError, IndexError):
             self.dropped["bad values"] += 1
             return None
         if sample is None:
             self.dropped["non-finite values"] += 1
             return None
-        seq = msg.get_seq()
         last = self._last_seq.get(key)
         if last is not None:
             self.lost[key] += (seq - last - 1) % 256
         self._last_seq[key] = seq
-        self._sender[key] = msg.get_srcSystem()
+        self._sender[key] = sysid
         self.received[key] += 1
         return sample
 
@@ -510,64 +599,113 @@ class Decoder:
         return sum(self.dropped.values())
 
 
+class PymavlinkEncoder(Encoder):
+    """The reference :class:`Encoder`: every frame built by pymavlink's message objects and ``pack()``,
+    with one pymavlink link per key for the sequence number and signing. What the precompiled framing is
+    held to (``tests/unit/test_frames.py``) and compared with (``fcswarm bench --codec``)."""
+
+    def __init__(self, sysid: int, secret: bytes | None = None) -> None:
+        super().__init__(sysid, secret)
+        self._links: dict[str, Any] = {}
+
+    def _pack(self, key: str, msgtype: Any, *fields: Any) -> bytes:
+        link = self._links.get(key)
+        if link is None:
+            link = self._links[key] = mav.MAVLink(None, srcSystem=self.sysid, srcComponent=COMPONENT)
+            if self.secret is not None:
+                link.signing.secret_key = stream_secret(self.secret, key)
+                link.signing.sign_outgoing = True
+                link.signing.link_id = link_id(key)
+        if self.secret is not None:
+            link.signing.timestamp = max(link.signing.timestamp, signing_time())
+        frame = bytes(msgtype(*[list(f) if isinstance(f, tuple) else f for f in fields]).pack(link))
+        link.seq = (link.seq + 1) % 256
+        return frame
+
+
+class PymavlinkDecoder(Decoder):
+    """The reference :class:`Decoder`: every frame through pymavlink's ``decode()``."""
+
+    def decode(self, key: str, kind: str, frame: bytes) -> Any:
+        if len(frame) > MAX_FRAME:
+            self.dropped["oversized"] += 1
+            return None
+        return self._decode_pymavlink(key, kind, frame)
+
+
 def _finite(*values: Any) -> bool:
-    return all(math.isfinite(float(x)) for v in values for x in np.ravel(v))
+    """Whether every number is finite (each value a number or a sequence of numbers)."""
+    for v in values:
+        if isinstance(v, (tuple, list)):
+            if not all(map(math.isfinite, v)):
+                return False
+        elif not math.isfinite(v):
+            return False
+    return True
 
 
-def _convert(kind: str, m: Any) -> Any:
-    sysid = m.get_srcSystem()
+def _convert(kind: str, m: dict[str, Any], sysid: int) -> Any:
+    """A decoded message's fields as the sample of ``kind`` (world frame, SI), or ``None`` if a value is
+    not finite."""
     if kind in ("agent_state", "body_state"):
-        p, v, a = (m.x, m.y, m.z), (m.vx, m.vy, m.vz), (m.ax, m.ay, m.az)
+        p, v, a = (m["x"], m["y"], m["z"]), (m["vx"], m["vy"], m["vz"]), (m["ax"], m["ay"], m["az"])
         if not _finite(p, v, a):
             return None
-        return State(m.time_usec / 1e6, ned_to_enu(p), ned_to_enu(v), ned_to_enu(a), sysid)
+        return State(m["time_usec"] / 1e6, ned_to_enu(p), ned_to_enu(v), ned_to_enu(a), sysid)
     if kind == "agent_command":
-        u = (m.afx, m.afy, m.afz)
-        if not _finite(u) or m.type_mask != ACCEL_ONLY:
+        u = (m["afx"], m["afy"], m["afz"])
+        if not _finite(u) or m["type_mask"] != ACCEL_ONLY:
             return None
-        return Command(m.time_boot_ms / 1e3, ned_to_enu(u), sysid)
+        return Command(m["time_boot_ms"] / 1e3, ned_to_enu(u), sysid)
     if kind == "reference":
-        p, v, a = (m.x, m.y, m.z), (m.vx, m.vy, m.vz), (m.afx, m.afy, m.afz)
+        p, v, a = (m["x"], m["y"], m["z"]), (m["vx"], m["vy"], m["vz"]), (m["afx"], m["afy"], m["afz"])
         if not _finite(p, v, a):
             return None
-        return State(m.time_boot_ms / 1e3, ned_to_enu(p), ned_to_enu(v), ned_to_enu(a), sysid)
+        return State(m["time_boot_ms"] / 1e3, ned_to_enu(p), ned_to_enu(v), ned_to_enu(a), sysid)
     if kind == "body_range":
-        beam = _BEAM_OF[m.orientation]
-        distance = None if m.current_distance > m.max_distance else m.current_distance / 100.0
-        return Range(m.time_boot_ms / 1e3, beam, distance, sysid)
+        beam = _BEAM_OF[m["orientation"]]
+        distance = None if m["current_distance"] > m["max_distance"] else m["current_distance"] / 100.0
+        return Range(m["time_boot_ms"] / 1e3, beam, distance, sysid)
     if kind == "scale":
-        if not _finite(m.scale, m.scale_rate) or min(m.scale) <= 0:
+        if not _finite(m["scale"], m["scale_rate"]) or min(m["scale"]) <= 0:
             return None
         return Scale(
-            m.time_usec / 1e6,
-            m.tick,
-            np.array(_swap(m.scale)),
-            np.array(_swap(m.scale_rate)),
-            MODES[m.mode],
+            m["time_usec"] / 1e6,
+            m["tick"],
+            np.array(_swap(m["scale"])),
+            np.array(_swap(m["scale_rate"])),
+            MODES[m["mode"]],
             sysid,
         )
     if kind == "leader_report":
-        if not _finite(m.position, m.formation_error) or any(math.isinf(r) for r in m.ranges):
+        ranges_in = m["ranges"]
+        if not _finite(m["position"], m["formation_error"]) or any(math.isinf(r) for r in ranges_in):
             return None
         ranges = (
-            {b: (None if math.isnan(r) else float(r)) for b, r in zip(BEAMS, m.ranges, strict=True)}
-            if m.flags & 1
+            {b: (None if math.isnan(r) else float(r)) for b, r in zip(BEAMS, ranges_in, strict=True)}
+            if m["flags"] & 1
             else None
         )
         return Report(
-            m.time_usec / 1e6, m.tick, ned_to_enu(m.position), ranges, float(m.formation_error), sysid
+            m["time_usec"] / 1e6,
+            m["tick"],
+            ned_to_enu(m["position"]),
+            ranges,
+            float(m["formation_error"]),
+            sysid,
         )
     if kind == "tick":
-        return Tick(m.time_usec / 1e6, m.tick, sysid)
+        return Tick(m["time_usec"] / 1e6, m["tick"], sysid)
     if kind == "estop":
-        if m.command != mav.MAV_CMD_DO_FLIGHTTERMINATION or not _finite(
-            m.param1, m.param2, m.param3, m.param4
-        ):
+        params = (m["param1"], m["param2"], m["param3"], m["param4"])
+        if m["command"] != mav.MAV_CMD_DO_FLIGHTTERMINATION or not _finite(params):
             return None
-        if m.param1 < 0.5:
+        if params[0] < 0.5:
             return None
-        reason = int(m.param2)
-        return Estop(float(m.param3), reason if 0 <= reason < len(ESTOP_REASONS) else 0, sysid, int(m.param4))
+        reason = int(params[1])
+        return Estop(
+            float(params[2]), reason if 0 <= reason < len(ESTOP_REASONS) else 0, sysid, int(params[3])
+        )
     if kind == "heartbeat":
         return m
     raise KeyError(kind)
