@@ -9,8 +9,10 @@ Profiles (docs/design.md §4):
 ``router``  every process is a client of one router (``fcswarm router``: a Python session in router
             mode, so no external binary is needed; or zenohd in a container).
 
-Callbacks only decode a frame and store the sample (they never block Zenoh's threads); the main loop
-waits on the mailbox's condition for what a tick needs.
+Sample callbacks run on Zenoh's receiving thread (no Python thread per subscription): they only decode a
+frame and store the sample under the mailbox's lock, which the main loop holds only briefly. The main loop
+waits on the mailbox's condition for what a tick needs, and a stored sample wakes it only once that holds
+(one wake-up per wait, not one per sample: docs/runtime.md §5.3).
 """
 
 from __future__ import annotations
@@ -175,6 +177,8 @@ class Mailbox:
         self.arrival: dict[str, dict[int, float]] = defaultdict(dict)
         """When each sample arrived (``time.monotonic()``), by key and tick: for latency figures."""
         self.heard: set[str] = set()
+        self._awaited: list[Callable[[], bool]] = []
+        """What the threads in :meth:`wait` wait for: a sample wakes them only once one of these holds."""
         self.bytes = 0
         """Payload bytes received on all subscribed keys."""
 
@@ -232,14 +236,21 @@ class Mailbox:
                 if key not in self.latest or decoded.t >= self.latest[key].t:  # a late sample stays late
                     self.latest[key] = decoded
                 self.arrival[key][tick] = time.monotonic()
-                self.cond.notify_all()
+                if any(ready() for ready in self._awaited):  # a wake-up per wait, not one per sample
+                    self.cond.notify_all()
 
         return on_sample
 
     def wait(self, ready: Callable[[], bool], timeout: float, stop: threading.Event) -> bool:
-        """Wait until ``ready()`` (called under the lock) holds; False on timeout or stop."""
+        """Wait until ``ready()`` (called under the lock, also by the receiving thread after each sample it
+        stores) holds; False on timeout or stop. Whatever else ``ready`` depends on (the stop flag,
+        liveliness) notifies :attr:`cond` itself."""
         with self.cond:
-            return self.cond.wait_for(lambda: ready() or stop.is_set(), timeout) and not stop.is_set()
+            self._awaited.append(ready)
+            try:
+                return self.cond.wait_for(lambda: ready() or stop.is_set(), timeout) and not stop.is_set()
+            finally:
+                self._awaited.remove(ready)
 
     def forget_before(self, tick: int) -> None:
         """Drop samples older than ``tick`` (bounded memory in long runs)."""

@@ -289,7 +289,9 @@ class Node:
         elif source is not None:
             sender = self.scenario.agent(source).id
         handler = self.mail.handler(key, kind, multi, source, self.injector, sender)
-        self._subscribers.append(self.session.declare_subscriber(key, handler))
+        # run on Zenoh's receiving thread: no Python thread per subscription and no hand-off per sample
+        direct = zenoh.handlers.Callback(handler, indirect=False)
+        self._subscribers.append(self.session.declare_subscriber(key, direct))
 
     def subscribe_records(self, key: str, on_record: Callable[[dict[str, Any]], None]) -> None:
         """msgpack records (not telemetry) on ``key`` to ``on_record``; what is not a map is dropped."""
