@@ -8,6 +8,9 @@
 # FCSWARM_VENV=DIR chooses another virtual environment folder.
 set -euo pipefail
 cd "$(dirname "$0")"
+# Python caches compiled modules in __pycache__/ unless told not to; the suite and a launch start many
+# processes, and each would otherwise compile fcswarm from source again (about 0.2 s of CPU apiece)
+unset PYTHONDONTWRITEBYTECODE
 venv="${FCSWARM_VENV:-.venv}"
 
 setup() {

@@ -1161,6 +1161,12 @@ def _add_bench(sub: _Subparsers, name: str) -> None:
         help="instead: six emulated Crazyflies through cflib's udp:// driver: setpoints per second and "
         "sense-to-act latency of the bridge's cflib path",
     )
+    p.add_argument(
+        "--codec",
+        action="store_true",
+        help="instead: microseconds per frame to encode and decode the telemetry messages, fcswarm's "
+        "precompiled framing next to pymavlink's message objects, unsigned and signed",
+    )
     p.add_argument("--seconds", type=float, default=5.0, help="length of each --cfemu measurement [s]")
     _out_option(p, "where --distributed and --wall write run folders", default="runs/bench")
 
@@ -1179,6 +1185,10 @@ def _bench(args: argparse.Namespace) -> int:
     if args.wall:
         stamp = time.strftime("%Y%m%d-%H%M%S")
         for line in bench.wall_table((6, 16, 64), f"{args.out}/{stamp}"):
+            print(line, flush=True)
+        return 0
+    if args.codec:
+        for line in bench.codec_table():
             print(line, flush=True)
         return 0
     if args.distributed:

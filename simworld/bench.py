@@ -13,6 +13,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import partial
+from typing import Any
 
 from fcswarm.config.generate import sphere_swarm
 from simworld.reference import ReferenceRunner
@@ -113,7 +114,8 @@ def zenoh_floor(samples: int = 2000, size: int = 80) -> dict[str, float]:
     """The floor under a lockstep tick: one Zenoh hop between two processes on this machine, half the
     round trip of a ``size``-byte sample (a MAVLink frame) to an echoing process and back, with the same
     session settings and the same callback-and-condition receive path as fcswarm's processes. Returns
-    the p50 and p99 of the hop [ms] over ``samples`` round trips."""
+    the p50 and p99 of the hop [ms] over ``samples`` round trips, and ``cpu_ms``: the CPU this process
+    spent per round trip (one frame sent, one received, all of its threads) [ms]."""
     import subprocess
     import sys
     import threading
@@ -125,6 +127,7 @@ def zenoh_floor(samples: int = 2000, size: int = 80) -> dict[str, float]:
         [sys.executable, "-c", _ECHO, str(port), prefix], stdout=subprocess.PIPE, text=True
     )
     hops: list[float] = []
+    cpu = 0.0
     try:
         assert child.stdout is not None
         child.stdout.readline()  # the echo's session is open
@@ -141,6 +144,8 @@ def zenoh_floor(samples: int = 2000, size: int = 80) -> dict[str, float]:
             ping = session.declare_publisher(prefix + "/ping")
             payload = bytes(size)
             for k in range(samples + 200):  # the first round trips wait for the route: not counted
+                if k == 200:
+                    cpu = time.process_time()
                 n = len(arrived)
                 start = time.perf_counter()
                 ping.put(payload)
@@ -149,6 +154,7 @@ def zenoh_floor(samples: int = 2000, size: int = 80) -> dict[str, float]:
                         continue
                 if k >= 200:
                     hops.append((arrived[-1] - start) / 2)
+            cpu = time.process_time() - cpu
             ping.put(b"stop")
     finally:
         try:
@@ -157,9 +163,13 @@ def zenoh_floor(samples: int = 2000, size: int = 80) -> dict[str, float]:
             child.kill()
             child.wait()
     if not hops:
-        return {"p50": float("nan"), "p99": float("nan")}
+        return {"p50": float("nan"), "p99": float("nan"), "cpu_ms": float("nan")}
     hops.sort()
-    return {"p50": 1e3 * hops[len(hops) // 2], "p99": 1e3 * hops[min(len(hops) - 1, int(0.99 * len(hops)))]}
+    return {
+        "p50": 1e3 * hops[len(hops) // 2],
+        "p99": 1e3 * hops[min(len(hops) - 1, int(0.99 * len(hops)))],
+        "cpu_ms": 1e3 * cpu / samples,
+    }
 
 
 def distributed_table(scenarios: tuple[str, ...], out_root: str) -> Iterator[str]:
@@ -177,7 +187,8 @@ def distributed_table(scenarios: tuple[str, ...], out_root: str) -> Iterator[str
     )
     yield (
         f"floor: one Zenoh hop between two processes, p50 {1e3 * floor['p50']:.0f} µs, "
-        f"p99 {1e3 * floor['p99']:.0f} µs; a lockstep tick is at least {HOPS_PER_TICK} hops"
+        f"p99 {1e3 * floor['p99']:.0f} µs; a lockstep tick is at least {HOPS_PER_TICK} hops; "
+        f"CPU {1e3 * floor['cpu_ms']:.0f} µs per frame sent and received"
     )
     yield ""
     yield (
@@ -239,3 +250,56 @@ def wall_table(
             f"{100 * (d['missed_tick_fraction'] or 0):.2f} % | {cpu:.1f} % | {rss:.0f} |"
             + ("" if code == 0 else f" (exit {code})")
         )
+
+
+def codec_table(frames_per_row: int = 20000) -> Iterator[str]:
+    """Lines of the codec benchmark: µs per frame to encode and to decode each telemetry message, with
+    fcswarm's precompiled framing (:mod:`fcswarm.protocol.frames`) and with pymavlink's message objects
+    (its ``pack()`` and ``decode()``, which the tests hold the framing to), unsigned and signed."""
+    from fcswarm.protocol.wire import Decoder, Encoder, PymavlinkDecoder, PymavlinkEncoder, new_key
+
+    p, v, a = (1.5, -2.25, 1.0), (0.1, 0.2, -0.3), (0.01, 0.02, 0.03)
+    readings = {"front": 1.2, "back": None, "left": 0.8, "right": None, "up": None, "down": 0.5}
+    cases: list[tuple[str, str, Any]] = [
+        ("LOCAL_POSITION_NED_COV", "agent_state", lambda e, k: e.state(k, 12.34, p, v, a)),
+        ("SET_POSITION_TARGET_LOCAL_NED", "agent_command", lambda e, k: e.command(k, 12.34, a, 3)),
+        ("FCSWARM_LEADER_REPORT", "leader_report", lambda e, k: e.report(k, 12.34, 1234, p, readings, 0.1)),
+    ]
+    yield f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
+    yield ""
+    yield "| message | signed | encode [µs] | pymavlink encode [µs] | decode [µs] | pymavlink decode [µs] |"
+    yield "| --- | --- | ---: | ---: | ---: | ---: |"
+    key, n = "bench/key", frames_per_row
+    for name, kind, make in cases:
+        for secret in (None, new_key()):
+            ours, theirs = Encoder(3, secret), PymavlinkEncoder(3, secret)
+            encode = _per_call(lambda e=ours, make=make: make(e, key), n)
+            reference_encode = _per_call(lambda e=theirs, make=make: make(e, key), n)
+            sent = [make(ours, key) for _ in range(n)]  # fresh timestamps: none is a replay
+            fast, slow = Decoder(secret), PymavlinkDecoder(secret)
+            decode = _per_frame(lambda f, d=fast, kind=kind: d.decode(key, kind, f), sent)
+            reference_decode = _per_frame(lambda f, d=slow, kind=kind: d.decode(key, kind, f), sent)
+            assert fast.received == slow.received and not fast.dropped and not slow.dropped
+            yield (
+                f"| {name} | {'yes' if secret else 'no'} | {encode:.1f} | {reference_encode:.1f} | "
+                f"{decode:.1f} | {reference_decode:.1f} |"
+            )
+
+
+def _per_call(fn: Any, n: int) -> float:
+    """Best of three runs of ``n`` calls [µs per call]."""
+    best = float("inf")
+    for _ in range(3):
+        start = time.perf_counter()
+        for _ in range(n):
+            fn()
+        best = min(best, time.perf_counter() - start)
+    return 1e6 * best / n
+
+
+def _per_frame(fn: Any, frames_: list[bytes]) -> float:
+    """One pass of ``fn`` over every frame [µs per frame] (a second pass would be replays)."""
+    start = time.perf_counter()
+    for f in frames_:
+        fn(f)
+    return 1e6 * (time.perf_counter() - start) / len(frames_)

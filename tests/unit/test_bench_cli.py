@@ -25,3 +25,4 @@ def test_the_zenoh_floor_is_a_measured_round_trip_between_two_processes():
 
     floor = zenoh_floor(samples=200)
     assert 0.0 < floor["p50"] <= floor["p99"] < 20.0  # [ms]; a 50 Hz tick is 20 ms
+    assert 0.0 < floor["cpu_ms"] < 20.0  # the CPU of a round trip was measured
