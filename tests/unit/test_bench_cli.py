@@ -26,3 +26,13 @@ def test_the_zenoh_floor_is_a_measured_round_trip_between_two_processes():
     floor = zenoh_floor(samples=200)
     assert 0.0 < floor["p50"] <= floor["p99"] < 20.0  # [ms]; a 50 Hz tick is 20 ms
     assert 0.0 < floor["cpu_ms"] < 20.0  # the CPU of a round trip was measured
+
+
+def test_the_codec_bench_times_both_paths_for_every_row():
+    from simworld.bench import codec_table
+
+    rows = [line for line in codec_table(frames_per_row=200) if line.startswith("| ") and "---" not in line]
+    assert len(rows) == 1 + 6  # the header, then 3 messages x unsigned/signed
+    for row in rows[1:]:
+        figures = [float(x) for x in row.strip("|").split("|")[2:]]
+        assert len(figures) == 4 and all(0.0 < f < 10_000.0 for f in figures)
