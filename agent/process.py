@@ -29,7 +29,8 @@ import numpy as np
 
 from agent.gains import GainSchedule, ScaleWatch, delay_clip
 from agent.protocol import SettlingError, fence_command, limit_command, local_command, local_errors
-from fcswarm.config.scenario import VIRTUAL_LEADER
+from fcswarm.config.scenario import AVOIDANCE_NOT_DISTRIBUTED, VIRTUAL_LEADER
+from fcswarm.errors import FcswarmError
 from fcswarm.graph.topology import Topology
 from fcswarm.protocol.keys import AGENT, PLANNER, PLANNER_SYSID, WORLD_SYSID
 from fcswarm.protocol.wire import UNKNOWN_ERROR
@@ -130,6 +131,8 @@ class Agent:
     :meth:`_limits` → :meth:`_send`."""
 
     def __init__(self, node: Node, name: str) -> None:
+        if node.scenario.safety.avoidance:
+            raise FcswarmError(AVOIDANCE_NOT_DISTRIBUTED)
         self.node = node
         self.s = node.scenario
         self.dt = self.s.bodies.dt

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from agent import avoidance
 from agent.gains import GainSchedule, ScaleWatch
 from agent.protocol import SettlingError, SwarmOperator, limit_command, scaled_offsets
 from fcswarm.config.scenario import Scenario
@@ -73,6 +74,12 @@ class ReferenceRunner:
         self.watch = ScaleWatch(max(s.planner.shrink_rate, s.planner.restore_rate))
         self.h_hat = scaled_offsets(self.offsets, self.watch.scale)
         self.h_hat_dot: np.ndarray | None = None
+        f = s.safety
+        self.avoidance = (
+            avoidance.Avoidance(f.avoid_distance, f.avoid_radius, f.avoid_braking, f.avoid_gain)
+            if f.avoidance
+            else None
+        )
 
     # -- the laws ----------------------------------------------------------------------------------
 
@@ -109,10 +116,12 @@ class ReferenceRunner:
         self,
         t: float,
         errors: tuple[np.ndarray, np.ndarray],
+        p_meas: np.ndarray,
         v_meas: np.ndarray,
         accel: np.ndarray | None,
     ) -> np.ndarray:
-        """u (N, 3) of eq. (15)/(23), limited. ``accel``: the neighbours' accelerations (N, 3) of the
+        """u (N, 3) of eq. (15)/(23), limited, then through the avoidance filter when it is on (each agent
+        hears every other at its measured state). ``accel``: the neighbours' accelerations (N, 3) of the
         previous tick (``delayed``), or ``None`` to solve the algebraic loop (``solve``)."""
         c = self.scenario.controller
         xi, zeta = errors
@@ -122,10 +131,14 @@ class ReferenceRunner:
             u = self.operator.commands_solved(xi, zeta, a_v, k1, k2)
         else:
             u = self.operator.commands(xi, zeta, np.vstack([accel, a_v]), k1, k2)
-        return limit_command(u, v_meas, self.scenario.bodies.dt, c.u_max, c.v_max)
+        dt = self.scenario.bodies.dt
+        u = limit_command(u, v_meas, dt, c.u_max, c.v_max)
+        if self.avoidance is not None:
+            u, _ = avoidance.swarm(u, p_meas, v_meas, self.avoidance, dt, c.u_max, c.v_max)
+        return u
 
     def _solved_command(self, t: float, p_meas: np.ndarray, v_meas: np.ndarray) -> np.ndarray:
-        return self._command(t, self._errors(t, p_meas, v_meas), v_meas, None)
+        return self._command(t, self._errors(t, p_meas, v_meas), p_meas, v_meas, None)
 
     def _reports(self, p: np.ndarray, p_meas: np.ndarray, errors: np.ndarray) -> list[LeaderReport]:
         """What each leader tells the planner: its measured position (``p_meas``), the readings of beams
@@ -231,7 +244,7 @@ class ReferenceRunner:
                     self.virtual.step(t, dt, None)
                 self._follow_scale(t)
                 measured = self._errors(t, p_meas, v_meas)
-                u = self.q(self._command(t, measured, v_meas, None if solve else self.q(accel)))
+                u = self.q(self._command(t, measured, p_meas, v_meas, None if solve else self.q(accel)))
                 xi, zeta = measured if bodies.exact else self._errors(t, p, v)
                 errors = settling.update(measured[0])
                 row = k if record else 0

@@ -359,11 +359,29 @@ class Safety:
     """Limits every agent applies in every mode (normal, degraded, hold), on top of ``controller.u_max``
     and ``controller.v_max``: outside the ``geofence`` box (corners ``geofence_min``/``geofence_max``, ENU
     [m]; none by default) an agent brakes back towards the nearest point inside; closer than
-    ``min_separation`` [m] to a neighbour it hears raises a separation alarm (0: off)."""
+    ``min_separation`` [m] to a neighbour it hears raises a separation alarm (0: off).
+
+    ``avoidance`` turns on the inter-agent collision-avoidance filter (:mod:`agent.avoidance`,
+    docs/theory.md §8): every agent keeps its centre at least ``avoid_distance`` [m] from every agent within
+    ``avoid_radius`` [m], each keeping ``avoid_braking`` [m/s²] of deceleration in reserve, approaching at
+    a rate set by ``avoid_gain`` [1/s]. The reference runner (``simulate``, ``sweep``) runs it; the agent
+    processes do not yet hear agents outside the graph, so ``launch`` refuses it."""
 
     geofence_min: Vec3 | None = None
     geofence_max: Vec3 | None = None
     min_separation: float = 0.0
+    avoidance: bool = False
+    avoid_distance: float = 0.2
+    avoid_radius: float = 1.0
+    avoid_braking: float = 0.5
+    avoid_gain: float = 2.0
+
+
+AVOIDANCE_NOT_DISTRIBUTED = (
+    "safety.avoidance: the agent processes do not yet hear the agents outside their graph neighbours, "
+    "which the filter needs; run it with 'fcswarm simulate' or 'fcswarm sweep', or set safety.avoidance=false"
+)
+"""Why a distributed run (``launch``, an agent process) refuses ``safety.avoidance``."""
 
 
 @dataclass(frozen=True)
@@ -712,6 +730,7 @@ def _validate_world(s: Scenario) -> None:
             f"got {s.links.lost_after}"
         )
     _positive("safety.min_separation", s.safety.min_separation, allow_zero=True)
+    _check_avoidance(s)
     low, high = s.safety.geofence_min, s.safety.geofence_max
     if (low is None) != (high is None):
         raise ScenarioError("safety.geofence_min, safety.geofence_max: give both corners or neither")
@@ -782,6 +801,24 @@ def resolve(s: Scenario) -> Scenario:
     resolved = s.replace(agents=tuple(agents))
     check_starts(resolved)
     return resolved
+
+
+def _check_avoidance(s: Scenario) -> None:
+    """The avoidance filter's parameters: a distance below the radius, a braking reserve the command bound
+    can give (a pair alone is then always feasible, docs/theory.md §8)."""
+    f = s.safety
+    for name in ("avoid_distance", "avoid_radius", "avoid_braking", "avoid_gain"):
+        _positive(f"safety.{name}", getattr(f, name))
+    if f.avoid_distance >= f.avoid_radius:
+        raise ScenarioError(
+            f"safety.avoid_radius: must be larger than safety.avoid_distance ({f.avoid_distance} m), "
+            f"got {f.avoid_radius}"
+        )
+    if f.avoid_braking > s.controller.u_max:
+        raise ScenarioError(
+            f"safety.avoid_braking: must be at most controller.u_max ({s.controller.u_max} m/s^2), "
+            f"got {f.avoid_braking}"
+        )
 
 
 def _inside(p: Vec3, lo: Vec3, hi: Vec3) -> bool:

@@ -170,3 +170,23 @@ def test_compare_command_writes_the_fig4_table(tmp_path, fcswarm):
     assert "| `paper` |" in (out / "comparison.md").read_text()
     assert (out / "fig4_comparison.png").stat().st_size > 0
     assert (out / "paper" / "metrics.json").exists()
+
+
+@pytest.mark.parametrize("law", ["paper", "prescribed", "benchmark"])
+def test_with_the_avoidance_filter_random_starts_have_no_contact_and_still_converge(law):
+    """docs/theory.md §8: paper-sim from random starts, sampled loop (delayed feedback, as the agent
+    processes run). From start seed 3 the law alone brings agents into contact, from seed 1 it does not;
+    with the filter neither has a contact, and the formation and containment errors at T are no worse than
+    the law's own."""
+    contacts_without = 0
+    for seed in (1, 3):
+        base = ["controller.acceleration_feedback=delayed", f"controller.law={law}", f"start.seed={seed}"]
+        plain = load("paper-sim", [*base, "run.duration=22"])
+        guarded = load("paper-sim", [*base, "run.duration=22", "safety.avoidance=true"])
+        m_plain, m = (metrics.compute(s, simulate(s)) for s in (plain, guarded))
+        contacts_without += m_plain["agent_agent_contacts"]
+        assert m["agent_agent_contacts"] == 0
+        assert m["min_agent_separation"] >= guarded.safety.avoid_distance
+        for key in ("max_formation_error_T", "max_containment_error_T"):
+            assert m[key] <= m_plain[key] + 5e-3, (seed, key, m[key], m_plain[key])
+    assert contacts_without > 0  # the filter had something to do

@@ -85,6 +85,9 @@ def test_fence_command_brakes_back_only_outside():
             "starts outside the geofence",
         ),
         (["safety.min_separation=-1"], "safety.min_separation"),
+        (["safety.avoid_radius=0.1"], "safety.avoid_radius: must be larger than safety.avoid_distance"),
+        (["safety.avoid_braking=2"], r"safety.avoid_braking: must be at most controller.u_max \(1.0"),
+        (["safety.avoid_gain=0"], "safety.avoid_gain"),
     ],
 )
 def test_bad_safety_and_link_settings_name_the_entry(overrides, message):
@@ -104,3 +107,11 @@ def test_only_well_formed_health_tables_are_shown():
         {k: v for k, v in good.items() if k != "mode"},
     ]
     assert not any(valid_table(b) for b in broken)
+
+
+def test_a_distributed_run_refuses_the_avoidance_filter_in_one_line(fcswarm, tmp_path):
+    """The agent processes do not hear agents outside the graph yet: launch says so before it starts
+    anything (docs/theory.md §8), and simulate runs the filter."""
+    r = fcswarm("launch", "experiment1", "--set", "safety.avoidance=true", "--out", str(tmp_path / "run"))
+    assert r.code == 2 and "safety.avoidance" in r.err and "Traceback" not in r.err
+    assert not (tmp_path / "run").exists()
