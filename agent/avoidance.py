@@ -1,4 +1,4 @@
-"""Inter-agent collision avoidance: a reciprocal control-barrier-function filter on u_i (docs/theory.md §7).
+"""Inter-agent collision avoidance: a reciprocal control-barrier-function filter on u_i (docs/theory.md §8).
 
 Beyond the paper: its laws (eqs. 15, 23) have no inter-agent term, and agents cross one another on the way
 to their targets. The filter changes u_i as little as possible so that every pair of agents can still stop
@@ -15,8 +15,10 @@ condition ḣ_ij ≥ −κ h_ij (``gain`` = κ) is linear in the two commands,
 
 and each agent takes half of it: n·u_i ≥ b_ij / 2 (agent j, whose n is −n, takes the other half). On the
 boundary h_ij = 0 the demand is b_ij/2 ≤ a, so a pair alone is always feasible when a ≤ u_max. D is the
-scenario's distance plus the distance the pair closes in one tick at full speed (2 v_max dt, or twice the
-fastest agent's speed without a speed bound): a command is held for a whole tick.
+scenario's distance plus the distance the pair closes in one tick at full speed (2 v dt, with v = v_max, or
+the fastest agent's speed without a speed bound): a command is held for a whole tick. The barrier only
+protects a pair that comes into view still able to stop, so agents are considered out to
+max(``radius``, D + v²/a): two agents closing at 2v from there have h ≥ 0.
 
 The filter is the projection of the limited command onto {n_k·u ≥ β_k for every pair} ∩ {‖u‖ ≤ u_max} ∩
 {‖v + u dt‖ ≤ v_max} (Dykstra's alternating projections). A command that already satisfies every pair's
@@ -72,13 +74,28 @@ def _half_spaces(
     return n, np.where(gap > 0.0, 0.5 * b, av.braking)
 
 
+def reach(av: Avoidance, fastest: float, dt: float) -> tuple[float, float]:
+    """(how far other agents are considered [m], the margin added to D [m]) when no agent is faster than
+    ``fastest`` [m/s]: the margin is what a pair closes in one tick, 2·fastest·dt, and the reach is at
+    least D + margin + fastest²/a, from where a pair closing at 2·fastest can still stop (h ≥ 0)."""
+    margin = 2.0 * fastest * dt
+    return max(av.radius, av.distance + margin + fastest * fastest / av.braking), margin
+
+
 def constraints(
-    p: np.ndarray, v: np.ndarray, p_others: np.ndarray, v_others: np.ndarray, av: Avoidance, margin: float
+    p: np.ndarray,
+    v: np.ndarray,
+    p_others: np.ndarray,
+    v_others: np.ndarray,
+    av: Avoidance,
+    fastest: float,
+    dt: float,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The half-spaces n_k·u ≥ β_k agent i's command must lie in, one per other agent within
-    ``av.radius``: (normals (m, 3), bounds (m,)). ``margin`` [m] is added to ``av.distance``."""
+    :func:`reach`: (normals (m, 3), bounds (m,)). ``fastest``: a bound on every agent's speed [m/s]."""
+    radius, margin = reach(av, fastest, dt)
     rel = p[None, :] - np.asarray(p_others, float).reshape(-1, 3)
-    near = np.linalg.norm(rel, axis=1) < av.radius
+    near = np.linalg.norm(rel, axis=1) < radius
     dv = v[None, :] - np.asarray(v_others, float).reshape(-1, 3)
     return _half_spaces(rel[near], dv[near], av, margin)
 
@@ -125,7 +142,8 @@ def _inside(
 ) -> bool:
     if len(bounds) and float((normals @ x - bounds).min()) < -TOLERANCE:
         return False
-    return all(float(np.linalg.norm(x - c)) <= r + TOLERANCE for c, r in balls)
+    # relative to a ball's radius where that is larger: the speed bound is a ball of radius v_max/dt
+    return all(float(np.linalg.norm(x - c)) <= r + max(TOLERANCE, TOLERANCE * r) for c, r in balls)
 
 
 def filtered(
@@ -169,13 +187,14 @@ def swarm(
     pairs are evaluated at once; only an agent whose command leaves one of them is projected."""
     out = np.array(u, float, copy=True)
     acted = np.zeros(len(p), bool)
+    fastest = v_max if math.isfinite(v_max) else float(np.linalg.norm(v, axis=1).max(initial=0.0))
+    radius, margin = reach(av, fastest, dt)
     rel = p[:, None, :] - p[None, :, :]
-    near = np.linalg.norm(rel, axis=-1) < av.radius
+    near = np.linalg.norm(rel, axis=-1) < radius
     np.fill_diagonal(near, False)
     if not near.any():
         return out, acted
-    fastest = v_max if math.isfinite(v_max) else float(np.linalg.norm(v, axis=1).max(initial=0.0))
-    normals, bounds = _half_spaces(rel, v[:, None, :] - v[None, :, :], av, 2.0 * fastest * dt)
+    normals, bounds = _half_spaces(rel, v[:, None, :] - v[None, :, :], av, margin)
     outside = near & ((normals * out[:, None, :]).sum(axis=-1) < bounds)
     for i in np.flatnonzero(outside.any(axis=1)):
         out[i], acted[i] = filtered(out[i], v[i], normals[i, near[i]], bounds[i, near[i]], dt, u_max, v_max)

@@ -804,11 +804,13 @@ def resolve(s: Scenario) -> Scenario:
 
 
 def _check_avoidance(s: Scenario) -> None:
-    """The avoidance filter's parameters: a distance below the radius, a braking reserve the command bound
-    can give (a pair alone is then always feasible, docs/theory.md §8)."""
+    """The avoidance filter's parameters: positive; with the filter on, a distance below the radius and a
+    braking reserve the command bound can give (a pair alone is then always feasible, docs/theory.md §8)."""
     f = s.safety
     for name in ("avoid_distance", "avoid_radius", "avoid_braking", "avoid_gain"):
         _positive(f"safety.{name}", getattr(f, name))
+    if not f.avoidance:
+        return
     if f.avoid_distance >= f.avoid_radius:
         raise ScenarioError(
             f"safety.avoid_radius: must be larger than safety.avoid_distance ({f.avoid_distance} m), "

@@ -14,16 +14,16 @@ AV = Avoidance(distance=0.2, radius=1.0, braking=0.5, gain=2.0)
 DT, U_MAX, V_MAX = 0.01, 1.0, 0.5
 
 
-def fly(p0, goals, v0, on: bool, seconds: float = 25.0) -> tuple[float, float]:
+def fly(p0, goals, v0, on: bool, seconds: float = 25.0, v_max: float = V_MAX) -> tuple[float, float]:
     """Double integrators with commands held for a tick, each driven at its goal by a PD law (which heads
     straight through the others), limited, then filtered: (closest approach [m], worst final goal error
     [m])."""
     p, v, goals = (np.array(x, float) for x in (p0, v0, goals))
     closest = np.inf
     for _ in range(round(seconds / DT)):
-        u = limit_command(-2.0 * (p - goals) - 2.0 * v, v, DT, U_MAX, V_MAX)
+        u = limit_command(-2.0 * (p - goals) - 2.0 * v, v, DT, U_MAX, v_max)
         if on:
-            u, _ = swarm(u, p, v, AV, DT, U_MAX, V_MAX)
+            u, _ = swarm(u, p, v, AV, DT, U_MAX, v_max)
             assert np.all(np.linalg.norm(u, axis=1) <= U_MAX + 1e-6)
         p, v = p + v * DT + 0.5 * u * DT * DT, v + u * DT
         gaps = np.linalg.norm(p[:, None] - p[None], axis=-1)
@@ -42,6 +42,17 @@ def test_a_head_on_pair_at_full_speed_never_comes_closer_than_the_distance(offse
     assert closest >= AV.distance
     if offset > 0:  # off the exact line they pass each other and arrive (exactly on it, they stop apart)
         assert error < 0.01
+
+
+@pytest.mark.parametrize("v_max", [1.0, 1.5])
+def test_faster_agents_are_seen_from_farther_away_and_still_stop_apart(v_max):
+    """The radius of 1 m leaves a pair closing at 2 m/s no room to stop; the filter looks out to
+    D + 2 v dt + v²/a (docs/theory.md §8)."""
+    start = [[-4.0, 0.01, 1.0], [4.0, 0.0, 1.0]]
+    goals = [[4.0, 0.0, 1.0], [-4.0, 0.0, 1.0]]
+    v0 = [[v_max, 0.0, 0.0], [-v_max, 0.0, 0.0]]
+    closest, _ = fly(start, goals, v0, on=True, v_max=v_max)
+    assert closest >= AV.distance
 
 
 @pytest.mark.parametrize("height", [0.0, 0.3])
@@ -71,7 +82,7 @@ def test_the_filter_is_the_smallest_change_inside_every_half_space():
         np.array([[0.6, 0.05, 1.0], [0.5, -0.4, 1.0]]),
         np.array([[-0.4, 0.0, 0.0], [0.0, 0.3, 0.0]]),
     )
-    normals, bounds = constraints(p, v, others, v_others, AV, margin=0.01)
+    normals, bounds = constraints(p, v, others, v_others, AV, V_MAX, DT)
     u = np.array([0.3, 0.1, 0.0])
     assert (normals @ u < bounds).any()  # the command as it is would close in too fast
     out, acted = filtered(u, v, normals, bounds, DT, U_MAX, V_MAX)

@@ -85,8 +85,14 @@ def test_fence_command_brakes_back_only_outside():
             "starts outside the geofence",
         ),
         (["safety.min_separation=-1"], "safety.min_separation"),
-        (["safety.avoid_radius=0.1"], "safety.avoid_radius: must be larger than safety.avoid_distance"),
-        (["safety.avoid_braking=2"], r"safety.avoid_braking: must be at most controller.u_max \(1.0"),
+        (
+            ["safety.avoidance=true", "safety.avoid_radius=0.1"],
+            "safety.avoid_radius: must be larger than safety.avoid_distance",
+        ),
+        (
+            ["safety.avoidance=true", "safety.avoid_braking=2"],
+            r"safety.avoid_braking: must be at most controller.u_max \(1.0",
+        ),
         (["safety.avoid_gain=0"], "safety.avoid_gain"),
     ],
 )
@@ -115,3 +121,7 @@ def test_a_distributed_run_refuses_the_avoidance_filter_in_one_line(fcswarm, tmp
     r = fcswarm("launch", "experiment1", "--set", "safety.avoidance=true", "--out", str(tmp_path / "run"))
     assert r.code == 2 and "safety.avoidance" in r.err and "Traceback" not in r.err
     assert not (tmp_path / "run").exists()
+
+
+def test_the_avoidance_settings_bind_only_a_scenario_that_turns_the_filter_on():
+    assert load("experiment1", ["controller.u_max=0.3"]).controller.u_max == 0.3  # avoid_braking 0.5 unused
