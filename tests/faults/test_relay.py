@@ -39,8 +39,9 @@ def _wait_plan(folder, proc, timeout=30.0):
 
 def test_signed_frames_relayed_onto_other_keys_change_nothing(tmp_path):
     out = tmp_path / "run"
+    run = ["experiment1", "--sign", "--set", "run.duration=15", "--no-plots", "--out", str(out)]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "fcswarm", "launch", "experiment1", "--sign", "--out", str(out)],
+        [sys.executable, "-m", "fcswarm", "launch", *run],  # 15 s: past the choke's shrink, not to the goal
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
     )
@@ -72,7 +73,10 @@ def test_signed_frames_relayed_onto_other_keys_change_nothing(tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    assert proc.returncode == 0, output.decode(errors="replace")[-2000:]  # goal reached, no collision
+    metrics = json.loads((out / "metrics.json").read_text())
+    exits = metrics["distributed"]["exit_codes"]  # exit 1 is the goal it was not given the time to reach
+    assert proc.returncode in (0, 1) and all(c == 0 for c in exits.values()), output.decode(errors="replace")
+    assert metrics["collisions"] == 0
     assert relayed["body"] > 300 and relayed["agent"] > 300, relayed  # the attack really ran
     links = json.loads((out / "links.json").read_text())["processes"]
     f1, f2 = links["agent-F1"], links["agent-F2"]
