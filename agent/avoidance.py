@@ -37,6 +37,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fcswarm.config.scenario import Safety
+
 ITERATIONS = 200
 """Dykstra iterations at most (they stop earlier once the command moves less than 1e-12 m/s²)."""
 TOLERANCE = 1e-6
@@ -55,6 +57,13 @@ class Avoidance:
     """a [m/s²]: the deceleration each agent of a pair keeps in reserve for the other."""
     gain: float
     """κ [1/s] of ḣ ≥ −κ h: how fast the filter lets a pair approach its boundary."""
+
+    @classmethod
+    def of(cls, safety: Safety) -> Avoidance | None:
+        """The filter a scenario's ``[safety]`` section asks for, ``None`` when it is off."""
+        if not safety.avoidance:
+            return None
+        return cls(safety.avoid_distance, safety.avoid_radius, safety.avoid_braking, safety.avoid_gain)
 
 
 def _half_spaces(
@@ -137,9 +146,7 @@ def _project(u: np.ndarray, normals: np.ndarray, bounds: np.ndarray, balls: list
     return np.array([x0, x1, x2])
 
 
-def _inside(
-    x: np.ndarray, normals: np.ndarray, bounds: np.ndarray, balls: list[tuple[np.ndarray, float]]
-) -> bool:
+def _inside(x: np.ndarray, normals: np.ndarray, bounds: np.ndarray, balls: list[Ball]) -> bool:
     if len(bounds) and float((normals @ x - bounds).min()) < -TOLERANCE:
         return False
     # relative to a ball's radius where that is larger: the speed bound is a ball of radius v_max/dt

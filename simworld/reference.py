@@ -74,12 +74,7 @@ class ReferenceRunner:
         self.watch = ScaleWatch(max(s.planner.shrink_rate, s.planner.restore_rate))
         self.h_hat = scaled_offsets(self.offsets, self.watch.scale)
         self.h_hat_dot: np.ndarray | None = None
-        f = s.safety
-        self.avoidance = (
-            avoidance.Avoidance(f.avoid_distance, f.avoid_radius, f.avoid_braking, f.avoid_gain)
-            if f.avoidance
-            else None
-        )
+        self.avoidance = avoidance.Avoidance.of(s.safety)
 
     # -- the laws ----------------------------------------------------------------------------------
 

@@ -51,8 +51,6 @@ class Layout:
         self.name: str = msgtype.msgname
         self.crc_extra = bytes([msgtype.crc_extra])
         self.struct: struct.Struct = msgtype.unpacker
-        self.names: list[str] = list(msgtype.fieldnames)
-        """Declared order: the order of the message constructor's arguments."""
         lengths = msgtype.lengths  # wire order
         wire_index = msgtype.orders  # declared field i sits at wire position orders[i]
         declared_at = {w: i for i, w in enumerate(wire_index)}
@@ -60,7 +58,7 @@ class Layout:
         starts = [sum(lengths[:w]) for w in range(len(lengths))]
         self._fields: list[tuple[str, int, int]] = [
             (name, starts[wire_index[i]], msgtype.array_lengths[wire_index[i]])
-            for i, name in enumerate(self.names)
+            for i, name in enumerate(msgtype.fieldnames)  # declared order: the constructor's
         ]
 
     def payload(self, fields: Sequence[Any]) -> bytes:

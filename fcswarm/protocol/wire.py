@@ -507,7 +507,8 @@ class Decoder:
             self.dropped["oversized"] += 1
             return None
         parsed = frames.parse(frame)
-        if parsed is None or not parsed.crc_ok or frames.LAYOUTS[parsed.msgid].name != _EXPECTED.get(kind):
+        lay = frames.LAYOUTS[parsed.msgid] if parsed is not None and parsed.crc_ok else None
+        if parsed is None or lay is None or lay.name != _EXPECTED.get(kind):
             return self._decode_pymavlink(key, kind, frame)
         if self.secret is not None:
             if not parsed.signed:
@@ -517,8 +518,7 @@ class Decoder:
             if not self._mav.check_signature(frame, parsed.sysid, parsed.compid):
                 self.dropped[self._mav.reject] += 1
                 return None
-        fields = frames.LAYOUTS[parsed.msgid].fields(parsed.payload)
-        return self._accept(key, kind, fields, parsed.seq, parsed.sysid)
+        return self._accept(key, kind, lay.fields(parsed.payload), parsed.seq, parsed.sysid)
 
     def _use_stream(self, key: str) -> None:
         """Check signatures against the secret and link id of ``key``'s stream."""
