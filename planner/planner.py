@@ -40,6 +40,7 @@ import numpy as np
 from fcswarm.config.scenario import BEAM_DIRECTIONS, Scenario
 from planner import potentials
 from planner.obstacle_map import ObstacleMap
+from planner.route import Route
 from planner.virtual_leader import LeaderReport, Reference
 
 BEAMS = BEAM_DIRECTIONS
@@ -72,6 +73,12 @@ class Planner:
         self.map = ObstacleMap(self.cfg.map_cell, self.cfg.map_expiry)
         self.offsets = {a.name: np.array(a.offset, float) for a in s.leaders if a.offset is not None}
         self._max_offset = np.max(np.abs(np.array(list(self.offsets.values()))), axis=0)
+        self.sensor_range = s.sensors.range
+        self._level_beams = [b for b in ("front", "back", "left", "right") if b in s.sensors.beams]
+        self.route = self._route(s, p0) if self.cfg.mode == "route" else None
+        self.aim = self.goal  # where Algorithm 1 heads: the goal, or the route's next point
+        self._aim_final = True
+        self._to_go = np.inf
         self.mode = "seek"
         self.events: list[dict[str, object]] = [{"t": 0.0, "mode": "seek", "note": "start"}]
         self._reports: dict[str, LeaderReport] = {}
@@ -90,10 +97,27 @@ class Planner:
         self._shut_since: float | None = None
         self.switches = 0
 
+    def _route(self, s: Scenario, p0: np.ndarray) -> Route:
+        """The route layer: V needs the shrunk formation's half-width plus a body (and half a cell, for
+        the grid) of clearance to pass at all, and keeps r_s (Assumption 2) where it can
+        (docs/planner.md §7.2)."""
+        cfg = self.cfg
+        half = float(self._max_offset[:2].max())
+        return Route(
+            self.goal,
+            p0,
+            cell=cfg.route_cell,
+            margin=cfg.route_margin,
+            passable=cfg.s_min * half + self.radius + 0.5 * cfg.route_cell,
+            comfortable=cfg.r_s,
+            lookahead=cfg.route_lookahead,
+            period=cfg.route_period,
+        )
+
     # -- geometry helpers --------------------------------------------------------------------------------
 
     def _direction(self, p: np.ndarray) -> np.ndarray:
-        d = self.goal - p
+        d = self.aim - p
         d[2] = 0.0
         n = float(np.linalg.norm(d))
         return d / n if n > 1e-9 else np.array([1.0, 0.0, 0.0])
@@ -252,7 +276,7 @@ class Planner:
 
     def _algorithm1(self, p: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, str]:
         cfg = self.cfg
-        attraction = potentials.attractive_gradient(p, self.goal, cfg.k_a, cfg.d_goal)
+        attraction = self._attraction(p)
         s = np.maximum(self.scale, 1e-6)
         points = self._nearest_per_sector(p, points)
         if len(points):
@@ -262,28 +286,44 @@ class Planner:
             D_world = float(np.linalg.norm(points - p, axis=1).min())
         else:
             D = D_world = np.inf
-        if D > cfg.Q:  # outer if of Algorithm 1 fails: eq. (32)
+        Q = cfg.Q if self.route is None else cfg.route_repulsion
+        if D > Q:  # outer if of Algorithm 1 fails: eq. (32)
             self._rotation = None
             return -attraction, "seek"
-        grads = potentials.repulsive_gradients(p / s, points / s, cfg.k_b, cfg.Q) / s
+        grads = potentials.repulsive_gradients(p / s, points / s, cfg.k_b, Q) / s
         if self._passing:
             grads = self._corridor(p, points, grads)
         repulsion = grads.sum(axis=0)
         v35 = -attraction - repulsion
         if self._rotation is not None:
-            if float(np.dot(self._escape_point - p, self.goal - p)) < 0:  # the trap is behind: release
+            if float(np.dot(self._escape_point - p, self.aim - p)) < 0:  # the trap is behind: release
                 self._rotation = None
                 self._progress.clear()
             else:
                 return self._escape(attraction, repulsion, min(D, D_world)), "escape"
-        ahead = (points - p) @ (self.goal - p) > 0
+        ahead = (points - p) @ (self.aim - p) > 0
+        if self.route is not None:  # the route leads around what traps the field: no rotated field
+            return v35, "avoid"
         if ahead.any() and (np.linalg.norm(v35) <= cfg.P or self._stalled()):  # trapped: eqs. (36)-(38)
-            rho = potentials.signed_angle_xy(self.goal - p, repulsion)
+            rho = potentials.signed_angle_xy(self.aim - p, repulsion)
             self._rotation = potentials.rotation(rho)
             push = np.where(ahead, np.linalg.norm(grads, axis=1), -1.0)
             self._escape_point = points[int(np.argmax(push))].copy()
             return self._escape(attraction, repulsion, min(D, D_world)), "escape"
         return v35, "avoid"
+
+    def _attraction(self, p: np.ndarray) -> np.ndarray:
+        """∇U_a of eq. (31) toward the aim. A route point short of the goal is pulled toward at the cruise
+        speed k_a·d_goal, as the goal itself is from beyond d_goal: how near the next route point lies says
+        nothing about how far the goal is."""
+        cfg = self.cfg
+        aim = self.aim
+        if self.route is not None and not self._aim_final:
+            d = aim - p
+            n = float(np.linalg.norm(d))
+            if n > 1e-9:
+                aim = p + d * (max(n, 2 * cfg.d_goal) / n)
+        return potentials.attractive_gradient(p, aim, cfg.k_a, cfg.d_goal)
 
     def _escape(self, attraction: np.ndarray, repulsion: np.ndarray, D: float) -> np.ndarray:
         """Eq. (38), v_ref = −∇U_a − R∇U_b; inside the safe radius r_s (in the world frame or the scaled
@@ -344,7 +384,8 @@ class Planner:
         return self._progress[0][1] - self._progress[-1][1] < self.cfg.stall_progress
 
     def _track_progress(self, t: float, p: np.ndarray) -> None:
-        self._progress.append((t, float(np.linalg.norm(self.goal - p))))
+        to_go = float(np.linalg.norm(self.goal - p)) if self.route is None else self._to_go
+        self._progress.append((t, to_go))
         while self._progress and self._progress[-1][0] - self._progress[0][0] > self.cfg.stall_time:
             self._progress.popleft()
 
@@ -358,6 +399,27 @@ class Planner:
             self.switches += 1
             self.events.append({"t": round(t, 6), "mode": mode, "note": note})
 
+    def _follow_route(self, t: float, p: np.ndarray, reports: list[LeaderReport] | None) -> bool:
+        """Route mode: feed the route layer the level beams of leaders near V's height and take its aim.
+        Returns False when there is no route (paper mode: always True, the aim is the goal)."""
+        if self.route is None:
+            return True
+        level = self._level_beams
+        for r in reports or ():
+            if abs(float(r.position[2] - p[2])) > self.cfg.route_band or not level:
+                continue
+            self.route.observe(
+                np.tile(r.position, (len(level), 1)),
+                np.array([BEAMS[b] for b in level]).reshape(-1, 3),
+                [r.ranges[b] for b in level],
+                self.sensor_range,
+            )
+        aim = self.route.aim(t, p)
+        if aim is None:
+            return False
+        self.aim, self._aim_final, self._to_go = aim.point, aim.final, aim.to_go
+        return True
+
     def step(self, t: float, dt: float, reports: list[LeaderReport] | None = None) -> None:
         """Advance the virtual leader from t to t + dt."""
         cfg = self.cfg
@@ -368,6 +430,7 @@ class Planner:
                 self.map.add(points, t, level)
         p, v, _ = self.reference.at(t)
         points = self.map.points(t, around=p)
+        routed = self._follow_route(t, p, reports)
         self._track_progress(t, p)
         self.scale_rate = np.zeros(3)
         target = np.zeros(3)
@@ -376,6 +439,9 @@ class Planner:
         elif float(np.linalg.norm(p - self.goal)) <= cfg.arrive_tolerance:
             self._passing = False  # a choke just before the goal: the formation regains its size there
             self._set_mode(t, "arrived", f"at {np.round(p, 3).tolist()}")
+        elif not routed:
+            self._passing = False
+            self._set_mode(t, "hold", "no route: no opening the leaders have seen leads to the goal")
         elif self.mode in ("choke-stop", "shrink"):
             if self.mode == "choke-stop" and float(np.linalg.norm(v)) < 1e-3 and self._settled():
                 self._set_mode(t, "shrink", f"axes {[('xyz')[a] for a in self._axes]}")

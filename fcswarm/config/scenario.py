@@ -77,6 +77,9 @@ MAX_SENSOR_RANGE = 650.0
 centimetres, with max + 1 cm meaning "nothing in range" (655.34 m at most); a multi-ranger reads 4 m."""
 MIN_MAP_CELL = 1e-3
 """The finest obstacle-map cell [m] (``planner.map_cell``): 1 mm; positions are divided by it."""
+MAX_ROUTE_CELLS = 250_000
+"""The largest route grid (``planner.route_cell``, ``route_margin``): 50 m × 50 m of 10 cm cells, searched
+in well under a second."""
 MAX_OBSTACLES = 256
 """The most obstacle boxes: validation compares every pair (O(K²)) and checks every start against every
 box, and each sensor sample casts every beam against every box. The shipped scenarios have at most 8."""
@@ -85,6 +88,7 @@ Role = Literal["leader", "follower"]
 Law = Literal["benchmark", "paper", "paper-printed", "prescribed"]
 LAWS: tuple[str, ...] = ("benchmark", "paper", "paper-printed", "prescribed")
 Feedback = Literal["solve", "delayed"]
+PlannerMode = Literal["route", "paper"]
 
 _INF = {"allow_inf": True}
 
@@ -288,6 +292,15 @@ class PlannerConfig:
     ``arrive_tolerance`` [m]: the virtual leader has arrived within this distance of the goal.
     ``stall_time`` [s], ``stall_progress`` [m]: within Q* of an obstacle, less progress than this toward
     the goal over that time also counts as trapped (a trap where the field circles rather than stops).
+
+    ``mode``: ``"route"`` (the default) puts a route layer above Algorithms 1 and 2: an evidence grid of
+    ``route_cell`` [m] cells from the level beams of leaders within ``route_band`` [m] of V's height,
+    spanning the start and goal plus ``route_margin`` [m], searched again at most every ``route_period``
+    [s] when it changes; V heads for the farthest point of the route within ``route_lookahead`` [m] that
+    it sees in a straight line, and holds when there is no route (docs/planner.md §7). Under a route the
+    repulsion of eq. (35) reaches ``route_repulsion`` [m] (between r_s and Q*) instead of Q*, and the
+    rotated field (38) is not used: the route leads around what traps the field. ``"paper"``:
+    Algorithms 1 and 2 alone, aiming at the goal, as in the paper.
     """
 
     k_a: float = 0.4
@@ -313,6 +326,13 @@ class PlannerConfig:
     arrive_tolerance: float = 0.05
     stall_time: float = 6.0
     stall_progress: float = 0.1
+    mode: PlannerMode = "route"
+    route_cell: float = 0.1
+    route_margin: float = 4.0
+    route_lookahead: float = 1.0
+    route_period: float = 0.5
+    route_band: float = 0.25
+    route_repulsion: float = 0.7
 
 
 Beam = Literal["front", "back", "left", "right", "up", "down"]
@@ -693,6 +713,11 @@ def _validate_world(s: Scenario) -> None:
         "stall_time",
         "stall_progress",
         "settle_timeout",
+        "route_cell",
+        "route_margin",
+        "route_lookahead",
+        "route_period",
+        "route_band",
     ):
         _positive(f"planner.{name}", getattr(pc, name))
     _positive("planner.margin", pc.margin, allow_zero=True)
@@ -703,10 +728,15 @@ def _validate_world(s: Scenario) -> None:
     for name in ("rearm_T", "map_expiry", "stall_time", "settle_timeout"):
         _within(f"planner.{name}", getattr(pc, name), 0.0, MAX_DURATION, "s")
     _within("planner.map_cell", pc.map_cell, MIN_MAP_CELL, schema.MAX_MAGNITUDE, "m", closed=True)
+    _check_route_grid(s)
     if len(s.obstacles) > MAX_OBSTACLES:
         raise ScenarioError(f"obstacles: {len(s.obstacles)} entries, more than the limit of {MAX_OBSTACLES}")
     if not 0 < pc.s_min <= 1:
         raise ScenarioError(f"planner.s_min: must be in (0, 1], got {pc.s_min}")
+    if pc.mode == "route" and not pc.r_s < pc.route_repulsion <= pc.Q:
+        raise ScenarioError(
+            f"planner.route_repulsion: must lie in (r_s, Q*] = ({pc.r_s}, {pc.Q}] m, got {pc.route_repulsion}"
+        )
     if pc.r_s >= pc.Q:
         raise ScenarioError(
             f"planner.Q: the repulsion range Q* = {pc.Q} m must exceed the safe radius r_s = {pc.r_s} m "
@@ -820,6 +850,24 @@ def _check_avoidance(s: Scenario) -> None:
         raise ScenarioError(
             f"safety.avoid_braking: must be at most controller.u_max ({s.controller.u_max} m/s^2), "
             f"got {f.avoid_braking}"
+        )
+
+
+def _check_route_grid(s: Scenario) -> None:
+    """The route grid spans the start and goal plus route_margin; refuse one too large to search."""
+    pc = s.planner
+    if pc.mode != "route" or s.goal is None:
+        return
+    _within("planner.route_margin", pc.route_margin, 0.0, schema.MAX_MAGNITUDE, "m")
+    span = (
+        np.abs(np.array(s.goal.position[:2]) - np.array(s.virtual_leader.position[:2])) + 2 * pc.route_margin
+    )
+    cells = float(np.prod(np.ceil(span / pc.route_cell)))
+    if cells > MAX_ROUTE_CELLS:
+        raise ScenarioError(
+            f"planner.route_cell: a route grid of {pc.route_cell} m cells over the start, the goal and "
+            f"route_margin = {pc.route_margin} m has {cells:.0f} cells, more than the limit of "
+            f"{MAX_ROUTE_CELLS}; raise route_cell or lower route_margin"
         )
 
 

@@ -183,6 +183,7 @@ MODE_COLOURS = {
     "pass": "tab:blue",
     "restore": "tab:cyan",
     "arrived": "k",
+    "hold": "tab:gray",
 }
 
 

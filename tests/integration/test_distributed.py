@@ -24,13 +24,14 @@ pytestmark = pytest.mark.slow
 
 SENSING = ["positioning.preset=lighthouse", "positioning.delay=0.03", "positioning.seed=1"]
 """experiment1 as a Lighthouse deck estimates it, 30 ms late (docs/sensing.md §2): noise, a drifting
-bias, dropped samples, the acceleration's bandwidth. The agents never hear the truth."""
+bias, dropped samples, the acceleration's bandwidth. The agents never hear the truth. The planner runs
+its route layer (docs/planner.md §7), so its evidence grid and searches are checked tick for tick too."""
 
 
 @pytest.fixture(scope="module")
 def experiment1_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("exp1") / "run"
-    code, folder = launch(load("experiment1", SENSING), str(out))
+    code, folder = launch(load("experiment1", [*SENSING, "planner.mode=route"]), str(out))
     return code, folder
 
 

@@ -26,7 +26,9 @@ MISSIONS = [
 
 @pytest.mark.parametrize(("name", "law", "choked"), MISSIONS)
 def test_mission_reaches_the_goal_safely_and_squeezes_only_the_blocked_axes(name, law, choked):
-    s = load(name, [f"controller.law={law}"])
+    """Algorithm 2's sequence at each layout's choke point. pillars flies Algorithms 1 and 2 alone here:
+    its route layer goes round the row instead (tests/scenarios/test_traps.py)."""
+    s = load(name, [f"controller.law={law}", "planner.mode=paper"])
     tr = simulate(s)
     m = metrics.compute(s, tr)
     assert m["goal_reached"], m["modes"]

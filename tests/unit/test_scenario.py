@@ -198,7 +198,7 @@ def test_unreadable_and_missing_files(tmp_path, fcswarm):
     unknown = fcswarm("check", "no-such-scenario")
     assert (
         unknown.code == 2
-        and "no such scenario file or shipped scenario (shipped: experiment1, experiment2, paper-sim, pillars)"
+        and "no such scenario file or shipped scenario (shipped: dead-end, experiment1, experiment2, paper-sim, pillars, room, u-trap)"
         in unknown.err
     )
     folder = tmp_path / "dir.toml"

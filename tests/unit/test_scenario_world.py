@@ -31,6 +31,15 @@ BAD_WORLD = {
     ),
     "unknown beam": (['sensors.beams=["front", "sideways"]'], "sensors.beams[1]: expected one of"),
     "s_min out of range": (["planner.s_min=1.5"], "planner.s_min: must be in (0, 1]"),
+    "unknown planner mode": (['planner.mode="graph"'], "planner.mode: expected one of"),
+    "route repulsion beyond Q*": (
+        ["planner.mode=route", "planner.route_repulsion=1.5"],
+        "planner.route_repulsion: must lie in (r_s, Q*] = (0.6, 1.2] m, got 1.5",
+    ),
+    "route grid too large to search": (
+        ["planner.mode=route", "planner.route_cell=0.005"],
+        "planner.route_cell: a route grid of 0.005 m cells over the start, the goal and route_margin",
+    ),
 }
 
 

@@ -18,6 +18,7 @@
       <entry value="6" name="FCSWARM_MODE_PASS"><description>Choke point: passing.</description></entry>
       <entry value="7" name="FCSWARM_MODE_RESTORE"><description>Restoring s.</description></entry>
       <entry value="8" name="FCSWARM_MODE_ARRIVED"><description>At the goal.</description></entry>
+      <entry value="9" name="FCSWARM_MODE_HOLD"><description>No route to the goal: holding.</description></entry>
     </enum>
   </enums>
   <messages>
