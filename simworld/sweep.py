@@ -50,6 +50,7 @@ RUN_COLUMNS = (
     "agent_agent_contacts",
     "min_obstacle_clearance",
     "min_agent_separation",
+    "path_length",
 )
 
 
@@ -97,6 +98,7 @@ def fly(ref: str, sets: list[str]) -> tuple[dict[str, Any], Scenario, Trajectory
         "agent_agent_contacts": m["agent_agent_contacts"],
         "min_obstacle_clearance": m["min_obstacle_clearance"],
         "min_agent_separation": m["min_agent_separation"],
+        "path_length": float(np.linalg.norm(np.diff(tr.p_v, axis=0), axis=1).sum()),
     }
     return row, s, tr, m
 
@@ -167,13 +169,15 @@ def _stop(pool: ProcessPoolExecutor) -> None:
 
 
 def summarise(points: list[Point], rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per point: runs, successes, success rate, worst clearance and separation, median time to goal."""
+    """Per point: runs, successes, success rate, worst clearance and separation, median time to goal and
+    median path length of the virtual leader over the runs that reached the goal."""
     out = []
     for point in points:
         mine = [r for r in rows if r["point"] == point.label]
         if not mine:
             continue
         times = [r["time_to_goal"] for r in mine if r["time_to_goal"] is not None]
+        paths = [r["path_length"] for r in mine if r["time_to_goal"] is not None]
         out.append(
             {
                 "point": point.label,
@@ -184,6 +188,7 @@ def summarise(points: list[Point], rows: list[dict[str, Any]]) -> list[dict[str,
                 "worst_clearance": _min(r["min_obstacle_clearance"] for r in mine),
                 "worst_separation": _min(r["min_agent_separation"] for r in mine),
                 "median_time_to_goal": float(np.median(times)) if times else None,
+                "median_path_length": float(np.median(paths)) if paths else None,
             }
         )
     return out
@@ -205,14 +210,14 @@ def write(folder: Path, points: list[Point], rows: list[dict[str, Any]], radius:
 def markdown(summary: list[dict[str, Any]]) -> str:
     head = (
         "| point | runs | success | agent-agent contacts | worst clearance [m] | worst separation [m] "
-        "| median time to goal [s] |"
+        "| median time to goal [s] | median path of V [m] |"
     )
-    lines = [head, "| --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [head, "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in summary:
         lines.append(
             f"| {r['point']} | {r['runs']} | {100 * r['success_rate']:.0f} % ({r['successes']}/{r['runs']}) "
             f"| {r['agent_agent_contacts']} | {_fmt(r['worst_clearance'])} | {_fmt(r['worst_separation'])} "
-            f"| {_fmt(r['median_time_to_goal'], 1)} |"
+            f"| {_fmt(r['median_time_to_goal'], 1)} | {_fmt(r['median_path_length'], 1)} |"
         )
     return "\n".join(lines) + "\n"
 

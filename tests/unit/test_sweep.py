@@ -36,6 +36,9 @@ def test_a_sweep_tabulates_every_run_and_keeps_the_failures_only(fcswarm, tmp_pa
         ("controller.law=paper-printed", "4"),
     ]
     assert all(row["success"] == "False" for row in rows[2:])  # paper-printed diverges
+    v = load("paper-sim").virtual_leader.velocity  # V flies at constant velocity for 3 s
+    speed = sum(c * c for c in v) ** 0.5
+    assert all(abs(float(row["path_length"]) - 3.0 * speed) < 1e-6 for row in rows)
     summary = (out / "summary.md").read_text()
     for point in ("controller.law=prescribed", "controller.law=paper-printed"):
         won = sum(row["success"] == "True" for row in rows if row["point"] == point)
