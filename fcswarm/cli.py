@@ -414,16 +414,20 @@ def _compare(args: argparse.Namespace) -> int:
 def _add_sweep(sub: _Subparsers, name: str) -> None:
     p = sub.add_parser(
         name,
-        help="how often does it work: one scenario x seeds x a --set grid, on every core",
-        description="Fly one scenario in the reference runner for every seed and every point of a "
-        "grid of --set values, in parallel, and write runs.csv, summary.md / summary.csv (success rate "
-        "= goal reached with 0 contacts, worst obstacle clearance and agent separation, median time to "
-        "goal) and sweep.png; failed runs keep a full run folder under failures/. Seed k sets "
+        help="how often does it work: scenarios x seeds x a --set grid, on every core",
+        description="Fly one scenario (or several: the scenario is then the grid's first axis) in the "
+        "reference runner for every seed and every point of a grid of --set values, in parallel, and "
+        "write runs.csv, summary.md / summary.csv (success rate = goal reached with 0 contacts, worst "
+        "obstacle clearance and agent separation, median time to goal and path of the virtual leader) "
+        "and sweep.png; failed runs keep a full run folder under failures/. Seed k sets "
         "positioning.seed, sensors.seed and start.seed.",
-        epilog="example: fcswarm sweep experiment1 --seeds 20 --grid positioning.preset=none,lighthouse,uwb "
-        "--grid positioning.delay=0,0.03 --grid controller.law=paper,prescribed",
+        epilog="examples: fcswarm sweep experiment1 --seeds 20 --grid positioning.preset=none,lighthouse,uwb "
+        "--grid positioning.delay=0,0.03 --grid controller.law=paper,prescribed;  fcswarm sweep room "
+        "u-trap dead-end --grid planner.mode=route,paper",
     )
-    _scenario_args(p)
+    p.add_argument("scenario", help="a scenario file (.toml) or a shipped scenario's name, e.g. paper-sim")
+    p.add_argument("more", nargs="*", metavar="SCENARIO", help="more scenarios, each flown the same way")
+    _overrides_option(p)
     p.add_argument(
         "--grid",
         action="append",
@@ -448,10 +452,15 @@ def _sweep(args: argparse.Namespace) -> int:
         raise FcswarmError(f"--first-seed: must be >= 0, got {args.first_seed}")
     if args.jobs is not None and args.jobs < 1:
         raise FcswarmError(f"--jobs: at least 1, got {args.jobs}")
-    points = sweep.parse_grid(args.grid)
+    refs = [args.scenario, *args.more]
+    points = sweep.parse_grid(args.grid, refs)
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     s = _load(args)  # the base scenario loads: its errors come first
-    folder = new_folder(args.out, f"{s.name}-sweep")
+    for ref in args.more:
+        load(ref, list(args.overrides))
+    folder = new_folder(
+        args.out, f"{s.name}-sweep" if not args.more else f"{s.name}-and-{len(args.more)}-sweep"
+    )
     total = len(points) * len(seeds)
     bar = Progress(f"{s.name} sweep", total, unit="runs")
     interrupted = False

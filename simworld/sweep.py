@@ -1,5 +1,5 @@
-"""``fcswarm sweep``: how often does a mission work? One scenario × seeds × a grid of ``--set`` values,
-flown in the reference runner on every core, tabulated and plotted.
+"""``fcswarm sweep``: how often does a mission work? One scenario (or several) × seeds × a grid of
+``--set`` values, flown in the reference runner on every core, tabulated and plotted.
 
 Each run takes the scenario with the base overrides, one point of the grid and one seed. The seed k is
 given to every seeded part (``positioning.seed``, ``sensors.seed``, ``start.seed``: the estimation
@@ -56,17 +56,21 @@ RUN_COLUMNS = (
 
 @dataclass(frozen=True)
 class Point:
-    """One point of the grid: its ``KEY=VALUE`` overrides."""
+    """One point of the grid: its ``KEY=VALUE`` overrides, and the scenario it flies when the sweep has
+    several (``None``: the sweep's one scenario)."""
 
     overrides: tuple[str, ...]
+    scenario: str | None = None
 
     @property
     def label(self) -> str:
-        return ", ".join(self.overrides) or "(base)"
+        parts = ([] if self.scenario is None else [self.scenario]) + list(self.overrides)
+        return ", ".join(parts) or "(base)"
 
 
-def parse_grid(axes: list[str]) -> list[Point]:
-    """``KEY=V1,V2,...`` per axis → every combination, in order."""
+def parse_grid(axes: list[str], scenarios: list[str] | None = None) -> list[Point]:
+    """``KEY=V1,V2,...`` per axis → every combination, in order; with two or more ``scenarios``, the
+    scenario is the first axis."""
     values: list[list[str]] = []
     for axis in axes:
         key, sep, raw = axis.partition("=")
@@ -75,7 +79,10 @@ def parse_grid(axes: list[str]) -> list[Point]:
         if not sep or not key or not choices:
             raise FcswarmError(f"--grid {axis!r}: expected KEY=V1,V2,..., e.g. positioning.preset=none,uwb")
         values.append([f"{key}={v}" for v in choices])
-    return [Point(tuple(combo)) for combo in itertools.product(*values)]
+    combos = [tuple(combo) for combo in itertools.product(*values)]
+    if scenarios is None or len(scenarios) < 2:
+        return [Point(combo) for combo in combos]
+    return [Point(combo, ref) for ref in scenarios for combo in combos]
 
 
 def overrides(base: list[str], point: Point, seed: int) -> list[str]:
@@ -120,9 +127,10 @@ def run(
     jobs: int | None = None,
     progress: Callable[[int, int, int], None] | None = None,
 ) -> list[dict[str, Any]]:
-    """Fly every (point, seed) on ``jobs`` processes (default: every core); write the folder."""
+    """Fly every (point, seed) on ``jobs`` processes (default: every core); write the folder. A point
+    with a scenario of its own flies it instead of ``ref``."""
     for point in points:  # every point loads before anything runs: a bad value is one line, at once
-        radius = load(ref, overrides(base, point, seeds[0])).bodies.radius
+        radius = load(point.scenario or ref, overrides(base, point, seeds[0])).bodies.radius
     todo = [(p, k) for p in points for k in seeds]
     rows: list[dict[str, Any]] = []
     failed = 0
@@ -130,7 +138,7 @@ def run(
     pool = ProcessPoolExecutor(workers, initializer=_ignore_interrupts)
     try:
         pending: dict[Future[Any], tuple[Point, int]] = {
-            pool.submit(_job, ref, overrides(base, p, k)): (p, k) for p, k in todo
+            pool.submit(_job, p.scenario or ref, overrides(base, p, k)): (p, k) for p, k in todo
         }
         while pending:
             done, _ = wait(pending, return_when=FIRST_COMPLETED)
@@ -203,7 +211,9 @@ def write(folder: Path, points: list[Point], rows: list[dict[str, Any]], radius:
         _csv(folder / "summary.csv", list(summary[0]), summary)
     (folder / "summary.md").write_text(markdown(summary), encoding="utf-8")
     if summary:
-        keys = [part.split("=", 1)[0] for part in points[0].overrides]
+        keys = ["scenario"] * (points[0].scenario is not None) + [
+            part.split("=", 1)[0] for part in points[0].overrides
+        ]
         plot(folder / "sweep.png", summary, keys, radius)
 
 
@@ -223,8 +233,9 @@ def markdown(summary: list[dict[str, Any]]) -> str:
 
 
 def plot(path: Path, summary: list[dict[str, Any]], keys: list[str], radius: float | None = None) -> None:
-    """Success rate, and the worst clearance and separation, per point. ``keys``: the grid's axes (the
-    x labels give their values); ``radius``: the body radius, for the contact lines."""
+    """Success rate, median time to goal, median path of V, and the worst clearance and separation, per
+    point. ``keys``: the grid's axes (the x labels give their values); ``radius``: the body radius, for
+    the contact lines."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -232,21 +243,27 @@ def plot(path: Path, summary: list[dict[str, Any]], keys: list[str], radius: flo
 
     labels = ["\n".join(part.split("=", 1)[-1] for part in r["point"].split(", ")) for r in summary]
     x = np.arange(len(summary))
-    fig, axes = plt.subplots(2, 1, figsize=(max(7.0, 0.75 * len(summary) + 2.5), 6.4), sharex=True)
+    fig, axes = plt.subplots(4, 1, figsize=(max(7.0, 0.75 * len(summary) + 2.5), 10.0), sharex=True)
     axes[0].bar(x, [100 * r["success_rate"] for r in summary], color="tab:green")
     axes[0].set_ylabel("success [%]\n(goal, 0 contacts)")
     axes[0].set_ylim(0, 105)
+    for ax, key, label in (
+        (axes[1], "median_time_to_goal", "median time\nto goal [s]"),
+        (axes[2], "median_path_length", "median path\nof V [m]"),
+    ):
+        ax.bar(x, [np.nan if r[key] is None else r[key] for r in summary], color="tab:gray")
+        ax.set_ylabel(label)
+    axes[3].set_ylabel("[m]")
     clearance = [np.nan if r["worst_clearance"] is None else r["worst_clearance"] for r in summary]
     separation = [np.nan if r["worst_separation"] is None else r["worst_separation"] for r in summary]
-    axes[1].plot(x, clearance, "s", color="tab:blue", label="worst obstacle clearance (centre to box)")
-    axes[1].plot(x, separation, "o", color="tab:orange", label="worst agent separation (centre to centre)")
+    axes[3].plot(x, clearance, "s", color="tab:blue", label="worst obstacle clearance (centre to box)")
+    axes[3].plot(x, separation, "o", color="tab:orange", label="worst agent separation (centre to centre)")
     if radius is not None:
-        axes[1].axhline(radius, color="tab:blue", lw=0.8, ls="--", label="contact with an obstacle")
-        axes[1].axhline(2 * radius, color="tab:orange", lw=0.8, ls="--", label="contact between agents")
-    axes[1].set_ylabel("[m]")
-    axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.005, 1.0), borderaxespad=0.0)
-    axes[1].set_xticks(x, labels, fontsize=7)
-    axes[1].set_xlabel(" / ".join(keys) if keys else "(base)", fontsize=8)
+        axes[3].axhline(radius, color="tab:blue", lw=0.8, ls="--", label="contact with an obstacle")
+        axes[3].axhline(2 * radius, color="tab:orange", lw=0.8, ls="--", label="contact between agents")
+    axes[3].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.005, 1.0), borderaxespad=0.0)
+    axes[3].set_xticks(x, labels, fontsize=7)
+    axes[3].set_xlabel(" / ".join(keys) if keys else "(base)", fontsize=8)
     for ax in axes:
         ax.grid(True, axis="y", alpha=0.3)
     fig.suptitle(f"sweep: {summary[0]['runs']} seeds per point", fontsize=9)

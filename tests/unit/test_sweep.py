@@ -64,3 +64,26 @@ def test_bad_sweep_input_is_one_line(fcswarm, tmp_path):
         lines = r.err.strip().splitlines()
         assert r.code != 0 and len(lines) == 1 and expected in lines[0], r.err
     assert not (tmp_path / "x").exists() or not any((tmp_path / "x").iterdir())
+
+
+def test_a_sweep_over_several_scenarios_makes_the_scenario_its_first_axis(fcswarm, tmp_path):
+    out = tmp_path / "sweep"
+    r = fcswarm(
+        "sweep", "paper-sim", "experiment1", *BASE, "--grid", "controller.law=prescribed,paper",
+        "--seeds", "1", "--jobs", "2", "--out", str(out),
+    )  # fmt: skip
+    assert r.code in (0, 1), r.err
+    rows = list(csv.DictReader((out / "runs.csv").open()))
+    assert [row["point"] for row in rows] == [
+        "paper-sim, controller.law=prescribed",
+        "paper-sim, controller.law=paper",
+        "experiment1, controller.law=prescribed",
+        "experiment1, controller.law=paper",
+    ]
+    lengths = {row["point"].split(",")[0]: float(row["path_length"]) for row in rows}
+    assert lengths["paper-sim"] != lengths["experiment1"]  # each point flew its own scenario
+    summary = (out / "summary.md").read_text()
+    assert "| experiment1, controller.law=paper | 1 |" in summary and (out / "sweep.png").exists()
+    bad = fcswarm("sweep", "paper-sim", "no-such-scenario", *BASE, "--out", str(tmp_path / "bad"))
+    lines = bad.err.strip().splitlines()
+    assert bad.code == 2 and len(lines) == 1 and "no-such-scenario" in lines[0], bad.err
