@@ -452,14 +452,14 @@ def _sweep(args: argparse.Namespace) -> int:
         raise FcswarmError(f"--first-seed: must be >= 0, got {args.first_seed}")
     if args.jobs is not None and args.jobs < 1:
         raise FcswarmError(f"--jobs: at least 1, got {args.jobs}")
-    refs = [args.scenario, *args.more]
+    refs = list(dict.fromkeys([args.scenario, *args.more]))  # a scenario named twice is flown once
     points = sweep.parse_grid(args.grid, refs)
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     s = _load(args)  # the base scenario loads: its errors come first
-    for ref in args.more:
+    for ref in refs[1:]:
         load(ref, list(args.overrides))
     folder = new_folder(
-        args.out, f"{s.name}-sweep" if not args.more else f"{s.name}-and-{len(args.more)}-sweep"
+        args.out, f"{s.name}-sweep" if len(refs) == 1 else f"{s.name}-and-{len(refs) - 1}-sweep"
     )
     total = len(points) * len(seeds)
     bar = Progress(f"{s.name} sweep", total, unit="runs")

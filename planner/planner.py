@@ -411,7 +411,7 @@ class Planner:
             self.route.observe(
                 np.tile(r.position, (len(level), 1)),
                 np.array([BEAMS[b] for b in level]).reshape(-1, 3),
-                [r.ranges[b] for b in level],
+                [r.ranges.get(b) for b in level],
                 self.sensor_range,
             )
         aim = self.route.aim(t, p)
@@ -439,8 +439,8 @@ class Planner:
         elif float(np.linalg.norm(p - self.goal)) <= cfg.arrive_tolerance:
             self._passing = False  # a choke just before the goal: the formation regains its size there
             self._set_mode(t, "arrived", f"at {np.round(p, 3).tolist()}")
-        elif not routed:
-            self._passing = False
+        elif not routed and not self._passing and self.mode not in ("choke-stop", "shrink"):
+            # (a choke being passed is Algorithm 2's to finish: its narrowest cells may read shut a while)
             self._set_mode(t, "hold", "no route: no opening the leaders have seen leads to the goal")
         elif self.mode in ("choke-stop", "shrink"):
             if self.mode == "choke-stop" and float(np.linalg.norm(v)) < 1e-3 and self._settled():

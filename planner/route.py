@@ -55,7 +55,7 @@ class EvidenceGrid:
     def __init__(self, lo: np.ndarray, hi: np.ndarray, cell: float) -> None:
         self.cell = cell
         self.lo = np.asarray(lo, float)[:2]
-        self.shape = tuple(int(k) for k in np.ceil((np.asarray(hi, float)[:2] - self.lo) / cell)) or (1, 1)
+        self.shape = tuple(max(1, int(k)) for k in np.ceil((np.asarray(hi, float)[:2] - self.lo) / cell))
         self.evidence = np.zeros(self.shape)
 
     def index(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -73,8 +73,8 @@ class EvidenceGrid:
     ) -> bool:
         """Beams from ``origins`` (n, 2) along unit ``directions`` (n, 2), ``lengths`` (n,) [m]; ``hit``
         (n,): the beam ended on an obstacle (otherwise it read nothing within its range). Returns whether
-        any cell changed between obstacle and not-obstacle."""
-        before = self.evidence > 0
+        any cell changed between obstacle, unknown and seen free (each can open or shut a passage)."""
+        before = np.sign(self.evidence)
         step = 0.5 * self.cell
         n = len(lengths)
         counts = np.maximum(np.ceil((np.asarray(lengths, float) - step) / step), 0).astype(int)
@@ -92,7 +92,7 @@ class EvidenceGrid:
         np.subtract.at(self.evidence.reshape(-1), pairs % self.evidence.size, MISS)
         np.add.at(self.evidence.reshape(-1), end_flat[struck], HIT)
         np.clip(self.evidence, *CLAMP, out=self.evidence)
-        return bool(np.any(before != (self.evidence > 0)))
+        return bool(np.any(before != np.sign(self.evidence)))
 
     @property
     def occupied(self) -> np.ndarray:
@@ -227,7 +227,7 @@ class Route:
     def aim(self, t: float, p: np.ndarray) -> Aim | None:
         """Where V at ``p`` heads at time ``t``, or ``None``: no passable cell links V to the goal. The aim
         is worked out afresh after each search and every ``AIM_PERIOD``, and kept in between."""
-        if self._dirty and t - self._planned_at >= self.period:
+        if self._dirty and t - self._planned_at >= self.period - 1e-9:
             self._search()
             self._planned_at = t
             self._aimed_at = -np.inf
@@ -267,7 +267,7 @@ class Route:
         here = p[:2]
         arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
         far = int(np.searchsorted(arc, self.lookahead, side="right")) - 1
-        # the farthest point in sight; none (V stands in a choke's narrowest cells): two cells ahead
+        # the farthest point in sight; none (V stands in a choke's narrowest cells): two cells' length on
         k = next((k for k in range(far, 0, -1) if self._visible(here, points[k])), -1)
         if k < 0:
             k = int(np.searchsorted(arc, 2 * g.cell, side="right")) - 1

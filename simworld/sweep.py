@@ -129,8 +129,9 @@ def run(
 ) -> list[dict[str, Any]]:
     """Fly every (point, seed) on ``jobs`` processes (default: every core); write the folder. A point
     with a scenario of its own flies it instead of ``ref``."""
-    for point in points:  # every point loads before anything runs: a bad value is one line, at once
-        radius = load(point.scenario or ref, overrides(base, point, seeds[0])).bodies.radius
+    # every point loads before anything runs: a bad value is one line, at once
+    radii = {load(point.scenario or ref, overrides(base, point, seeds[0])).bodies.radius for point in points}
+    radius = radii.pop() if len(radii) == 1 else None  # the contact lines, when every scenario shares it
     todo = [(p, k) for p in points for k in seeds]
     rows: list[dict[str, Any]] = []
     failed = 0

@@ -854,10 +854,18 @@ def _check_avoidance(s: Scenario) -> None:
 
 
 def _check_route_grid(s: Scenario) -> None:
-    """The route grid spans the start and goal plus route_margin; refuse one too large to search."""
+    """The route layer needs a leader near V's height to map anything, and its grid, spanning the start
+    and the goal plus route_margin, must not be too large to search."""
     pc = s.planner
     if pc.mode != "route" or s.goal is None:
         return
+    levels = [abs(a.offset[2]) for a in s.leaders if a.offset is not None]
+    if levels and min(levels) > pc.route_band + 1e-9:
+        raise ScenarioError(
+            f"planner.mode: the route layer maps the level beams of leaders within route_band = "
+            f"{pc.route_band} m of V's height, and every leader's offset is at least {min(levels):g} m above "
+            'or below it; raise planner.route_band or set planner.mode = "paper"'
+        )
     _within("planner.route_margin", pc.route_margin, 0.0, schema.MAX_MAGNITUDE, "m")
     span = (
         np.abs(np.array(s.goal.position[:2]) - np.array(s.virtual_leader.position[:2])) + 2 * pc.route_margin

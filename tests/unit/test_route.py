@@ -127,3 +127,19 @@ def test_the_aim_is_kept_between_workings_out():
     assert r.aim(0.05, moved) is first  # within AIM_PERIOD
     again = r.aim(0.1, moved)
     assert again is not first and again is not None and again.point[0] > first.point[0] + 0.3
+
+
+def test_a_beam_that_sees_through_a_gap_opens_the_route_again():
+    """No route while the 1 m gap is unseen; once beams look through it (reading nothing), the next
+    search finds the way: a team holding for want of a route leaves the hold."""
+    r = route(period=0.5)
+    wall_across_x(r, 2.0, [(0.5, 1.5)], seen=False)
+    assert r.aim(0.0, START) is None
+    ys = np.arange(0.6, 1.4, 0.02)
+    origins = np.stack([np.zeros_like(ys), ys, np.full_like(ys, 0.8)], axis=1)
+    r.observe(origins, np.tile([1.0, 0.0, 0.0], (len(ys), 1)), [None] * len(ys), 4.0)
+    assert r.aim(0.2, START) is None  # not yet: route_period
+    again = r.aim(0.5, START)
+    assert again is not None
+    path, final = r.path(START)
+    assert final and np.all((crosses(path, 2.05) > 0.5) & (crosses(path, 2.05) < 1.5))

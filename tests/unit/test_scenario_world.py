@@ -36,6 +36,16 @@ BAD_WORLD = {
         ["planner.mode=route", "planner.route_repulsion=1.5"],
         "planner.route_repulsion: must lie in (r_s, Q*] = (0.6, 1.2] m, got 1.5",
     ),
+    "route layer with no leader near V's height": (
+        [
+            "planner.mode=route",
+            "agents.L1.offset=[0.4, 0.0, 0.3]",
+            "agents.L2.offset=[0.0, 0.4, 0.3]",
+            "agents.L3.offset=[-0.4, 0.0, 0.3]",
+            "agents.L4.offset=[0.0, -0.4, 0.3]",
+        ],
+        "planner.mode: the route layer maps the level beams of leaders within route_band",
+    ),
     "route grid too large to search": (
         ["planner.mode=route", "planner.route_cell=0.005"],
         "planner.route_cell: a route grid of 0.005 m cells over the start, the goal and route_margin",
