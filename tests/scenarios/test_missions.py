@@ -26,8 +26,9 @@ MISSIONS = [
 
 @pytest.mark.parametrize(("name", "law", "choked"), MISSIONS)
 def test_mission_reaches_the_goal_safely_and_squeezes_only_the_blocked_axes(name, law, choked):
-    """Algorithm 2's sequence at each layout's choke point. pillars flies Algorithms 1 and 2 alone here:
-    its route layer goes round the row instead (tests/scenarios/test_traps.py)."""
+    """Algorithm 2's sequence at each layout's choke point, with Algorithms 1 and 2 alone (pillars, whose
+    default is the route layer, as its figure in docs/planner.md §5 is; with the route layer:
+    tests/scenarios/test_traps.py)."""
     s = load(name, [f"controller.law={law}", "planner.mode=paper"])
     tr = simulate(s)
     m = metrics.compute(s, tr)

@@ -1,7 +1,6 @@
 """The route layer (docs/planner.md §7) on layouts where Algorithms 1 and 2 alone are trapped: the shipped
 room, U-trap and dead end, a variant of each (other offsets and widths), and a closed box around the
-team; and on pillars, which it passes by going round the row. Each is flown in the reference runner, two
-at a time."""
+team; and on pillars. Each is flown in the reference runner, two at a time."""
 
 from __future__ import annotations
 
