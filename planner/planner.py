@@ -29,6 +29,11 @@ fcswarm's readings of the paper's gaps (``docs/planner.md``, docs/design.md §8)
   from 0.8 m to 0.3 m in the choke. Up and down beams keep their points.
 - ‖v_ref‖ is capped at ``v_max`` and its change rate-limited to ``a_max``; a_ref = dv_ref/dt is what the
   leaders feed forward.
+
+Beyond the paper, ``planner.mode = "route"`` (the default; docs/planner.md §7) puts
+:class:`planner.route.Route` above both algorithms: they head for its aim instead of the goal, the
+repulsion reaches ``route_repulsion`` instead of Q*, the rotated field is not used, and with no route the
+planner holds (mode ``hold``). ``"paper"`` keeps Algorithms 1 and 2 alone.
 """
 
 from __future__ import annotations
@@ -301,9 +306,9 @@ class Planner:
                 self._progress.clear()
             else:
                 return self._escape(attraction, repulsion, min(D, D_world)), "escape"
-        ahead = (points - p) @ (self.aim - p) > 0
         if self.route is not None:  # the route leads around what traps the field: no rotated field
             return v35, "avoid"
+        ahead = (points - p) @ (self.aim - p) > 0
         if ahead.any() and (np.linalg.norm(v35) <= cfg.P or self._stalled()):  # trapped: eqs. (36)-(38)
             rho = potentials.signed_angle_xy(self.aim - p, repulsion)
             self._rotation = potentials.rotation(rho)
