@@ -10,7 +10,7 @@ of a passage and meets a doorway square on. A Dijkstra search from the goal give
 go; V aims at the farthest point of its route, within ``route_lookahead``, that it can see in a straight
 line. When no passable cell connects V to the goal, there is no route.
 
-Pure numpy and scipy: no I/O, no clock of its own.
+Pure numpy, and scipy for the search (imported there): no I/O, no clock of its own.
 """
 
 from __future__ import annotations
@@ -18,9 +18,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import dijkstra
 
 HIT = 1.0
 """Evidence a beam ending in a cell adds for "obstacle"."""
@@ -156,6 +153,11 @@ class Route:
     # -- the search --------------------------------------------------------------------------------------
 
     def _search(self) -> None:
+        # scipy is imported here: a planner process maps it only when it flies a route (docs/runtime.md §1)
+        from scipy import ndimage
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import dijkstra
+
         g = self.grid
         clearance = ndimage.distance_transform_edt(~g.occupied) * g.cell if g.occupied.any() else None
         if clearance is None:

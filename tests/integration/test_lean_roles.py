@@ -1,6 +1,7 @@
 """Role processes stay lean: no agent, planner, world or bridge loads scipy or matplotlib, at start-up or
 while it runs. Those belong to the launcher, the analysis and the plots; a role process on a small
-companion computer pays for every library it maps (docs/runtime.md §1).
+companion computer pays for every library it maps (docs/runtime.md §1). The one exception: a planner
+flying the route layer maps scipy for its search.
 
 The live test reads ``/proc/<pid>/maps`` of every role process of a real run while it runs: any scipy
 or matplotlib import maps at least one of their compiled extension modules, so a single one there fails
@@ -69,7 +70,8 @@ def _heavy_maps(pid: int) -> set[str]:
 
 @pytest.mark.slow
 @pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="needs /proc")
-def test_no_role_process_maps_scipy_or_matplotlib(tmp_path):
+@pytest.mark.parametrize("mode", ["paper", "route"])
+def test_no_role_process_maps_scipy_or_matplotlib(tmp_path, mode):
     env = {**os.environ, "PYTHONPATH": os.getcwd()}
     out = str(tmp_path / "run")
     launcher = subprocess.Popen(
@@ -81,6 +83,8 @@ def test_no_role_process_maps_scipy_or_matplotlib(tmp_path):
             "experiment1",
             "--set",
             "run.duration=3",
+            "--set",
+            f"planner.mode={mode}",
             "--no-plots",
             "--out",
             out,
@@ -113,6 +117,10 @@ def test_no_role_process_maps_scipy_or_matplotlib(tmp_path):
     assert launcher.returncode in (0, 1) and (tmp_path / "run" / "trajectory.npz").exists(), output
     assert sorted(set(seen.values())) == sorted(ROLES), seen
     assert min(reads.values()) >= 3, reads  # each one read again and again, through start-up and the run
+    if mode == "route":  # the planner's search maps scipy, nothing else maps anything heavy
+        planner = {name for name in heavy if name.startswith("planner ")}
+        assert planner and all("/scipy" in path for name in planner for path in heavy[name]), heavy
+        heavy = {name: paths for name, paths in heavy.items() if name not in planner}
     assert not heavy, heavy
 
 
