@@ -80,10 +80,10 @@ class Planner:
         self._max_offset = np.max(np.abs(np.array(list(self.offsets.values()))), axis=0)
         self.sensor_range = s.sensors.range
         self._level_beams = [b for b in ("front", "back", "left", "right") if b in s.sensors.beams]
+        self._level_directions = np.array([BEAMS[b] for b in self._level_beams]).reshape(-1, 3)
         self.route = self._route(s, p0) if self.cfg.mode == "route" else None
         self.aim = self.goal  # where Algorithm 1 heads: the goal, or the route's next point
         self._aim_final = True
-        self._to_go = np.inf
         self.mode = "seek"
         self.events: list[dict[str, object]] = [{"t": 0.0, "mode": "seek", "note": "start"}]
         self._reports: dict[str, LeaderReport] = {}
@@ -389,8 +389,7 @@ class Planner:
         return self._progress[0][1] - self._progress[-1][1] < self.cfg.stall_progress
 
     def _track_progress(self, t: float, p: np.ndarray) -> None:
-        to_go = float(np.linalg.norm(self.goal - p)) if self.route is None else self._to_go
-        self._progress.append((t, to_go))
+        self._progress.append((t, float(np.linalg.norm(self.goal - p))))
         while self._progress and self._progress[-1][0] - self._progress[0][0] > self.cfg.stall_time:
             self._progress.popleft()
 
@@ -415,14 +414,14 @@ class Planner:
                 continue
             self.route.observe(
                 np.tile(r.position, (len(level), 1)),
-                np.array([BEAMS[b] for b in level]).reshape(-1, 3),
+                self._level_directions,
                 [r.ranges.get(b) for b in level],
                 self.sensor_range,
             )
         aim = self.route.aim(t, p)
         if aim is None:
             return False
-        self.aim, self._aim_final, self._to_go = aim.point, aim.final, aim.to_go
+        self.aim, self._aim_final = aim.point, aim.final
         return True
 
     def step(self, t: float, dt: float, reports: list[LeaderReport] | None = None) -> None:

@@ -37,12 +37,10 @@ NEIGHBOURS = ((0, 1), (1, 0), (1, 1), (1, -1))
 
 @dataclass(frozen=True)
 class Aim:
-    """Where V heads: ``point`` (3,) at V's height, the goal itself on the last leg (``final``), and the
-    route's cost to go from V [m, weighted]."""
+    """Where V heads: ``point`` (3,) at V's height, or the goal itself on the last leg (``final``)."""
 
     point: np.ndarray
     final: bool
-    to_go: float
 
 
 class EvidenceGrid:
@@ -263,9 +261,6 @@ class Route:
         if not len(points):
             return None
         g = self.grid
-        start = self._start(p)
-        assert start is not None
-        to_go = float(self._to_go[start])
         here = p[:2]
         arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
         far = int(np.searchsorted(arc, self.lookahead, side="right")) - 1
@@ -274,6 +269,4 @@ class Route:
         if k < 0:
             k = int(np.searchsorted(arc, 2 * g.cell, side="right")) - 1
         chosen, is_goal = points[k], final and k == len(points) - 1
-        return Aim(
-            np.array([chosen[0], chosen[1], p[2]]) if not is_goal else self.goal.copy(), is_goal, to_go
-        )
+        return Aim(np.array([chosen[0], chosen[1], p[2]]) if not is_goal else self.goal.copy(), is_goal)
