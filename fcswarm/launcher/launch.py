@@ -512,7 +512,9 @@ def _inject(
             if now < f.start:
                 left.append(f)
                 continue
-            child.send_signal(signal.SIGKILL if f.kind == "kill" else signal.SIGSTOP)
+            # Forget an earlier departure and take the time *before* the signal: the liveliness
+            # callback (another thread) may record this departure as soon as the signal is sent.
+            gone_at.pop(name, None)
             injected[name] = {
                 "kind": f.kind,
                 "process": name,
@@ -520,7 +522,7 @@ def _inject(
                 "wall": time.monotonic(),
                 "end": f.end - f.start,
             }
-            gone_at.pop(name, None)
+            child.send_signal(signal.SIGKILL if f.kind == "kill" else signal.SIGSTOP)
             if f.kind == "freeze" or f.restart != math.inf:
                 left.append(f)  # to thaw, or to start again
         elif f.kind == "freeze" and time.monotonic() - event["wall"] >= event["end"]:

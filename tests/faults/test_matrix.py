@@ -249,7 +249,8 @@ def _delayed(o: Outcome) -> str:
 def _killed_and_back(o: Outcome) -> str:
     _mission_or_short(o)
     (event,) = o.faults
-    assert event["detected_after"] < 0.5 and event["rejoined_after"] is not None
+    assert event["detected_after"] is not None and event["detected_after"] < 0.5, event
+    assert event["rejoined_after"] is not None, event
     return (
         f"lost after {1e3 * event['detected_after']:.0f} ms, rejoined after {event['rejoined_after']:.1f} s"
     )
@@ -259,7 +260,7 @@ def _planner_killed(leaders: tuple[str, ...]) -> Callable[[Outcome], str]:
     def check(o: Outcome) -> str:
         _no_collision(o)
         (event,) = o.faults
-        assert event["detected_after"] < 0.5
+        assert event["detected_after"] is not None and event["detected_after"] < 0.5, event
         hold = [o.entered(n, ("planner-lost",), event["t"]) for n in leaders]
         assert all(h is not None for h in hold), hold
         worst = max(h - event["t"] for h in hold if h is not None)
@@ -417,6 +418,7 @@ def test_fault_matrix_row(i, tmp_path_factory):
         MATRIX.append(line)
         pytest.skip(f"the host did not keep the wall clock: {missed:.0%} of the world's ticks missed")
     detection = "-"
+    verdict = "FAIL"  # until every check has passed
     after = row.recovered_from or o.t[-1] - 2.0
     try:
         detection = row.check(o)
@@ -425,9 +427,6 @@ def test_fault_matrix_row(i, tmp_path_factory):
                 f"errors did not re-converge below {row.max_error} m"
             )
         verdict = "pass: wall contacts reported" if o.walls_reported and o.obstacle_contacts else "pass"
-    except AssertionError:
-        verdict = "FAIL"
-        raise
     finally:
         m = o.metrics
         goal = "-" if m["goal_reached"] is None else ("yes" if m["goal_reached"] else "no")
