@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fcswarm.config.scenario import Safety
+from fcswarm.graph import proximity
 
 ITERATIONS = 200
 """Dykstra iterations at most (they stop earlier once the command moves less than 1e-12 m/s²)."""
@@ -84,11 +85,9 @@ def _half_spaces(
 
 
 def reach(av: Avoidance, fastest: float, dt: float) -> tuple[float, float]:
-    """(how far other agents are considered [m], the margin added to D [m]) when no agent is faster than
-    ``fastest`` [m/s]: the margin is what a pair closes in one tick, 2·fastest·dt, and the reach is at
-    least D + margin + fastest²/a, from where a pair closing at 2·fastest can still stop (h ≥ 0)."""
-    margin = 2.0 * fastest * dt
-    return max(av.radius, av.distance + margin + fastest * fastest / av.braking), margin
+    """:func:`fcswarm.graph.proximity.reach` of the filter ``av``: (how far other agents are considered
+    [m], the margin added to D [m]) when no agent is faster than ``fastest`` [m/s]."""
+    return proximity.reach(av.distance, av.radius, av.braking, fastest, dt)
 
 
 def constraints(

@@ -27,10 +27,12 @@ from typing import Any
 
 import numpy as np
 
+from agent import avoidance
 from agent.gains import GainSchedule, ScaleWatch, delay_clip
 from agent.protocol import SettlingError, fence_command, limit_command, local_command, local_errors
-from fcswarm.config.scenario import AVOIDANCE_NOT_DISTRIBUTED, VIRTUAL_LEADER
+from fcswarm.config.scenario import VIRTUAL_LEADER
 from fcswarm.errors import FcswarmError
+from fcswarm.graph import proximity
 from fcswarm.graph.topology import Topology
 from fcswarm.protocol.keys import AGENT, PLANNER, PLANNER_SYSID, WORLD_SYSID
 from fcswarm.protocol.wire import UNKNOWN_ERROR
@@ -63,6 +65,8 @@ class Wiring:
     sensor_every: int
     body: str
     range: str
+    nearby: str | None
+    """The body's relative sensor (the agents near it), when the avoidance filter is on."""
     state: str
     report: str
     command: str
@@ -93,6 +97,7 @@ class Wiring:
             sensor_every=max(1, round(1.0 / (s.sensors.rate * s.bodies.dt))),
             body=keys.body_state(name),
             range=keys.body_range(name),
+            nearby=keys.body_nearby(name) if s.safety.avoidance else None,
             state=keys.agent_state(name),
             report=keys.leader_report(name),
             command=keys.agent_command(name),
@@ -128,11 +133,12 @@ def run(node: Node, name: str) -> int:
 class Agent:
     """One agent's loop. Each tick is the same sequence of named steps: :meth:`_body` → :meth:`_share`
     → :meth:`_inputs` → :meth:`_rearm` → :meth:`_degraded` → :meth:`_law` (or :meth:`_held`) →
-    :meth:`_limits` → :meth:`_send`."""
+    :meth:`_limits` → :meth:`_avoid` (with the avoidance filter on) → :meth:`_send`."""
 
     def __init__(self, node: Node, name: str) -> None:
-        if node.scenario.safety.avoidance:
-            raise FcswarmError(AVOIDANCE_NOT_DISTRIBUTED)
+        why = proximity.needs_finite_speed(node.scenario)
+        if why is not None:
+            raise FcswarmError(why)
         self.node = node
         self.s = node.scenario
         self.dt = self.s.bodies.dt
@@ -147,12 +153,15 @@ class Agent:
         self.hold: np.ndarray | None = None  # where the agent hovers while no in-neighbour is live
         self.latency = 0.0  # the age of the neighbour samples used, smoothed over LATENCY_TAU
         self.alarms = Alarms(node, self.s.safety.min_separation)
+        self.avoidance = avoidance.Avoidance.of(self.s.safety)
 
     def _subscribe(self) -> None:
         node, w = self.node, self.w
         node.subscribe(w.body, "body_state", sender=WORLD_SYSID)  # the world, or the body's bridge
         if w.sensing:
             node.subscribe(w.range, "body_range", multi=True, sender=WORLD_SYSID)
+        if w.nearby is not None:
+            node.subscribe(w.nearby, "body_nearby", multi=True, sender=WORLD_SYSID)
         for n, key in w.neighbours.items():
             node.subscribe(key, "agent_state", source=n)
         if w.reference is not None:
@@ -192,6 +201,11 @@ class Agent:
                 u, mode = self._limits(u, got.body, mode)
                 self.last_error = float(self.settling.update(xi))
                 record = {"k": k, "xi": xi.tolist(), "zeta": zeta.tolist(), "age": ages}
+            if self.avoidance is not None:
+                avoided = self._avoid(k, u, got.body, mode)
+                if avoided is None:  # lockstep: the relative sensor's frames did not arrive
+                    return _stopped(node, k)
+                u, mode = avoided
             self._send(t, u, {**record, "u": u.tolist(), "mode": mode}, mode)
             if k % 100 == 0:
                 node.mail.forget_before(k - 2)
@@ -359,6 +373,32 @@ class Agent:
         )
         return limit_command(u, body.v, self.dt, c.u_max, c.v_max), "geofence" if acted else mode
 
+    def _avoid(self, k: int, u: np.ndarray, body: Any, mode: str) -> tuple[np.ndarray, str] | None:
+        """The avoidance filter (docs/theory.md §8) on the limited command, in every mode: the smallest
+        change of u_i that keeps every agent the relative sensor reports able to stop apart. Lockstep: the
+        sensor's frames of tick k (waited for; ``None`` if they did not arrive); wall clock: the newest
+        complete tick no older than ``links.stale_after``, carried forward to this tick at the reported
+        velocities. Mode ``avoid`` when the filter changed u_i."""
+        node, w, c = self.node, self.w, self.s.controller
+        assert self.avoidance is not None and w.nearby is not None
+        box = node.mail.by_tick[w.nearby]
+        if not self.wall and not node.wait(lambda: _complete(box.get(k)), TIMEOUT):
+            return None
+        with node.mail.cond:
+            oldest = k - round(self.s.links.stale_after / self.dt)  # the wall clock: older is forgotten
+            complete = (j for j in box if oldest <= j <= k and _complete(box[j]))
+            tick = k if not self.wall else max(complete, default=None)
+            frames = sorted(box[tick], key=lambda f: f.first) if tick is not None else []
+        if not frames or frames[0].count == 0:
+            return u, mode
+        p = np.vstack([f.p for f in frames])
+        v = np.vstack([f.v for f in frames])
+        if tick != k:
+            p = p + v * ((k - tick) * self.dt)  # type: ignore[operator]
+        normals, bounds = avoidance.constraints(body.p, body.v, p, v, self.avoidance, c.v_max, self.dt)
+        u, acted = avoidance.filtered(u, body.v, normals, bounds, self.dt, c.u_max, c.v_max)
+        return u, "avoid" if acted else mode
+
     def _send(self, t: float, u: np.ndarray, record: dict[str, Any], mode: str) -> None:
         """u_i to the body; the tick's record; the link table when it is due."""
         node, w = self.node, self.w
@@ -421,6 +461,13 @@ def _next_body_sample(node: Node, body_key: str, previous: int, report: Any) -> 
             said = True
         report("body-lost")
     return True
+
+
+def _complete(frames: list[Any] | None) -> bool:
+    """Whether a tick's relative-sensor frames are all there (every one says how many agents in all)."""
+    if not frames:
+        return False
+    return sum(len(f.ids) for f in frames) >= int(frames[0].count)
 
 
 def _fresh(n: str, states: dict[str, Any], ref: Any, t: float, links: Any) -> bool:

@@ -36,8 +36,10 @@ import numpy as np
 
 from fcswarm.config.hardware import budget_warnings
 from fcswarm.errors import FcswarmError
-from fcswarm.protocol.keys import worlds
+from fcswarm.graph import proximity
+from fcswarm.protocol.keys import WORLD_SYSID, worlds
 from fcswarm.protocol.limits import accepted
+from fcswarm.runtime import relative
 from fcswarm.runtime.node import Node
 from hwbridge import convert
 from hwbridge.bridge import Bridge, health
@@ -153,6 +155,11 @@ class Flight:
         self.missed = 0
         self.first_deadline = start + FIRST_COMMAND_TIMEOUT
         self.last_tick = time.monotonic()
+        # the relative sensor: this bridge's vehicles and, from their body keys, the other bridges'
+        self.sensing = proximity.sensing_range(self.s) if self.s.safety.avoidance else None
+        self.theirs = [a.name for a in self.s.agents if a.name not in bridge.vehicles] if self.sensing else []
+        for n in self.theirs:
+            node.subscribe(self.keys.body_state(n), "body_state", sender=WORLD_SYSID)
 
     def event(self, t: float, name: str, text: str) -> None:
         self.events.append({"t": t, "agent": name, "event": text})
@@ -239,6 +246,8 @@ class Flight:
                 flown = hw.acceleration == "reference" and vehicles[n].phase == "formation"
                 a = self.u[n] if flown else smp.a  # off formation the HL commander flies
                 node.publish(key, node.encoder.state(key, t, smp.p, smp.v, a))
+        if self.sensing is not None:
+            self._publish_nearby(t, k, samples)
         if s.goal is not None and k % self.sensor_every == 0:
             for n in self.leaders:
                 smp = samples[n]
@@ -252,6 +261,23 @@ class Flight:
         if k % self.health_every == 0:
             for v in vehicles.values():
                 _publish_health(node, v, published)
+
+    def _publish_nearby(self, t: float, k: int, samples: dict[str, Any]) -> None:
+        """Each flying vehicle's relative sensor: every vehicle within range, this bridge's at their
+        estimates of this tick, the other bridges' at their newest body state, carried forward to this
+        tick (one no fresher than ``links.stale_after`` is left out)."""
+        node, s, vehicles = self.node, self.s, self.bridge.vehicles
+        estimates = {n: (samples[n].p, samples[n].v) for n in self.names if vehicles[n].phase != "lost"}
+        with node.mail.cond:
+            for n in self.theirs:
+                st = node.mail.latest.get(self.keys.body_state(n))
+                if st is not None and 0.0 <= t - st.t <= s.links.stale_after:
+                    estimates[n] = (st.p + st.v * (t - st.t), st.v)
+        names = [a.name for a in s.agents if a.name in estimates]
+        p = np.array([estimates[n][0] for n in names], float).reshape(-1, 3)
+        v = np.array([estimates[n][1] for n in names], float).reshape(-1, 3)
+        assert self.sensing is not None
+        relative.publish(node, t, k, names, p, v, self.sensing, set(self.names) & set(estimates))
 
     def _stopped(self, t: float) -> int | None:
         """An emergency stop (a valid frame on the estop key; the node also sets its stop flag) stops

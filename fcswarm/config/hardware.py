@@ -82,6 +82,10 @@ class Hardware:
     forward with weights that sum to one, so the leaders' cycles echo that peak: with ``"estimate"``
     experiment1 through the emulated Crazyflies grew a vertical oscillation of the whole team to 0.6 m
     and counted 2 contacts (docs/crazyflie.md §3.4).
+
+    ``avoidance``: a run on vehicles (``--bodies hardware`` or ``cfemu``) turns the inter-agent avoidance
+    filter (``safety.avoidance``, docs/theory.md §8) on, whatever the scenario says, unless this is false:
+    on a real vehicle every contact between agents is a crash.
     """
 
     vehicles: tuple[Crazyflie, ...] = ()
@@ -106,6 +110,7 @@ class Hardware:
     max_speed: float = 1.0
     radio_budget: float = 500.0
     acceleration: Literal["reference", "estimate"] = "reference"
+    avoidance: bool = True
 
     def vehicle(self, agent: str) -> Crazyflie | None:
         return next((v for v in self.vehicles if v.agent == agent), None)

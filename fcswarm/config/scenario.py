@@ -384,8 +384,9 @@ class Safety:
     ``avoidance`` turns on the inter-agent collision-avoidance filter (:mod:`agent.avoidance`,
     docs/theory.md §8): every agent keeps its centre at least ``avoid_distance`` [m] from every agent within
     ``avoid_radius`` [m], each keeping ``avoid_braking`` [m/s²] of deceleration in reserve, approaching at
-    a rate set by ``avoid_gain`` [1/s]. The reference runner (``simulate``, ``sweep``) runs it; the agent
-    processes do not yet hear agents outside the graph, so ``launch`` refuses it."""
+    a rate set by ``avoid_gain`` [1/s]. In a distributed run each agent hears the agents near it on its
+    body's relative sensor (:mod:`fcswarm.graph.proximity`), whose range needs a finite
+    ``controller.v_max``."""
 
     geofence_min: Vec3 | None = None
     geofence_max: Vec3 | None = None
@@ -395,13 +396,6 @@ class Safety:
     avoid_radius: float = 1.0
     avoid_braking: float = 0.5
     avoid_gain: float = 2.0
-
-
-AVOIDANCE_NOT_DISTRIBUTED = (
-    "safety.avoidance: the agent processes do not yet hear the agents outside their graph neighbours, "
-    "which the filter needs; run it with 'fcswarm simulate' or 'fcswarm sweep', or set safety.avoidance=false"
-)
-"""Why a distributed run (``launch``, an agent process) refuses ``safety.avoidance``."""
 
 
 @dataclass(frozen=True)

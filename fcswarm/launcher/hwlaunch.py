@@ -37,7 +37,7 @@ def prepare(
         return s, None
     if clock != "wall":
         raise FcswarmError(f"--bodies {bodies}: Crazyflies fly on the wall clock; use --clock wall")
-    s = with_loop_gains(s)
+    s = with_avoidance(with_loop_gains(s))
     names = [a.name for a in s.agents]
     if bodies == "hardware":
         require_vehicles(s.hardware, names)
@@ -52,6 +52,14 @@ def prepare(
 
     vehicles = tuple(emulated(i, n) for i, n in enumerate(names))
     return s.replace(hardware=dataclasses.replace(hw, vehicles=vehicles)), port
+
+
+def with_avoidance(s: Scenario) -> Scenario:
+    """The avoidance filter on for a run on vehicles, unless ``hardware.avoidance`` is false."""
+    hw = s.hardware or Hardware()
+    if not hw.avoidance or s.safety.avoidance:
+        return s
+    return s.replace(safety=dataclasses.replace(s.safety, avoidance=True))
 
 
 def with_loop_gains(s: Scenario) -> Scenario:

@@ -467,7 +467,8 @@ def check_distributable(s: Scenario) -> None:
     """What a scenario needs to run as processes: at most ``MAX_LAUNCH_AGENTS`` agents (one process each,
     on this machine) whose ids are MAVLink system ids, and ticks of whole milliseconds (times travel in ms
     on the wire). Cheap checks only."""
-    from fcswarm.config.scenario import AVOIDANCE_NOT_DISTRIBUTED, MAX_LAUNCH_AGENTS
+    from fcswarm.config.scenario import MAX_LAUNCH_AGENTS
+    from fcswarm.graph.proximity import needs_finite_speed
     from fcswarm.protocol.keys import PLANNER_SYSID
 
     if len(s.agents) > MAX_LAUNCH_AGENTS:
@@ -481,8 +482,9 @@ def check_distributable(s: Scenario) -> None:
             f"agents ({bad.name}): id {bad.id} cannot be a MAVLink system id (1..{PLANNER_SYSID - 1}), "
             "which a distributed run needs"
         )
-    if s.safety.avoidance:
-        raise FcswarmError(AVOIDANCE_NOT_DISTRIBUTED)
+    why = needs_finite_speed(s)
+    if why is not None:
+        raise FcswarmError(why)
     ms = s.bodies.dt * 1000
     if ms < 1 or abs(ms - round(ms)) > 1e-9:
         raise FcswarmError(

@@ -10,6 +10,7 @@ key                                    payload                                  
 ``agent/<name>/health``                msgpack: the agent's link table (1 Hz)      agent <name>
 ``body/<name>/state``                  LOCAL_POSITION_NED_COV (p, v, a)            world / its bridge
 ``body/<name>/range``                  DISTANCE_SENSOR, one frame per beam         world / its bridge
+``body/<name>/nearby``                 FCSWARM_NEARBY, the agents near it          world / its bridge
 ``body/<name>/health``                 msgpack: radio link and log staleness       its bridge
 ``planner/reference``                  POSITION_TARGET_LOCAL_NED (virtual leader)  planner
 ``planner/scale``                      FCSWARM_SCALE (s, ds/dt, mode)              planner
@@ -74,6 +75,9 @@ class Keys:
 
     def body_range(self, name: str) -> str:
         return f"{self.prefix}/body/{name}/range"
+
+    def body_nearby(self, name: str) -> str:
+        return f"{self.prefix}/body/{name}/nearby"
 
     def body_health(self, name: str) -> str:
         return f"{self.prefix}/body/{name}/health"

@@ -218,6 +218,22 @@ class Report:
 
 
 @dataclass(frozen=True)
+class Nearby:
+    """One frame of a body server's relative sensor (FCSWARM_NEARBY): agents ``first`` … ``first`` +
+    len(ids) − 1 of the ``count`` near one agent at tick ``tick``, their system ids and their estimated
+    p, v (ENU, (m, 3))."""
+
+    t: float
+    tick: int
+    count: int
+    first: int
+    ids: tuple[int, ...]
+    p: np.ndarray
+    v: np.ndarray
+    sysid: int
+
+
+@dataclass(frozen=True)
 class Tick:
     t: float
     tick: int
@@ -364,6 +380,37 @@ class Encoder:
     def tick(self, key: str, t: float, tick: int) -> bytes:
         return self._pack(key, mav.MAVLink_fcswarm_tick_message, usec(t), tick)
 
+    def nearby(self, key: str, t: float, tick: int, ids: Any, p: Any, v: Any) -> list[bytes]:
+        """The FCSWARM_NEARBY frames of one agent's relative sensor at tick ``tick``: the agents ``ids``
+        (system ids) at ``p``, ``v`` (ENU, (m, 3)), :data:`NEARBY_PER_FRAME` a frame, in the order given;
+        one frame with count 0 when nobody is near."""
+        ids = [int(i) for i in ids]
+        if len(ids) > 255:
+            raise ValueError(f"at most 255 agents fit one tick of FCSWARM_NEARBY, got {len(ids)}")
+        out = []
+        for first in range(0, max(len(ids), 1), NEARBY_PER_FRAME):
+            part = ids[first : first + NEARBY_PER_FRAME]
+            pos: list[float] = []
+            vel: list[float] = []
+            for j in range(first, first + len(part)):
+                pos.extend(enu_to_ned(p[j]))
+                vel.extend(enu_to_ned(v[j]))
+            pad = NEARBY_PER_FRAME - len(part)
+            out.append(
+                self._pack(
+                    key,
+                    mav.MAVLink_fcswarm_nearby_message,
+                    usec(t),
+                    tick,
+                    len(ids),
+                    first,
+                    part + [0] * pad,
+                    pos + [0.0] * 3 * pad,
+                    vel + [0.0] * 3 * pad,
+                )
+            )
+        return out
+
     def estop(self, key: str, t: float, reason: str = "operator") -> bytes:
         """COMMAND_LONG MAV_CMD_DO_FLIGHTTERMINATION: param1 = 1 (terminate), param2 = reason code,
         param3 = the sender's mission time [s] (0 when it does not know it, as for ``fcswarm estop``),
@@ -411,6 +458,9 @@ class _Stream:
         self.timestamp = 0
 
 
+NEARBY_PER_FRAME = 8
+"""Agents one FCSWARM_NEARBY frame carries (its ids[8], positions[24], velocities[24])."""
+
 _NO_COVARIANCE = (math.nan,) + (0.0,) * 44
 """LOCAL_POSITION_NED_COV.covariance: NaN first means "unknown"."""
 
@@ -432,6 +482,7 @@ _EXPECTED = {
     "scale": "FCSWARM_SCALE",
     "leader_report": "FCSWARM_LEADER_REPORT",
     "tick": "FCSWARM_TICK",
+    "body_nearby": "FCSWARM_NEARBY",
     "estop": "COMMAND_LONG",
     "heartbeat": "HEARTBEAT",
 }
@@ -696,6 +747,24 @@ def _convert(kind: str, m: dict[str, Any], sysid: int) -> Any:
         )
     if kind == "tick":
         return Tick(m["time_usec"] / 1e6, m["tick"], sysid)
+    if kind == "body_nearby":
+        count, first = m["count"], m["first"]
+        used = min(NEARBY_PER_FRAME, count - first) if first < count else 0
+        if not (first < count or first == count == 0) or first % NEARBY_PER_FRAME:
+            return None  # a frame no body server sends
+        pos, vel = m["positions"][: 3 * used], m["velocities"][: 3 * used]
+        if not _finite(pos, vel):
+            return None
+        return Nearby(
+            m["time_usec"] / 1e6,
+            m["tick"],
+            count,
+            first,
+            tuple(m["ids"][:used]),
+            np.array([ned_to_enu(pos[3 * j : 3 * j + 3]) for j in range(used)]).reshape(-1, 3),
+            np.array([ned_to_enu(vel[3 * j : 3 * j + 3]) for j in range(used)]).reshape(-1, 3),
+            sysid,
+        )
     if kind == "estop":
         params = (m["param1"], m["param2"], m["param3"], m["param4"])
         if m["command"] != mav.MAV_CMD_DO_FLIGHTTERMINATION or not _finite(params):

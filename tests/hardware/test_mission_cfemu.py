@@ -13,6 +13,7 @@ import pytest
 from fcswarm.config.scenario import load
 from fcswarm.launcher.hwlaunch import prepare
 from fcswarm.launcher.mesh import WORLD, command, make_plan
+from fcswarm.protocol.keys import worlds
 from fcswarm.runtime.node import read_records
 
 
@@ -68,6 +69,19 @@ def test_experiment1_with_emulated_crazyflies_completes_the_mission(tmp_path):
             r for r in reversed(read_records(folder / "records" / f"{bridge}.msgpack")) if r.get("summary")
         )
         assert not [e for e in summary["events"] if "lost" in e["event"]], bridge
+    # the avoidance filter is on for vehicles (hardware.avoidance): each bridge's relative sensors see
+    # the other bridge's vehicles on their body keys, and the agents' filters act on what they report
+    links = json.loads((folder / "links.json").read_text())["processes"]
+    groups = worlds(s, "hardware")
+    for bridge in bridges:
+        heard = {k.split("/")[-2] for k in links[bridge]["heard"] if "/body/" in k}
+        assert heard == {a.name for a in s.agents} - set(groups[bridge]), (bridge, heard)
+    avoided = sum(
+        r.get("mode") == "avoid"
+        for a in s.agents
+        for r in read_records(folder / "records" / f"agent-{a.name}.msgpack")
+    )
+    assert avoided > 20, avoided
     # one tick clock: both bridges published tick k at the same instant (start agreed, hwbridge.process)
     ticks = [
         {r["k"]: r["wall"] for r in read_records(folder / "records" / f"{b}.msgpack") if "k" in r}

@@ -17,6 +17,7 @@ from fcswarm.config.scenario import VIRTUAL_LEADER, load
 from fcswarm.launcher.launch import LaunchOptions, launch
 from fcswarm.protocol.keys import AGENT, Keys
 from fcswarm.results.trajectory import Trajectory
+from fcswarm.runtime.node import read_records
 from simworld.reference import ReferenceRunner
 
 pytestmark = pytest.mark.slow
@@ -25,13 +26,16 @@ pytestmark = pytest.mark.slow
 SENSING = ["positioning.preset=lighthouse", "positioning.delay=0.03", "positioning.seed=1"]
 """experiment1 as a Lighthouse deck estimates it, 30 ms late (docs/sensing.md §2): noise, a drifting
 bias, dropped samples, the acceleration's bandwidth. The agents never hear the truth. The planner runs
-its route layer (docs/planner.md §7), so its evidence grid and searches are checked tick for tick too."""
+its route layer (docs/planner.md §7), so its evidence grid and searches are checked tick for tick too,
+and every agent its avoidance filter on what its body's relative sensor reports (docs/theory.md §8):
+without the filter two agents of this run come within 0.16 m of each other, so the filter acts."""
+EXTRA = ["planner.mode=route", "safety.avoidance=true"]
 
 
 @pytest.fixture(scope="module")
 def experiment1_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("exp1") / "run"
-    code, folder = launch(load("experiment1", [*SENSING, "planner.mode=route"]), str(out))
+    code, folder = launch(load("experiment1", [*SENSING, *EXTRA]), str(out))
     return code, folder
 
 
@@ -64,6 +68,15 @@ def test_distributed_experiment1_equals_the_reference_tick_for_tick(experiment1_
     # own errors at 1e-9: tests/faults/test_relay.py)
     assert np.abs(distributed.xi - reference.xi).max() <= 1e-6
     assert [e["mode"] for e in distributed.events] == [e["mode"] for e in reference.events]
+    # the filter really acted, in the agent processes, on their relative sensors
+    avoided = {
+        a.name: sum(
+            r.get("mode") == "avoid" for r in read_records(folder / "records" / f"agent-{a.name}.msgpack")
+        )
+        for a in s.agents
+    }
+    print(f"experiment1: ticks the avoidance filter changed u_i, per agent: {avoided}")
+    assert sum(avoided.values()) >= 100, avoided
 
 
 def _expected_heard(s, keys: Keys) -> dict[str, set[str]]:
@@ -75,6 +88,8 @@ def _expected_heard(s, keys: Keys) -> dict[str, set[str]]:
                 heard.add(keys.reference if src == VIRTUAL_LEADER else keys.agent_state(src))
         if a.role == "leader":
             heard |= {keys.scale, keys.body_range(a.name)}
+        if s.safety.avoidance:
+            heard.add(keys.body_nearby(a.name))
         expected[AGENT.format(a.name)] = heard
     expected["planner"] = {keys.leader_report(a.name) for a in s.leaders}
     expected["world"] = {keys.agent_command(a.name) for a in s.agents}

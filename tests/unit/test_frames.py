@@ -43,6 +43,18 @@ def _frames(enc: Encoder, rng: random.Random) -> list[tuple[str, str, bytes]]:
         ("rep", "leader_report", enc.report("rep", t, rng.randint(0, 10**6), v3(), readings, x())),
         ("rep", "leader_report", enc.report("rep", t, 0, v3(), None, wire.UNKNOWN_ERROR)),
         ("tick", "tick", enc.tick("tick", t, rng.randint(0, 10**6))),
+        *(
+            ("b/nearby", "body_nearby", frame)
+            for n in (0, rng.randint(1, 8), rng.randint(9, 20))
+            for frame in enc.nearby(
+                "b/nearby",
+                t,
+                rng.randint(0, 10**6),
+                [rng.randint(1, 250) for _ in range(n)],
+                [v3() for _ in range(n)],
+                [v3() for _ in range(n)],
+            )
+        ),
         ("estop", "estop", enc.estop("estop", t, rng.choice(wire.ESTOP_REASONS))),
         ("hb", "heartbeat", enc.heartbeat("hb", rng.random() < 0.5)),
     ]

@@ -115,12 +115,35 @@ def test_only_well_formed_health_tables_are_shown():
     assert not any(valid_table(b) for b in broken)
 
 
-def test_a_distributed_run_refuses_the_avoidance_filter_in_one_line(fcswarm, tmp_path):
-    """The agent processes do not hear agents outside the graph yet: launch says so before it starts
-    anything (docs/theory.md §8), and simulate runs the filter."""
-    r = fcswarm("launch", "experiment1", "--set", "safety.avoidance=true", "--out", str(tmp_path / "run"))
-    assert r.code == 2 and "safety.avoidance" in r.err and "Traceback" not in r.err
+def test_a_distributed_run_refuses_the_avoidance_filter_without_a_speed_bound_in_one_line(fcswarm, tmp_path):
+    """The relative sensor's range follows from controller.v_max (docs/theory.md §8): launch says so
+    before it starts anything; the reference runner, which sees every agent, runs the filter without."""
+    r = fcswarm("launch", "paper-sim", "--set", "safety.avoidance=true", "--out", str(tmp_path / "run"))
+    assert r.code == 2 and "controller.v_max" in r.err and "Traceback" not in r.err
+    assert len(r.err.strip().splitlines()) == 1
     assert not (tmp_path / "run").exists()
+
+
+def test_the_relative_sensor_reports_exactly_the_agents_within_its_range():
+    from fcswarm.graph.proximity import sensing_range, within
+
+    p = np.array([[0.0, 0, 1], [0.9, 0, 1], [2.5, 0, 1], [0.0, 1.2, 1]])
+    assert [list(x) for x in within(p, 1.0)] == [[1], [0], [], []]
+    assert [list(x) for x in within(p, 1.6)] == [[1, 3], [0, 3], [], [0, 1]]
+    s = load("room")  # v_max 0.5, dt 0.01: D + 2 v dt + v²/a = 0.2 + 0.01 + 0.5 = 0.71 < avoid_radius 1.0
+    assert sensing_range(s) == 1.0
+    fast = load("room", ["controller.v_max=1.0"])  # 0.2 + 0.02 + 2.0
+    assert sensing_range(fast) == pytest.approx(2.22)
+
+
+def test_a_run_on_vehicles_turns_the_filter_on_unless_the_hardware_says_not():
+    from fcswarm.launcher.hwlaunch import prepare
+
+    assert not load("experiment1").safety.avoidance  # the paper's figures are flown without it
+    assert prepare(load("experiment1"), "cfemu", "wall")[0].safety.avoidance
+    off = prepare(load("experiment1", ["hardware.avoidance=false"]), "cfemu", "wall")[0]
+    assert not off.safety.avoidance
+    assert not prepare(load("experiment1"), "sim", "wall")[0].safety.avoidance
 
 
 def test_the_avoidance_settings_bind_only_a_scenario_that_turns_the_filter_on():

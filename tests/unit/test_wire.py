@@ -3,6 +3,7 @@ counted, never raised, and the committed dialect module is what mavgen makes of 
 
 from __future__ import annotations
 
+import math
 import random
 
 import numpy as np
@@ -66,6 +67,55 @@ def test_every_message_round_trips():
     assert (stop.t, stop.reason, stop.sysid) == (3.5, 2, 3)
     assert dec.total_dropped == 0
     assert dec.decode("e", "estop", enc.heartbeat("e")) is None  # only the termination command stops
+
+
+def test_the_relative_sensor_spans_frames_of_eight_and_says_when_nobody_is_near():
+    enc, dec = Encoder(251), Decoder()
+    p, v = np.arange(33.0).reshape(11, 3), -np.arange(33.0).reshape(11, 3) / 10
+    frames = enc.nearby("n", 2.5, 250, range(1, 12), p, v)
+    got = [dec.decode("n", "body_nearby", f) for f in frames]
+    assert [(g.count, g.first, g.ids) for g in got] == [(11, 0, tuple(range(1, 9))), (11, 8, (9, 10, 11))]
+    np.testing.assert_allclose(np.vstack([g.p for g in got]), p)
+    np.testing.assert_allclose(np.vstack([g.v for g in got]), quantise(v))
+    (empty,) = enc.nearby("n", 2.52, 251, [], np.zeros((0, 3)), np.zeros((0, 3)))
+    nobody = dec.decode("n", "body_nearby", empty)
+    assert (nobody.count, nobody.ids, nobody.p.shape, nobody.tick) == (0, (), (0, 3), 251)
+    assert dec.total_dropped == 0
+    with pytest.raises(ValueError, match="255"):
+        enc.nearby("n", 0.0, 0, range(256), np.zeros((256, 3)), np.zeros((256, 3)))
+
+
+@pytest.mark.parametrize(
+    "fields, why",
+    [
+        ({"count": 3, "first": 3}, "a frame past the count"),
+        ({"count": 12, "first": 5}, "a first index off the frames of eight"),
+        ({"positions": [math.nan] * 24}, "a position that is not finite"),
+    ],
+)
+def test_a_relative_sensor_frame_no_body_server_sends_is_dropped(fields, why):
+    base = {
+        "count": 2,
+        "first": 0,
+        "ids": [4, 5] + [0] * 6,
+        "positions": [1.0] * 24,
+        "velocities": [0.0] * 24,
+    }
+    m = {**base, **fields}
+    frame = Encoder(251)._pack(
+        "n",
+        mav.MAVLink_fcswarm_nearby_message,
+        0,
+        1,
+        m["count"],
+        m["first"],
+        m["ids"],
+        m["positions"],
+        m["velocities"],
+    )
+    dec = Decoder()
+    assert dec.decode("n", "body_nearby", frame) is None, why
+    assert dec.total_dropped == 1
 
 
 def test_sequence_numbers_are_per_key_and_reveal_loss():

@@ -44,5 +44,15 @@
       <field type="float" name="formation_error" units="m">Norm of the leader's formation error xi_i, eq. (3).</field>
       <field type="uint8_t" name="flags">Bit 0: the ranges are a new sensor sample (otherwise ignore them).</field>
     </message>
+    <message id="61403" name="FCSWARM_NEARBY">
+      <description>A body server's relative sensor: the agents within sensing range of one agent's body, at their own positioning systems' estimates; up to 8 per frame, `count` in all at this tick (a tick with nobody near sends one frame with count 0).</description>
+      <field type="uint64_t" name="time_usec" units="us">Mission time of the estimates.</field>
+      <field type="uint32_t" name="tick">Tick index.</field>
+      <field type="uint8_t" name="count">How many agents are near at this tick, over all its frames.</field>
+      <field type="uint8_t" name="first">Index, among the count, of this frame's first agent.</field>
+      <field type="uint8_t[8]" name="ids">MAVLink system ids of this frame's agents; 0: unused slot.</field>
+      <field type="float[24]" name="positions" units="m">Their positions (NED), three per agent.</field>
+      <field type="float[24]" name="velocities" units="m/s">Their velocities (NED), three per agent.</field>
+    </message>
   </messages>
 </mavlink>

@@ -1251,6 +1251,7 @@ MAVLINK_MSG_ID_UNKNOWN = -2
 MAVLINK_MSG_ID_FCSWARM_TICK = 61400
 MAVLINK_MSG_ID_FCSWARM_SCALE = 61401
 MAVLINK_MSG_ID_FCSWARM_LEADER_REPORT = 61402
+MAVLINK_MSG_ID_FCSWARM_NEARBY = 61403
 MAVLINK_MSG_ID_HEARTBEAT = 0
 MAVLINK_MSG_ID_LOCAL_POSITION_NED_COV = 64
 MAVLINK_MSG_ID_COMMAND_LONG = 76
@@ -1384,6 +1385,53 @@ class MAVLink_fcswarm_leader_report_message(MAVLink_message):
 # Define name on the class for backwards compatibility (it is now msgname).
 # Done with setattr to hide the class variable from mypy.
 setattr(MAVLink_fcswarm_leader_report_message, "name", mavlink_msg_deprecated_name_property())
+
+
+class MAVLink_fcswarm_nearby_message(MAVLink_message):
+    """
+    A body server's relative sensor: the agents within sensing range
+    of one agent's body, at their own positioning systems' estimates;
+    up to 8 per frame, `count` in all at this tick (a tick with nobody
+    near sends one frame with count 0).
+    """
+
+    id = MAVLINK_MSG_ID_FCSWARM_NEARBY
+    msgname = "FCSWARM_NEARBY"
+    fieldnames = ["time_usec", "tick", "count", "first", "ids", "positions", "velocities"]
+    ordered_fieldnames = ["time_usec", "tick", "positions", "velocities", "count", "first", "ids"]
+    fieldtypes = ["uint64_t", "uint32_t", "uint8_t", "uint8_t", "uint8_t", "float", "float"]
+    fielddisplays_by_name: Dict[str, str] = {}
+    fieldenums_by_name: Dict[str, str] = {}
+    fieldunits_by_name: Dict[str, str] = {"time_usec": "us", "positions": "m", "velocities": "m/s"}
+    native_format = bytearray(b"<QIffBBB")
+    orders = [0, 1, 4, 5, 6, 2, 3]
+    lengths = [1, 1, 24, 24, 1, 1, 8]
+    array_lengths = [0, 0, 24, 24, 0, 0, 8]
+    crc_extra = 153
+    unpacker = struct.Struct("<QI24f24fBB8B")
+    instance_field = None
+    instance_offset = -1
+
+    def __init__(self, time_usec: int, tick: int, count: int, first: int, ids: Sequence[int], positions: Sequence[float], velocities: Sequence[float]):
+        MAVLink_message.__init__(self, MAVLink_fcswarm_nearby_message.id, MAVLink_fcswarm_nearby_message.msgname)
+        self._fieldnames = MAVLink_fcswarm_nearby_message.fieldnames
+        self._instance_field = MAVLink_fcswarm_nearby_message.instance_field
+        self._instance_offset = MAVLink_fcswarm_nearby_message.instance_offset
+        self.time_usec = time_usec
+        self.tick = tick
+        self.count = count
+        self.first = first
+        self.ids = ids
+        self.positions = positions
+        self.velocities = velocities
+
+    def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.tick, self.positions[0], self.positions[1], self.positions[2], self.positions[3], self.positions[4], self.positions[5], self.positions[6], self.positions[7], self.positions[8], self.positions[9], self.positions[10], self.positions[11], self.positions[12], self.positions[13], self.positions[14], self.positions[15], self.positions[16], self.positions[17], self.positions[18], self.positions[19], self.positions[20], self.positions[21], self.positions[22], self.positions[23], self.velocities[0], self.velocities[1], self.velocities[2], self.velocities[3], self.velocities[4], self.velocities[5], self.velocities[6], self.velocities[7], self.velocities[8], self.velocities[9], self.velocities[10], self.velocities[11], self.velocities[12], self.velocities[13], self.velocities[14], self.velocities[15], self.velocities[16], self.velocities[17], self.velocities[18], self.velocities[19], self.velocities[20], self.velocities[21], self.velocities[22], self.velocities[23], self.count, self.first, self.ids[0], self.ids[1], self.ids[2], self.ids[3], self.ids[4], self.ids[5], self.ids[6], self.ids[7]), force_mavlink1=force_mavlink1)
+
+
+# Define name on the class for backwards compatibility (it is now msgname).
+# Done with setattr to hide the class variable from mypy.
+setattr(MAVLink_fcswarm_nearby_message, "name", mavlink_msg_deprecated_name_property())
 
 
 class MAVLink_heartbeat_message(MAVLink_message):
@@ -1700,6 +1748,7 @@ mavlink_map: Dict[int, Type[MAVLink_message]] = {
     MAVLINK_MSG_ID_FCSWARM_TICK: MAVLink_fcswarm_tick_message,
     MAVLINK_MSG_ID_FCSWARM_SCALE: MAVLink_fcswarm_scale_message,
     MAVLINK_MSG_ID_FCSWARM_LEADER_REPORT: MAVLink_fcswarm_leader_report_message,
+    MAVLINK_MSG_ID_FCSWARM_NEARBY: MAVLink_fcswarm_nearby_message,
     MAVLINK_MSG_ID_HEARTBEAT: MAVLink_heartbeat_message,
     MAVLINK_MSG_ID_LOCAL_POSITION_NED_COV: MAVLink_local_position_ned_cov_message,
     MAVLINK_MSG_ID_COMMAND_LONG: MAVLink_command_long_message,
@@ -2179,6 +2228,42 @@ class MAVLink(object):
 
         """
         self.send(self.fcswarm_leader_report_encode(time_usec, tick, position, ranges, formation_error, flags), force_mavlink1=force_mavlink1)
+
+    def fcswarm_nearby_encode(self, time_usec: int, tick: int, count: int, first: int, ids: Sequence[int], positions: Sequence[float], velocities: Sequence[float]) -> MAVLink_fcswarm_nearby_message:
+        """
+        A body server's relative sensor: the agents within sensing range of
+        one agent's body, at their own positioning systems' estimates;
+        up to 8 per frame, `count` in all at this tick (a tick with
+        nobody near sends one frame with count 0).
+
+        time_usec                 : Mission time of the estimates. [us] (type:uint64_t)
+        tick                      : Tick index. (type:uint32_t)
+        count                     : How many agents are near at this tick, over all its frames. (type:uint8_t)
+        first                     : Index, among the count, of this frame's first agent. (type:uint8_t)
+        ids                       : MAVLink system ids of this frame's agents; 0: unused slot. (type:uint8_t)
+        positions                 : Their positions (NED), three per agent. [m] (type:float)
+        velocities                : Their velocities (NED), three per agent. [m/s] (type:float)
+
+        """
+        return MAVLink_fcswarm_nearby_message(time_usec, tick, count, first, ids, positions, velocities)
+
+    def fcswarm_nearby_send(self, time_usec: int, tick: int, count: int, first: int, ids: Sequence[int], positions: Sequence[float], velocities: Sequence[float], force_mavlink1: bool = False) -> None:
+        """
+        A body server's relative sensor: the agents within sensing range of
+        one agent's body, at their own positioning systems' estimates;
+        up to 8 per frame, `count` in all at this tick (a tick with
+        nobody near sends one frame with count 0).
+
+        time_usec                 : Mission time of the estimates. [us] (type:uint64_t)
+        tick                      : Tick index. (type:uint32_t)
+        count                     : How many agents are near at this tick, over all its frames. (type:uint8_t)
+        first                     : Index, among the count, of this frame's first agent. (type:uint8_t)
+        ids                       : MAVLink system ids of this frame's agents; 0: unused slot. (type:uint8_t)
+        positions                 : Their positions (NED), three per agent. [m] (type:float)
+        velocities                : Their velocities (NED), three per agent. [m/s] (type:float)
+
+        """
+        self.send(self.fcswarm_nearby_encode(time_usec, tick, count, first, ids, positions, velocities), force_mavlink1=force_mavlink1)
 
     def heartbeat_encode(self, type: int, autopilot: int, base_mode: int, custom_mode: int, system_status: int, mavlink_version: int = 2) -> MAVLink_heartbeat_message:
         """

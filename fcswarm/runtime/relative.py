@@ -1,0 +1,33 @@
+"""The relative sensor on the wire: what a body server (the world, a hardware bridge) publishes on each
+of its agents' ``body/<name>/nearby`` keys (:mod:`fcswarm.graph.proximity`, docs/theory.md §8)."""
+
+from __future__ import annotations
+
+from collections.abc import Collection, Sequence
+
+import numpy as np
+
+from fcswarm.graph import proximity
+from fcswarm.protocol.wire import quantise
+from fcswarm.runtime.node import Node
+
+
+def publish(
+    node: Node,
+    t: float,
+    k: int,
+    names: Sequence[str],
+    p: np.ndarray,
+    v: np.ndarray,
+    radius: float,
+    served: Collection[str],
+) -> None:
+    """For each agent of ``served``, the agents of ``names`` (at estimates ``p``, ``v`` (N, 3)) within
+    ``radius`` of it, as the agents hear them (rounded to float32), in the order of ``names``."""
+    p, v = quantise(p), quantise(v)
+    ids = np.array([node.scenario.agent(n).id for n in names])
+    for name, near in zip(names, proximity.within(p, radius), strict=True):
+        if name in served:
+            key = node.keys.body_nearby(name)
+            for frame in node.encoder.nearby(key, t, k, ids[near], p[near], v[near]):
+                node.publish(key, frame)
