@@ -11,7 +11,7 @@ experiment1's mission rows (the baseline, loss and delay, which last the whole r
 SHORT = 30 s, long after the fault is over and the team has passed the choke, and ask for the recovery and
 no collision, not for the goal; paper-sim is shortened to 16 s
 with T = 2.5 s and ticks at 25 Hz, so that each fault falls after the fixed-time window and the recovery
-can be seen. Every row counts contacts from T on, after the start: agents have no mutual avoidance yet,
+can be seen. Every row counts contacts from T on, after the start: the avoidance filter is off here,
 and on their way from the starts to the formation some cross within two body radii with no fault at all
 (paper-sim's random starts in the first second of some runs; experiment1's L3 and F1 near t = 2 s, from
 0.066 m to 0.163 m apart across wall-clock runs). The mission rows still need the launcher's exit code 0,
