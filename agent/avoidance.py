@@ -190,7 +190,8 @@ def swarm(
 ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`filtered` for every agent, each hearing all others at their states ``p``, ``v`` (N, 3):
     returns (commands (N, 3), which agents' commands the filter changed (N,)). The half-spaces of all
-    pairs are evaluated at once; only an agent whose command leaves one of them is projected."""
+    pairs are evaluated at once; each agent with another near then goes through :func:`filtered`, which
+    projects only a command that leaves one of them."""
     out = np.array(u, float, copy=True)
     acted = np.zeros(len(p), bool)
     fastest = v_max if math.isfinite(v_max) else float(np.linalg.norm(v, axis=1).max(initial=0.0))
@@ -201,7 +202,6 @@ def swarm(
     if not near.any():
         return out, acted
     normals, bounds = _half_spaces(rel, v[:, None, :] - v[None, :, :], av, margin)
-    outside = near & ((normals * out[:, None, :]).sum(axis=-1) < bounds)
-    for i in np.flatnonzero(outside.any(axis=1)):
+    for i in np.flatnonzero(near.any(axis=1)):  # filtered() decides, as in an agent process, bit for bit
         out[i], acted[i] = filtered(out[i], v[i], normals[i, near[i]], bounds[i, near[i]], dt, u_max, v_max)
     return out, acted

@@ -154,6 +154,7 @@ class Agent:
         self.latency = 0.0  # the age of the neighbour samples used, smoothed over LATENCY_TAU
         self.alarms = Alarms(node, self.s.safety.min_separation)
         self.avoidance = avoidance.Avoidance.of(self.s.safety)
+        self.blind = False  # the wall clock: the relative sensor has been silent for links.stale_after
 
     def _subscribe(self) -> None:
         node, w = self.node, self.w
@@ -202,10 +203,12 @@ class Agent:
                 self.last_error = float(self.settling.update(xi))
                 record = {"k": k, "xi": xi.tolist(), "zeta": zeta.tolist(), "age": ages}
             if self.avoidance is not None:
-                avoided = self._avoid(k, u, got.body, mode)
+                avoided = self._avoid(k, u, got.body)
                 if avoided is None:  # lockstep: the relative sensor's frames did not arrive
                     return _stopped(node, k)
-                u, mode = avoided
+                u, acted = avoided
+                mode = "avoid" if acted and mode == "normal" else mode  # a degraded mode stays visible
+                record["avoided"] = acted
             self._send(t, u, {**record, "u": u.tolist(), "mode": mode}, mode)
             if k % 100 == 0:
                 node.mail.forget_before(k - 2)
@@ -373,12 +376,13 @@ class Agent:
         )
         return limit_command(u, body.v, self.dt, c.u_max, c.v_max), "geofence" if acted else mode
 
-    def _avoid(self, k: int, u: np.ndarray, body: Any, mode: str) -> tuple[np.ndarray, str] | None:
+    def _avoid(self, k: int, u: np.ndarray, body: Any) -> tuple[np.ndarray, bool] | None:
         """The avoidance filter (docs/theory.md §8) on the limited command, in every mode: the smallest
-        change of u_i that keeps every agent the relative sensor reports able to stop apart. Lockstep: the
-        sensor's frames of tick k (waited for; ``None`` if they did not arrive); wall clock: the newest
-        complete tick no older than ``links.stale_after``, carried forward to this tick at the reported
-        velocities. Mode ``avoid`` when the filter changed u_i."""
+        change of u_i that keeps every agent the relative sensor reports able to stop apart; returns
+        (command, whether the filter changed it). Lockstep: the sensor's frames of tick k (waited for;
+        ``None`` if they did not arrive); wall clock: the newest complete tick no older than
+        ``links.stale_after``, carried forward to this tick at the reported velocities. A sensor silent
+        for longer is said once (log, record, the health table's alarms): the filter cannot act."""
         node, w, c = self.node, self.w, self.s.controller
         assert self.avoidance is not None and w.nearby is not None
         box = node.mail.by_tick[w.nearby]
@@ -389,15 +393,21 @@ class Agent:
             complete = (j for j in box if oldest <= j <= k and _complete(box[j]))
             tick = k if not self.wall else max(complete, default=None)
             frames = sorted(box[tick], key=lambda f: f.first) if tick is not None else []
+        if (tick is None) != self.blind:
+            self.blind = tick is None
+            said = "silent: the avoidance filter cannot act" if self.blind else "back"
+            (node.log.warning if self.blind else node.log.info)(
+                "t = %.2f s: relative sensor %s", k * self.dt, said
+            )
+            node.records.write({"event": "nearby-silent" if self.blind else "nearby-back", "tick": k})
         if not frames or frames[0].count == 0:
-            return u, mode
+            return u, False
         p = np.vstack([f.p for f in frames])
         v = np.vstack([f.v for f in frames])
         if tick != k:
             p = p + v * ((k - tick) * self.dt)  # type: ignore[operator]
         normals, bounds = avoidance.constraints(body.p, body.v, p, v, self.avoidance, c.v_max, self.dt)
-        u, acted = avoidance.filtered(u, body.v, normals, bounds, self.dt, c.u_max, c.v_max)
-        return u, "avoid" if acted else mode
+        return avoidance.filtered(u, body.v, normals, bounds, self.dt, c.u_max, c.v_max)
 
     def _send(self, t: float, u: np.ndarray, record: dict[str, Any], mode: str) -> None:
         """u_i to the body; the tick's record; the link table when it is due."""
@@ -410,7 +420,8 @@ class Agent:
         node = self.node
         if node.health_due():
             rows = node.link_rows(self.w.sources, t)
-            record = health.table(self.w.name, t, mode, rows, self.alarms.active())
+            alarms = self.alarms.active() + (["relative sensor silent"] if self.blind else [])
+            record = health.table(self.w.name, t, mode, rows, alarms)
             node.publish_record(node.keys.agent_health(self.w.name), record)
             node.records.write({"health": record})
 

@@ -793,6 +793,7 @@ def _plan(args: argparse.Namespace) -> int:
     from fcswarm.config.scenario import to_toml
     from fcswarm.graph.topology import analyse
     from fcswarm.launcher.hwlaunch import prepare
+    from fcswarm.launcher.launch import check_distributable
     from fcswarm.launcher.mesh import command, make_plan, write_plan
     from fcswarm.protocol.keys import swarm_name, valid_swarm_name
     from fcswarm.results.runfolder import new_folder
@@ -801,6 +802,7 @@ def _plan(args: argparse.Namespace) -> int:
     analyse(s)
     clock = "lockstep" if args.bodies == "sim" else "wall"
     s, _ = prepare(s, args.bodies, clock)
+    check_distributable(s)
     folder = new_folder(args.run_dir, "unused")
     swarm = args.swarm or swarm_name(Path(folder).name)
     if not valid_swarm_name(swarm):

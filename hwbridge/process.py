@@ -160,6 +160,8 @@ class Flight:
         self.theirs = [a.name for a in self.s.agents if a.name not in bridge.vehicles] if self.sensing else []
         for n in self.theirs:
             node.subscribe(self.keys.body_state(n), "body_state", sender=WORLD_SYSID)
+        self.seen: dict[str, tuple[float, np.ndarray, np.ndarray]] = {}
+        """Each vehicle's newest estimate for the relative sensor: (mission time, p, v)."""
 
     def event(self, t: float, name: str, text: str) -> None:
         self.events.append({"t": t, "agent": name, "event": text})
@@ -264,20 +266,29 @@ class Flight:
 
     def _publish_nearby(self, t: float, k: int, samples: dict[str, Any]) -> None:
         """Each flying vehicle's relative sensor: every vehicle within range, this bridge's at their
-        estimates of this tick, the other bridges' at their newest body state, carried forward to this
-        tick (one no fresher than ``links.stale_after`` is left out)."""
+        estimates of this tick, the other bridges' at their newest body state, carried to this tick at
+        its velocity (forward, or back when this bridge runs late). A lost vehicle, this bridge's or
+        another's, stays at its last estimate carried forward for ``links.stale_after``, then is left out."""
         node, s, vehicles = self.node, self.s, self.bridge.vehicles
-        estimates = {n: (samples[n].p, samples[n].v) for n in self.names if vehicles[n].phase != "lost"}
+        for n in self.names:
+            if vehicles[n].phase != "lost":
+                self.seen[n] = (t, samples[n].p, samples[n].v)
         with node.mail.cond:
             for n in self.theirs:
                 st = node.mail.latest.get(self.keys.body_state(n))
-                if st is not None and 0.0 <= t - st.t <= s.links.stale_after:
-                    estimates[n] = (st.p + st.v * (t - st.t), st.v)
+                if st is not None:
+                    self.seen[n] = (st.t, st.p, st.v)
+        estimates = {
+            n: (p + v * (t - at), v)
+            for n, (at, p, v) in self.seen.items()
+            if abs(t - at) <= s.links.stale_after
+        }
         names = [a.name for a in s.agents if a.name in estimates]
         p = np.array([estimates[n][0] for n in names], float).reshape(-1, 3)
         v = np.array([estimates[n][1] for n in names], float).reshape(-1, 3)
         assert self.sensing is not None
-        relative.publish(node, t, k, names, p, v, self.sensing, set(self.names) & set(estimates))
+        flying = {n for n in self.names if vehicles[n].phase != "lost"}
+        relative.publish(node, t, k, names, p, v, self.sensing, flying)
 
     def _stopped(self, t: float) -> int | None:
         """An emergency stop (a valid frame on the estop key; the node also sets its stop flag) stops

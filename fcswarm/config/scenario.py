@@ -754,7 +754,7 @@ def _validate_world(s: Scenario) -> None:
             f"got {s.links.lost_after}"
         )
     _positive("safety.min_separation", s.safety.min_separation, allow_zero=True)
-    _check_avoidance(s)
+    check_avoidance(s)
     low, high = s.safety.geofence_min, s.safety.geofence_max
     if (low is None) != (high is None):
         raise ScenarioError("safety.geofence_min, safety.geofence_max: give both corners or neither")
@@ -827,7 +827,7 @@ def resolve(s: Scenario) -> Scenario:
     return resolved
 
 
-def _check_avoidance(s: Scenario) -> None:
+def check_avoidance(s: Scenario) -> None:
     """The avoidance filter's parameters: positive; with the filter on, a distance below the radius and a
     braking reserve the command bound can give (a pair alone is then always feasible, docs/theory.md §8)."""
     f = s.safety

@@ -11,13 +11,14 @@ planner start with the same command lines as in simulation.
 from __future__ import annotations
 
 import dataclasses
+import math
 import socket
 import sys
 import time
 from pathlib import Path
 
 from fcswarm.config.hardware import Crazyflie, Hardware, bridge_of, require_vehicles
-from fcswarm.config.scenario import Scenario, loop_clips
+from fcswarm.config.scenario import Scenario, check_avoidance, loop_clips
 from fcswarm.errors import FcswarmError
 
 BODIES = ("sim", "cfemu", "hardware")
@@ -55,11 +56,17 @@ def prepare(
 
 
 def with_avoidance(s: Scenario) -> Scenario:
-    """The avoidance filter on for a run on vehicles, unless ``hardware.avoidance`` is false."""
+    """The avoidance filter on for a run on vehicles, unless ``hardware.avoidance`` is false. Without a
+    ``controller.v_max`` the agents take ``hardware.max_speed``, the bridge's bound on every reference
+    velocity, from which the relative sensor's range follows (docs/theory.md §8)."""
     hw = s.hardware or Hardware()
-    if not hw.avoidance or s.safety.avoidance:
+    if not hw.avoidance:
         return s
-    return s.replace(safety=dataclasses.replace(s.safety, avoidance=True))
+    if not math.isfinite(s.controller.v_max):
+        s = s.with_controller(v_max=hw.max_speed)
+    s = s.replace(safety=dataclasses.replace(s.safety, avoidance=True))
+    check_avoidance(s)
+    return s
 
 
 def with_loop_gains(s: Scenario) -> Scenario:

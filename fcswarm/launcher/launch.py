@@ -308,11 +308,11 @@ def _prepare(
     it (delayed acceleration feedback; the bodies of ``o.bodies``), the emulator's first UDP port (or
     None), the faults to inject, the body servers (as ``make_plan`` names them) and the ``cut`` faults."""
     analyse(s)
-    check_distributable(s)
     if o.tls and not (o.profile == "router" and o.access):
         raise FcswarmError("--tls needs the router profile with access control")
     s = s.with_controller(acceleration_feedback="delayed")  # what separate processes can do (Remark 2)
     s, emulator_port = hwlaunch.prepare(s, o.bodies, o.clock, o.cfemu_port)
+    check_distributable(s)  # the run's scenario: on vehicles, with the avoidance filter on
     fault_list = load_faults(o.faults, s) if o.faults else ()
     served = worlds(s, o.bodies)  # the body servers, as make_plan names them
     if any(f.process == WORLD for f in fault_list) and WORLD not in served:

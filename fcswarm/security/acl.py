@@ -11,10 +11,13 @@ process            may publish (put)                       may subscribe to
                    ``agent-<i>/heartbeat``                   for each in-neighbour j, ``body/<i>/{state,
                                                             range,health}``, ``estop``, ``planner/
                                                             reference`` and its heartbeat if V is an
-                                                            in-neighbour, ``planner/scale`` if a leader
+                                                            in-neighbour, ``planner/scale`` if a leader;
+                                                            ``body/<i>/nearby`` with ``safety.avoidance``
 ``planner``        ``planner/{reference,scale}``, heartbeat ``agent/<l>/report`` of each leader, ``estop``
-``world``          ``body/<i>/{state,range,health}``,       ``agent/<i>/cmd`` of every agent, ``estop``
-                   ``world/tick``, heartbeat
+``world``          ``body/<i>/{state,range,health}``,       ``agent/<i>/cmd`` of every agent, ``estop``;
+                   ``world/tick``, heartbeat; with          a bridge of several: the other bridges'
+                   avoidance: ``body/<i>/nearby``           ``ready``, and with ``safety.avoidance``
+                                                            their vehicles' ``body/<j>/state``
 ``launcher``       ``estop`` (the operator)                 ``world/tick``, ``estop``, every heartbeat,
                                                             agent health table (``fcswarm status``) and
                                                             agent state (``fcswarm gcs``)
