@@ -20,9 +20,9 @@ setup() {
     fi
     # reinstall when pyproject.toml changed since the last install
     if [ ! -f "$venv/.fcswarm-installed" ] || [ pyproject.toml -nt "$venv/.fcswarm-installed" ]; then
-        echo "dev.sh: installing fcswarm with its test and hardware extras into $venv" >&2
+        echo "dev.sh: installing fcswarm with its test, hardware and view extras into $venv" >&2
         "$venv/bin/python" -m pip install --quiet --upgrade pip
-        "$venv/bin/python" -m pip install --quiet -e ".[test,hw]"
+        "$venv/bin/python" -m pip install --quiet -e ".[test,hw,view]"
         # MAVProxy for the ground-station test (tests/integration/test_gcs.py), without the map and video
         # libraries it pulls in (opencv, vtk: hundreds of MB) that a headless MAVProxy never loads
         "$venv/bin/python" -m pip install --quiet --no-deps "MAVProxy==1.8.75" "pyserial==3.5"

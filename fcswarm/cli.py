@@ -914,6 +914,53 @@ def _gcs(args: argparse.Namespace) -> int:
     )
 
 
+def _add_view(sub: _Subparsers, name: str) -> None:
+    p = sub.add_parser(
+        name,
+        help="watch a run in Foxglove: a finished one replayed, a running swarm live",
+        description="Serve a run folder to Foxglove over its WebSocket protocol (needs the 'view' extra: "
+        "pip install 'fcswarm[view]'): the 3-D scene (bodies, V with the planner's mode, the leaders' "
+        "formation, obstacles), each body's pose, and for a finished run each agent's errors and the "
+        "planner's s, with the topics and schemas of the run's run.mcap. A finished run (trajectory.npz) "
+        "is replayed at --speed, over and over unless --once; the run folder of a running swarm is shown "
+        "live, from the agents' shared states and the planner's reference, until the swarm has gone. In "
+        "Foxglove: Open connection, Foxglove WebSocket, the URL printed (docs/gcs.md).",
+    )
+    p.add_argument("run_dir", help="a run folder: finished (replayed) or of a running swarm (live)")
+    p.add_argument(
+        "--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine)"
+    )
+    p.add_argument(
+        "--port", type=int, default=8765, help="TCP port to listen on (default 8765, Foxglove's; 0: any free)"
+    )
+    p.add_argument(
+        "--speed", type=float, default=1.0, help="replay at this many times mission time (default 1)"
+    )
+    p.add_argument("--once", action="store_true", help="replay once, then exit (default: loop)")
+    p.add_argument("--duration", type=float, help="stop after this long [s of wall time] (default: never)")
+    _connect_option(p, "live: endpoints to use instead of the plan's")
+    _credentials_option(p, "live, router profile with ACL: log in with this file (default: the run's)")
+    _key_file_option(p, "$FCSWARM_SWARM_KEY, else the run folder's")
+
+
+def _view(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from fcswarm.launcher.view import view
+
+    return view(
+        Path(args.run_dir),
+        args.host,
+        args.port,
+        args.speed,
+        args.once,
+        args.duration,
+        args.connect,
+        args.key_file,
+        args.credentials,
+    )
+
+
 def _add_dialect(sub: _Subparsers, name: str) -> None:
     p = sub.add_parser(
         name,
@@ -1237,6 +1284,7 @@ _COMMANDS: tuple[tuple[str, _AddParser, _Handler], ...] = (
     ("status", _add_status, _status),
     ("estop", _add_estop, _estop),
     ("gcs", _add_gcs, _gcs),
+    ("view", _add_view, _view),
     ("dialect", _add_dialect, _dialect),
     ("cfemu", _add_cfemu, _cfemu),
     ("compose", _add_compose, _compose),

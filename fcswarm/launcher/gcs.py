@@ -31,9 +31,9 @@ from typing import Any, TextIO
 
 from fcswarm.config.scenario import load
 from fcswarm.errors import FcswarmError
-from fcswarm.launcher.monitor import Watch, stop_swarm
+from fcswarm.launcher.monitor import Watch, run_secret, stop_swarm
 from fcswarm.protocol.keys import AGENT
-from fcswarm.protocol.wire import Decoder, State, enu_to_ned, load_key, signature_matches, signing_time
+from fcswarm.protocol.wire import State, enu_to_ned, signature_matches, signing_time
 
 EARTH_RADIUS = 6_378_137.0
 """WGS-84 equatorial radius [m], the flat-earth conversion's scale."""
@@ -335,32 +335,20 @@ def gcs(
     if not scenario.exists():
         raise FcswarmError(f"{folder}: no scenario.toml (not the run folder of a running swarm?)")
     ids = {a.name: a.id for a in load(str(scenario)).agents}
-    secret = load_key(key_file)
-    if secret is None and (folder / "secrets" / "swarm.key").exists():
-        secret = load_key(str(folder / "secrets" / "swarm.key"))
+    secret = run_secret(folder, key_file)
     key = gcs_key(gcs_passphrase(secret)) if secret is not None else None
     if secret is not None:
         print(f"ground-station signing passphrase in {passphrase_file(folder, secret)}", file=out)
     else:
         print("this run does not sign: commands from the ground station are ignored", file=out)
     fwd = Forwarder(endpoint, ids, where, key)
-    newest: dict[str, State] = {}
-    decoder = Decoder(secret)
     stop = _Stop()
     try:
         with Watch(folder, endpoints, login) as w:
-            keys = {w.keys.agent_state(n): n for n in ids}
-
-            def on_state(sample: Any) -> None:
-                name = keys.get(str(sample.key_expr))
-                if name is None:
-                    return
-                with w.cond:  # one decoder, callbacks from several links: decode one frame at a time
-                    st = decoder.decode(str(sample.key_expr), "agent_state", sample.payload.to_bytes())
-                    if st is not None and st.sysid == ids[name]:
-                        newest[name] = st
-
-            w.session.declare_subscriber(w.keys.agent_state("*"), on_state)
+            keys = {n: w.keys.agent_state(n) for n in ids}
+            heard = w.follow(
+                dict.fromkeys(keys.values(), "agent_state"), secret, {keys[n]: ids[n] for n in ids}
+            )
             print(
                 f"forwarding {len(ids)} agents of swarm {w.plan['swarm']} to {endpoint[0]}:"
                 f"{endpoint[1][0]}:{endpoint[1][1]} (system ids {', '.join(map(str, ids.values()))})",
@@ -373,7 +361,8 @@ def gcs(
             while duration is None or time.monotonic() - started < duration:
                 now = time.monotonic()
                 with w.cond:
-                    states, alive = dict(newest), set(w.alive)
+                    states: dict[str, State] = {n: heard[k] for n, k in keys.items() if k in heard}
+                    alive = set(w.alive)
                 seen_alive = seen_alive or bool(alive)
                 if seen_alive and not alive:
                     stop.finish(fwd, out)

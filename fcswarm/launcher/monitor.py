@@ -23,7 +23,7 @@ import zenoh
 from fcswarm.errors import FcswarmError
 from fcswarm.launcher.mesh import read_plan
 from fcswarm.protocol.keys import LAUNCHER, LAUNCHER_SYSID, ROUTER, Keys
-from fcswarm.protocol.wire import ESTOP_REASONS, Encoder, load_key
+from fcswarm.protocol.wire import ESTOP_REASONS, Decoder, Encoder, load_key
 from fcswarm.runtime import bus
 from fcswarm.runtime.health import format_tables, valid_table
 from fcswarm.security.credentials import load as load_credentials
@@ -87,6 +87,38 @@ class Watch:
         with self.cond:
             return self.cond.wait_for(ready, timeout)
 
+    def follow(
+        self, kinds: dict[str, str], secret: bytes | None, senders: dict[str, int] | None = None
+    ) -> dict[str, Any]:
+        """Subscribe to each key of ``kinds`` (key → the kind of sample it carries, as
+        :class:`fcswarm.protocol.wire.Decoder` names it) and keep its newest decoded sample, from the
+        system id ``senders`` names for it where it names one, in the dict returned (read it under
+        :attr:`cond`). Frames are checked as any process checks them, signatures included."""
+        newest: dict[str, Any] = {}
+        decoder = Decoder(secret)
+
+        def taker(key: str, kind: str) -> Callable[[zenoh.Sample], None]:
+            def take(sample: zenoh.Sample) -> None:
+                with self.cond:  # one decoder, callbacks from several links: one frame at a time
+                    got = decoder.decode(key, kind, sample.payload.to_bytes())
+                    if got is not None and (senders is None or senders.get(key, got.sysid) == got.sysid):
+                        newest[key] = got
+
+            return take
+
+        for key, kind in kinds.items():
+            self.session.declare_subscriber(key, taker(key, kind))
+        return newest
+
+
+def run_secret(folder: Path, key_file: str | None) -> bytes | None:
+    """The swarm key of a running swarm: ``key_file``, else $FCSWARM_SWARM_KEY, else the run folder's
+    ``secrets/swarm.key``; ``None`` for a run that does not sign."""
+    secret = load_key(key_file)
+    if secret is None and (folder / "secrets" / "swarm.key").exists():
+        secret = load_key(str(folder / "secrets" / "swarm.key"))
+    return secret
+
 
 def status(
     folder: Path,
@@ -142,9 +174,7 @@ def estop(
     out = out or sys.stdout
     if reason not in ESTOP_REASONS:
         raise FcswarmError(f"--reason {reason!r}: expected one of {', '.join(ESTOP_REASONS)}")
-    secret = load_key(key_file)
-    if secret is None and (folder / "secrets" / "swarm.key").exists():
-        secret = load_key(str(folder / "secrets" / "swarm.key"))
+    secret = run_secret(folder, key_file)
     with Watch(folder, endpoints, login) as w:
         code, message = stop_swarm(w, secret, reason, timeout)
     print(message, file=out)

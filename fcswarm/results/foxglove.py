@@ -20,6 +20,7 @@ defines them (frame ``world``, ENU, metres).
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -147,7 +148,7 @@ def _sphere(p: Any, diameter: float, color: tuple[float, float, float, float]) -
     return {"pose": _pose(p), "size": _vec((diameter,) * 3), "color": _color(color)}
 
 
-def _mode_at(events: list[dict[str, Any]], t: float) -> str:
+def mode_at(events: list[dict[str, Any]], t: float) -> str:
     mode = "constant"
     for e in events:
         if float(e.get("t", 0.0)) <= t + 1e-9:
@@ -165,12 +166,97 @@ def samples(tr: Trajectory, rate: float = RATE) -> np.ndarray:
     return ks if ks[-1] == len(tr.t) - 1 else np.append(ks, len(tr.t) - 1)
 
 
+def topics(names: Sequence[str]) -> dict[str, str]:
+    """Every topic of a run and its schema's name (the MCAP file and ``fcswarm view`` alike)."""
+    out = {"/obstacles": "foxglove.SceneUpdate", "/scene": "foxglove.SceneUpdate"}
+    out |= {f"/agents/{n}/pose": "foxglove.PoseInFrame" for n in names}
+    out |= {f"/agents/{n}/errors": "fcswarm.AgentErrors" for n in names}
+    return out | {"/planner": "fcswarm.Planner"}
+
+
+def obstacles_message(s: Scenario, t: float) -> dict[str, Any]:
+    """``/obstacles``: the scenario's boxes."""
+    boxes = [
+        {
+            "pose": _pose((np.array(o.min) + np.array(o.max)) / 2),
+            "size": _vec(np.array(o.max) - np.array(o.min)),
+            "color": _color(OBSTACLE),
+        }
+        for o in s.obstacles
+    ]
+    return {"deletions": [], "entities": [_entity(t, "obstacles", cubes=boxes)]}
+
+
+def scene_message(
+    t: float,
+    names: Sequence[str],
+    is_leader: Any,
+    p: np.ndarray,
+    p_v: np.ndarray | None,
+    mode: str,
+    radius: float,
+) -> dict[str, Any]:
+    """``/scene`` at time t: the bodies at ``p`` (N, 3), V at ``p_v`` (``None``: not known) with the
+    planner's mode above it, and the leaders' formation outline."""
+    entities = [
+        _entity(t, name, spheres=[_sphere(p[i], 2 * radius, LEADER if is_leader[i] else FOLLOWER)])
+        for i, name in enumerate(names)
+    ]
+    if p_v is not None:
+        text = {
+            "pose": _pose(p_v + np.array([0.0, 0.0, 0.4])),
+            "billboard": True,
+            "font_size": 14.0,
+            "scale_invariant": True,
+            "color": _color(VIRTUAL),
+            "text": mode,
+        }
+        entities.append(_entity(t, "V", spheres=[_sphere(p_v, 2 * radius, VIRTUAL)], texts=[text]))
+    leaders = [i for i, lead in enumerate(is_leader) if lead]
+    if len(leaders) >= 2:
+        outline = {
+            "type": 1,  # LINE_LOOP through the leaders in scenario order
+            "pose": _pose((0, 0, 0)),
+            "thickness": 2.0,
+            "scale_invariant": True,
+            "points": [_vec(p[i]) for i in leaders],
+            "color": _color(LEADER),
+        }
+        entities.append(_entity(t, "formation", lines=[outline]))
+    return {"deletions": [], "entities": entities}
+
+
+def pose_message(t: float, p: Any) -> dict[str, Any]:
+    """``/agents/<name>/pose``."""
+    return {"timestamp": _time(t), "frame_id": FRAME, "pose": _pose(p)}
+
+
+def errors_message(xi: Any, zeta: Any, u: Any) -> dict[str, float]:
+    """``/agents/<name>/errors``: the norms of ξ_i, ζ_i and u_i."""
+    return {k: float(np.linalg.norm(x)) for k, x in (("xi", xi), ("zeta", zeta), ("u", u))}
+
+
+def planner_message(mode: str, scale: Any, v: Any) -> dict[str, Any]:
+    """``/planner``: the mode, s of eq. (39) and V's velocity."""
+    return {"mode": mode, "scale": [float(x) for x in scale], "v": _vec(v)}
+
+
+def messages(s: Scenario, tr: Trajectory, k: int) -> list[tuple[str, dict[str, Any]]]:
+    """(topic, message) of sample k of a recorded run, every topic but ``/obstacles``."""
+    t = float(tr.t[k])
+    mode = mode_at(tr.events, t)
+    out = [("/scene", scene_message(t, tr.names, tr.is_leader, tr.p[k], tr.p_v[k], mode, s.bodies.radius))]
+    for i, name in enumerate(tr.names):
+        out.append((f"/agents/{name}/pose", pose_message(t, tr.p[k, i])))
+        out.append((f"/agents/{name}/errors", errors_message(tr.xi[k, i], tr.zeta[k, i], tr.u[k, i])))
+    out.append(("/planner", planner_message(mode, tr.scale[k], tr.v_v[k])))
+    return out
+
+
 def write(path: Path, s: Scenario, tr: Trajectory, rate: float = RATE) -> int:
     """Write ``run.mcap``; the number of messages."""
     from mcap.writer import Writer  # the results layer only; no role process loads it
 
-    radius = s.bodies.radius
-    leaders = [k for k, lead in enumerate(tr.is_leader) if lead]
     count = 0
     with path.open("wb") as f:
         w = Writer(f)
@@ -179,75 +265,22 @@ def write(path: Path, s: Scenario, tr: Trajectory, rate: float = RATE) -> int:
             name: w.register_schema(name=name, encoding="jsonschema", data=json.dumps(schema).encode())
             for name, schema in SCHEMAS.items()
         }
+        channels = {
+            topic: int(w.register_channel(topic=topic, message_encoding="json", schema_id=ids[schema]))
+            for topic, schema in topics(tr.names).items()
+        }
 
-        def channel(topic: str, schema: str) -> int:
-            return int(w.register_channel(topic=topic, message_encoding="json", schema_id=ids[schema]))
-
-        scene = channel("/scene", "foxglove.SceneUpdate")
-        static = channel("/obstacles", "foxglove.SceneUpdate")  # its own topic: a panel keeps it at any time
-        poses = {n: channel(f"/agents/{n}/pose", "foxglove.PoseInFrame") for n in tr.names}
-        errors = {n: channel(f"/agents/{n}/errors", "fcswarm.AgentErrors") for n in tr.names}
-        planner = channel("/planner", "fcswarm.Planner")
-
-        def put(ch: int, t: float, message: dict[str, Any]) -> None:
+        def put(topic: str, t: float, message: dict[str, Any]) -> None:
             nonlocal count
             ns = round(t * 1e9)
-            w.add_message(ch, log_time=ns, publish_time=ns, data=json.dumps(message).encode(), sequence=count)
+            data = json.dumps(message).encode()
+            w.add_message(channels[topic], log_time=ns, publish_time=ns, data=data, sequence=count)
             count += 1
 
-        boxes = [
-            {
-                "pose": _pose((np.array(o.min) + np.array(o.max)) / 2),
-                "size": _vec(np.array(o.max) - np.array(o.min)),
-                "color": _color(OBSTACLE),
-            }
-            for o in s.obstacles
-        ]
         t0 = float(tr.t[0]) if len(tr.t) else 0.0
-        put(static, t0, {"deletions": [], "entities": [_entity(t0, "obstacles", cubes=boxes)]})
+        put("/obstacles", t0, obstacles_message(s, t0))  # its own topic: a panel keeps it at any time
         for k in samples(tr, rate):
-            t = float(tr.t[k])
-            entities = [
-                _entity(
-                    t,
-                    name,
-                    spheres=[_sphere(tr.p[k, i], 2 * radius, LEADER if tr.is_leader[i] else FOLLOWER)],
-                )
-                for i, name in enumerate(tr.names)
-            ]
-            mode = _mode_at(tr.events, t)
-            above = tr.p_v[k] + np.array([0.0, 0.0, 0.4])
-            text = {
-                "pose": _pose(above),
-                "billboard": True,
-                "font_size": 14.0,
-                "scale_invariant": True,
-                "color": _color(VIRTUAL),
-                "text": mode,
-            }
-            entities.append(_entity(t, "V", spheres=[_sphere(tr.p_v[k], 2 * radius, VIRTUAL)], texts=[text]))
-            if len(leaders) >= 2:
-                outline = {
-                    "type": 1,  # LINE_LOOP through the leaders in scenario order
-                    "pose": _pose((0, 0, 0)),
-                    "thickness": 2.0,
-                    "scale_invariant": True,
-                    "points": [_vec(tr.p[k, i]) for i in leaders],
-                    "color": _color(LEADER),
-                }
-                entities.append(_entity(t, "formation", lines=[outline]))
-            put(scene, t, {"deletions": [], "entities": entities})
-            for i, name in enumerate(tr.names):
-                put(poses[name], t, {"timestamp": _time(t), "frame_id": FRAME, "pose": _pose(tr.p[k, i])})
-                put(
-                    errors[name],
-                    t,
-                    {
-                        "xi": float(np.linalg.norm(tr.xi[k, i])),
-                        "zeta": float(np.linalg.norm(tr.zeta[k, i])),
-                        "u": float(np.linalg.norm(tr.u[k, i])),
-                    },
-                )
-            put(planner, t, {"mode": mode, "scale": [float(x) for x in tr.scale[k]], "v": _vec(tr.v_v[k])})
+            for topic, message in messages(s, tr, int(k)):
+                put(topic, float(tr.t[k]), message)
         w.finish()  # type: ignore[no-untyped-call]
     return count

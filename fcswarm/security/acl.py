@@ -19,8 +19,9 @@ process            may publish (put)                       may subscribe to
                    avoidance: ``body/<i>/nearby``           ``ready``, and with ``safety.avoidance``
                                                             their vehicles' ``body/<j>/state``
 ``launcher``       ``estop`` (the operator)                 ``world/tick``, ``estop``, every heartbeat,
-                                                            agent health table (``fcswarm status``) and
-                                                            agent state (``fcswarm gcs``)
+                                                            agent health table (``fcswarm status``),
+                                                            agent state (``fcswarm gcs``, ``view``),
+                                                            ``planner/{reference,scale}`` (``view``)
 =================  =========================================================================================
 
 Liveliness: each process declares only its own ``alive/<process>`` token and sees only the tokens of
@@ -156,7 +157,15 @@ def grants(s: Scenario, swarm: str, monitored: bool = True) -> dict[str, Grant]:
     if monitored:
         out[LAUNCHER] = Grant(  # also 'fcswarm status', 'estop' and 'gcs', which log in as the launcher
             publishes=(k.estop,),
-            subscribes=(k.tick, k.estop, k.heartbeat("*"), k.agent_health("*"), k.agent_state("*")),
+            subscribes=(
+                k.tick,
+                k.estop,
+                k.heartbeat("*"),
+                k.agent_health("*"),
+                k.agent_state("*"),
+                k.reference,  # 'fcswarm view': V and the planner's mode
+                k.scale,
+            ),
             tokens=(),
             watches=(k.alive_all,),
         )

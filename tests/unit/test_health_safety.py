@@ -147,7 +147,7 @@ def test_a_run_on_vehicles_turns_the_filter_on_unless_the_hardware_says_not():
     # no speed bound in the scenario: the agents take the bridge's, from which the sensor's range follows
     unbounded = prepare(load("paper-sim"), "cfemu", "wall")[0]
     assert unbounded.safety.avoidance and unbounded.controller.v_max == unbounded.hardware.max_speed
-    with pytest.raises(ScenarioError, match="safety.avoid_braking: must be at most controller.u_max"):
+    with pytest.raises(ScenarioError, match=r"safety\.avoid_braking: must be at most controller\.u_max"):
         prepare(load("experiment1", ["controller.u_max=0.3"]), "cfemu", "wall")
 
 

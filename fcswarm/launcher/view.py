@@ -1,0 +1,205 @@
+"""``fcswarm view``: a run, live, in Foxglove (``docs/gcs.md`` §7).
+
+A Foxglove WebSocket server (the ``foxglove-sdk`` package, the ``view`` extra) on loopback by default;
+Foxglove connects to it with "Open connection", ``ws://127.0.0.1:8765``. Its topics and schemas are
+those of the run's ``run.mcap`` (:mod:`fcswarm.results.foxglove`), so one layout serves both.
+
+- A finished run folder (``trajectory.npz``): replayed at ``speed`` times mission time, over and over
+  (``once``: a single pass), with every topic of ``run.mcap``.
+- The run folder of a running swarm (``plan.json``, no trajectory yet): live, through an operator's
+  session as ``fcswarm status`` and ``fcswarm gcs`` open it. The bodies are where their agents' shared
+  states say (``agent/<name>/state``), V where the planner's reference says, with the mode of its
+  ``planner/scale``; every frame is checked as the processes check it (signatures included). The errors
+  topics stay empty: no process publishes ξ_i.
+
+``/obstacles`` is sent again to every client that subscribes to it, so a viewer that connects late still
+sees the boxes. Nothing here takes part in control.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from fcswarm.config.scenario import Scenario, load
+from fcswarm.errors import FcswarmError
+from fcswarm.results import foxglove as fox
+
+DEFAULT_PORT = 8765
+"""Foxglove's default WebSocket port."""
+LIVE_RATE = 10.0
+"""Scene updates per second of a live view (``run.mcap``'s rate)."""
+
+
+class Server:
+    """A Foxglove WebSocket server, a channel per topic of a run (:func:`fcswarm.results.foxglove.topics`)."""
+
+    def __init__(self, s: Scenario, host: str, port: int) -> None:
+        try:
+            import foxglove  # the view extra: only this command loads it
+        except ImportError as exc:
+            raise FcswarmError(
+                "fcswarm view needs the foxglove-sdk package: pip install 'fcswarm[view]'"
+            ) from exc
+        self.s = s
+        names = [a.name for a in s.agents]
+        schemas = {
+            name: foxglove.Schema(name=name, encoding="jsonschema", data=json.dumps(schema).encode())
+            for name, schema in fox.SCHEMAS.items()
+        }
+        self.channels = {
+            topic: foxglove.Channel(topic, schema=schemas[schema], message_encoding="json")
+            for topic, schema in fox.topics(names).items()
+        }
+        self.now = 0.0
+        """Mission time of the newest messages [s]."""
+
+        view = self
+
+        from foxglove.websocket import ServerListener
+
+        class Listener(ServerListener):  # a late subscriber still gets the boxes
+            def on_subscribe(self, client: Any, channel: Any) -> None:
+                if channel.topic == "/obstacles":
+                    view.log("/obstacles", view.now, fox.obstacles_message(view.s, view.now))
+
+        try:
+            self.server = foxglove.start_server(
+                name=f"fcswarm {s.name}", host=host, port=port, server_listener=Listener()
+            )
+        except Exception as exc:  # the SDK raises its own error types for a port in use or a bad host
+            raise FcswarmError(f"--host {host} --port {port}: cannot listen: {exc}") from exc
+        self.url = f"ws://{host}:{self.server.port}"
+
+    def log(self, topic: str, t: float, message: dict[str, Any]) -> None:
+        self.channels[topic].log(message, log_time=max(0, round(t * 1e9)))
+
+    def close(self) -> None:
+        self.server.stop()
+
+
+def view(
+    folder: Path,
+    host: str = "127.0.0.1",
+    port: int = DEFAULT_PORT,
+    speed: float = 1.0,
+    once: bool = False,
+    duration: float | None = None,
+    endpoints: list[str] | None = None,
+    key_file: str | None = None,
+    login: str | None = None,
+    out: TextIO | None = None,
+) -> int:
+    """Serve run folder ``folder`` to Foxglove until the replay (``once``) or the swarm ends, Ctrl-C, or
+    ``duration`` s of wall time."""
+    out = out or sys.stdout
+    if not (math.isfinite(speed) and 0.01 <= speed <= 100.0):
+        raise FcswarmError(f"--speed {speed:g}: expected 0.01 to 100 (times mission time)")
+    if duration is not None and not (math.isfinite(duration) and duration > 0):
+        raise FcswarmError(f"--duration {duration:g}: expected a positive number of seconds")
+    if not (folder / "scenario.toml").exists():
+        raise FcswarmError(f"{folder}: no scenario.toml (not a run folder?)")
+    recorded = folder / "trajectory.npz"
+    if not recorded.exists() and not (folder / "plan.json").exists():
+        raise FcswarmError(
+            f"{folder}: neither a finished run (trajectory.npz) nor a running swarm (plan.json)"
+        )
+    s = load(str(folder / "scenario.toml"))
+    server = Server(s, host, port)
+    what = "replaying the run" if recorded.exists() else "live from the running swarm"
+    print(
+        f"fcswarm view: {what} {folder.name}; in Foxglove open a connection to {server.url}",
+        file=out,
+        flush=True,
+    )
+    until = math.inf if duration is None else time.monotonic() + duration
+    try:
+        if recorded.exists():
+            _replay(server, s, recorded, speed, once, until)
+        else:
+            _live(server, s, folder, until, endpoints, key_file, login, out)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.close()
+    return 0
+
+
+def _replay(server: Server, s: Scenario, path: Path, speed: float, once: bool, until: float) -> None:
+    from fcswarm.results.trajectory import Trajectory
+
+    tr = Trajectory.load(path)
+    ks = fox.samples(tr)
+    if len(ks) == 0:
+        raise FcswarmError(f"{path}: the run recorded no tick")
+    t0 = float(tr.t[0])
+    while True:
+        start = time.monotonic()
+        server.now = t0
+        server.log("/obstacles", t0, fox.obstacles_message(s, t0))
+        for k in ks:
+            t = float(tr.t[k])
+            wait = start + (t - t0) / speed - time.monotonic()
+            if start + (t - t0) / speed > until:
+                return
+            if wait > 0:
+                time.sleep(wait)
+            server.now = t
+            for topic, message in fox.messages(s, tr, int(k)):
+                server.log(topic, t, message)
+        if once:
+            return
+
+
+def _live(
+    server: Server,
+    s: Scenario,
+    folder: Path,
+    until: float,
+    endpoints: list[str] | None,
+    key_file: str | None,
+    login: str | None,
+    out: TextIO,
+) -> None:
+    from fcswarm.launcher.monitor import Watch, run_secret
+
+    names = [a.name for a in s.agents]
+    is_leader = [a.role == "leader" for a in s.agents]
+    with Watch(folder, endpoints, login) as w:
+        states = {n: w.keys.agent_state(n) for n in names}
+        kinds = dict.fromkeys(states.values(), "agent_state") | {
+            w.keys.reference: "reference",
+            w.keys.scale: "scale",
+        }
+        senders = {states[a.name]: a.id for a in s.agents}
+        heard = w.follow(kinds, run_secret(folder, key_file), senders)
+        seen_alive = False
+        tick = time.monotonic()
+        while time.monotonic() < until:
+            with w.cond:
+                got = {n: heard[k] for n, k in states.items() if k in heard}
+                ref, scale = heard.get(w.keys.reference), heard.get(w.keys.scale)
+                alive = bool(w.alive)
+            seen_alive = seen_alive or alive
+            if seen_alive and not alive:
+                print("fcswarm view: the swarm has gone", file=out, flush=True)
+                return
+            if len(got) == len(names):  # every body placed at least once
+                t = max(x.t for x in got.values())
+                server.now = t
+                p = np.array([got[n].p for n in names])
+                mode = scale.mode if scale is not None else "constant"
+                p_v = ref.p if ref is not None else None
+                server.log("/scene", t, fox.scene_message(t, names, is_leader, p, p_v, mode, s.bodies.radius))
+                for n in names:
+                    server.log(f"/agents/{n}/pose", got[n].t, fox.pose_message(got[n].t, got[n].p))
+                if ref is not None and scale is not None:
+                    server.log("/planner", t, fox.planner_message(mode, scale.scale, ref.v))
+            tick += 1.0 / LIVE_RATE
+            time.sleep(max(0.0, tick - time.monotonic()))
