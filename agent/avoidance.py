@@ -33,11 +33,12 @@ Pure numpy, no I/O: the reference runner calls :func:`swarm` for all agents at o
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from fcswarm.config.scenario import Safety
+from fcswarm.config.scenario import BEAM_DIRECTIONS, Safety
 from fcswarm.graph import proximity
 
 ITERATIONS = 200
@@ -58,13 +59,60 @@ class Avoidance:
     """a [m/s²]: the deceleration each agent of a pair keeps in reserve for the other."""
     gain: float
     """κ [1/s] of ḣ ≥ −κ h: how fast the filter lets a pair approach its boundary."""
+    wall: float = 0.0
+    """D_w [m]: the closest a leader's centre may come to a surface its own beams see (0: no walls)."""
 
     @classmethod
     def of(cls, safety: Safety) -> Avoidance | None:
         """The filter a scenario's ``[safety]`` section asks for, ``None`` when it is off."""
         if not safety.avoidance:
             return None
-        return cls(safety.avoid_distance, safety.avoid_radius, safety.avoid_braking, safety.avoid_gain)
+        return cls(
+            safety.avoid_distance,
+            safety.avoid_radius,
+            safety.avoid_braking,
+            safety.avoid_gain,
+            safety.avoid_wall,
+        )
+
+
+class Walls:
+    """What one leader's beams last saw, for the wall barriers: per beam, the reading and where the
+    leader was. Between sensor samples a surface is taken to be a plane across the beam, so the distance
+    along beam b from position p is r − b·(p − p_seen). Pure numpy, fed the readings its owner hears."""
+
+    def __init__(self, beams: tuple[str, ...]) -> None:
+        self.beams = beams
+        self.directions = np.array([BEAM_DIRECTIONS[b] for b in beams], float).reshape(-1, 3)
+        self.reading = np.full(len(beams), np.inf)
+        self.origin = np.zeros((len(beams), 3))
+
+    def see(self, p: np.ndarray, readings: dict[str, float | None]) -> None:
+        """A sensor sample: ``readings`` (beam → distance [m], ``None``: nothing in range) taken at p."""
+        for j, b in enumerate(self.beams):
+            r = readings.get(b)
+            self.reading[j] = np.inf if r is None else r
+            self.origin[j] = p
+
+    def constraints(
+        self, p: np.ndarray, v: np.ndarray, av: Avoidance, fastest: float, dt: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The half-spaces n·u ≥ β keeping the leader at p, v able to stop D_w (plus a tick at full speed)
+        short of every surface seen within reach: with r the distance along beam b, c = b·v the closing
+        speed and a the braking reserve (all of it: a wall does not brake), h = √(2a(r − D_w)) − c and
+        ḣ ≥ −κh give (−b)·u ≥ a c/√(2a(r − D_w)) − κ h."""
+        if av.wall <= 0:
+            return np.zeros((0, 3)), np.zeros(0)
+        margin = fastest * dt
+        reach = av.wall + margin + fastest * fastest / (2.0 * av.braking) + av.radius
+        r = self.reading - ((p[None, :] - self.origin) * self.directions).sum(axis=1)
+        seen = r < reach
+        b, r = self.directions[seen], r[seen]
+        c = (b * v[None, :]).sum(axis=1)
+        gap = r - (av.wall + margin)
+        root = np.sqrt(2.0 * av.braking * np.maximum(gap, 1e-12))
+        bound = av.braking * c / root - av.gain * (root - c)
+        return -b, np.where(gap > 0.0, bound, av.braking)  # inside D_w already: back off at the reserve
 
 
 def _half_spaces(
@@ -187,10 +235,13 @@ def swarm(
     dt: float,
     u_max: float,
     v_max: float,
+    walls: Sequence[Walls | None] = (),
 ) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`filtered` for every agent, each hearing all others at their states ``p``, ``v`` (N, 3):
-    returns (commands (N, 3), which agents' commands the filter changed (N,)). The half-spaces of all
-    pairs are evaluated at once; each agent with another near then goes through :func:`filtered`, which
+    """:func:`filtered` for every agent, each hearing all others at their states ``p``, ``v`` (N, 3), and
+    each leader with ``walls`` also kept off the surfaces its beams saw: returns (commands (N, 3), which
+    agents' commands the filter changed (N,)). The half-spaces of all pairs are evaluated at once; each
+    agent with another or a wall near then goes through :func:`filtered` with its pairs' half-spaces
+    first and its walls' after, as :func:`command` orders them in an agent process, bit for bit; it
     projects only a command that leaves one of them."""
     out = np.array(u, float, copy=True)
     acted = np.zeros(len(p), bool)
@@ -199,9 +250,37 @@ def swarm(
     rel = p[:, None, :] - p[None, :, :]
     near = np.linalg.norm(rel, axis=-1) < radius
     np.fill_diagonal(near, False)
-    if not near.any():
-        return out, acted
     normals, bounds = _half_spaces(rel, v[:, None, :] - v[None, :, :], av, margin)
-    for i in np.flatnonzero(near.any(axis=1)):  # filtered() decides, as in an agent process, bit for bit
-        out[i], acted[i] = filtered(out[i], v[i], normals[i, near[i]], bounds[i, near[i]], dt, u_max, v_max)
+    for i in range(len(p)):
+        mine = walls[i] if i < len(walls) else None
+        n_w, b_w = mine.constraints(p[i], v[i], av, fastest, dt) if mine is not None else _NONE
+        if not near[i].any() and not len(b_w):
+            continue
+        n_i = np.concatenate([normals[i, near[i]], n_w])
+        b_i = np.concatenate([bounds[i, near[i]], b_w])
+        out[i], acted[i] = filtered(out[i], v[i], n_i, b_i, dt, u_max, v_max)
     return out, acted
+
+
+_NONE = (np.zeros((0, 3)), np.zeros(0))
+
+
+def command(
+    u: np.ndarray,
+    p: np.ndarray,
+    v: np.ndarray,
+    p_others: np.ndarray,
+    v_others: np.ndarray,
+    walls: Walls | None,
+    av: Avoidance,
+    dt: float,
+    u_max: float,
+    v_max: float,
+) -> tuple[np.ndarray, bool]:
+    """One agent's filtered command (an agent process; ``v_max`` finite): the other agents it hears at
+    ``p_others``, ``v_others`` (m, 3) and, for a leader, the surfaces its beams saw (``walls``)."""
+    normals, bounds = constraints(p, v, p_others, v_others, av, v_max, dt)
+    if walls is not None:
+        n_w, b_w = walls.constraints(p, v, av, v_max, dt)
+        normals, bounds = np.concatenate([normals, n_w]), np.concatenate([bounds, b_w])
+    return filtered(u, v, normals, bounds, dt, u_max, v_max)

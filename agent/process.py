@@ -154,6 +154,9 @@ class Agent:
         self.latency = 0.0  # the age of the neighbour samples used, smoothed over LATENCY_TAU
         self.alarms = Alarms(node, self.s.safety.min_separation)
         self.avoidance = avoidance.Avoidance.of(self.s.safety)
+        # a leader's wall barriers, from its own beams (docs/theory.md §8)
+        sensing = self.avoidance is not None and self.w.sensing
+        self.walls = avoidance.Walls(self.s.sensors.beams) if sensing else None
         self.blind = False  # the wall clock: the relative sensor has been silent for links.stale_after
 
     def _subscribe(self) -> None:
@@ -186,6 +189,8 @@ class Agent:
             if sample is None:  # lockstep: the body's sample did not arrive
                 return _stopped(node, k)
             self._share(k, *sample)
+            if self.walls is not None and sample[1] is not None:
+                self.walls.see(sample[0].p, sample[1])
             got = self._inputs(k, sample[0])
             if got is None:  # lockstep: the in-neighbours' inputs did not arrive
                 return _stopped(node, k)
@@ -378,7 +383,8 @@ class Agent:
 
     def _avoid(self, k: int, u: np.ndarray, body: Any) -> tuple[np.ndarray, bool] | None:
         """The avoidance filter (docs/theory.md §8) on the limited command, in every mode: the smallest
-        change of u_i that keeps every agent the relative sensor reports able to stop apart; returns
+        change of u_i that keeps every agent the relative sensor reports able to stop apart, and a leader
+        off the surfaces its beams saw (:class:`agent.avoidance.Walls`); returns
         (command, whether the filter changed it). Lockstep: the sensor's frames of tick k (waited for;
         ``None`` if they did not arrive); wall clock: the newest complete tick no older than
         ``links.stale_after``, carried forward to this tick at the reported velocities. A sensor silent
@@ -400,14 +406,12 @@ class Agent:
                 "t = %.2f s: relative sensor %s", k * self.dt, said
             )
             node.records.write({"event": "nearby-silent" if self.blind else "nearby-back", "tick": k})
-        if not frames or frames[0].count == 0:
-            return u, False
-        p = np.vstack([f.p for f in frames])
-        v = np.vstack([f.v for f in frames])
-        if tick != k:
-            p = p + v * ((k - tick) * self.dt)  # type: ignore[operator]
-        normals, bounds = avoidance.constraints(body.p, body.v, p, v, self.avoidance, c.v_max, self.dt)
-        return avoidance.filtered(u, body.v, normals, bounds, self.dt, c.u_max, c.v_max)
+        p = np.vstack([f.p for f in frames]) if frames else np.zeros((0, 3))
+        v = np.vstack([f.v for f in frames]) if frames else np.zeros((0, 3))
+        if tick is not None and tick != k:
+            p = p + v * ((k - tick) * self.dt)
+        av, dt = self.avoidance, self.dt
+        return avoidance.command(u, body.p, body.v, p, v, self.walls, av, dt, c.u_max, c.v_max)
 
     def _send(self, t: float, u: np.ndarray, record: dict[str, Any], mode: str) -> None:
         """u_i to the body; the tick's record; the link table when it is due."""

@@ -75,6 +75,11 @@ class ReferenceRunner:
         self.h_hat = scaled_offsets(self.offsets, self.watch.scale)
         self.h_hat_dot: np.ndarray | None = None
         self.avoidance = avoidance.Avoidance.of(s.safety)
+        # each leader's wall barriers, fed the readings its agent hears (agent/process.py)
+        sensing = self.avoidance is not None and self.ranger is not None
+        self.walls = [
+            avoidance.Walls(s.sensors.beams) if sensing and a.role == "leader" else None for a in s.agents
+        ]
 
     # -- the laws ----------------------------------------------------------------------------------
 
@@ -129,19 +134,24 @@ class ReferenceRunner:
         dt = self.scenario.bodies.dt
         u = limit_command(u, v_meas, dt, c.u_max, c.v_max)
         if self.avoidance is not None:
-            u, _ = avoidance.swarm(u, p_meas, v_meas, self.avoidance, dt, c.u_max, c.v_max)
+            u, _ = avoidance.swarm(u, p_meas, v_meas, self.avoidance, dt, c.u_max, c.v_max, self.walls)
         return u
 
     def _solved_command(self, t: float, p_meas: np.ndarray, v_meas: np.ndarray) -> np.ndarray:
         return self._command(t, self._errors(t, p_meas, v_meas), p_meas, v_meas, None)
 
-    def _reports(self, p: np.ndarray, p_meas: np.ndarray, errors: np.ndarray) -> list[LeaderReport]:
-        """What each leader tells the planner: its measured position (``p_meas``), the readings of beams
-        cast from where it truly is (``p``), ‖ξ̄_i‖ of the previous tick
+    def _sense(self, p: np.ndarray, p_meas: np.ndarray, errors: np.ndarray) -> list[LeaderReport]:
+        """A sensor tick: the leaders' beams cast from where they truly are (``p``), seen by their wall
+        barriers as their agents hear them (whole centimetres), and what each leader tells the planner:
+        its measured position (``p_meas``), the readings, ‖ξ̄_i‖ of the previous tick
         (:class:`agent.protocol.SettlingError`)."""
         assert self.ranger is not None
         idx = self.topology.leader_index
         readings = self.ranger.read(p[idx])
+        for i, ranges in zip(idx, readings, strict=True):
+            walls = self.walls[i]
+            if walls is not None:
+                walls.see(p_meas[i], {b: None if r is None else self.q_range(r) for b, r in ranges.items()})
         return [
             LeaderReport(
                 name,
@@ -234,7 +244,7 @@ class ReferenceRunner:
                 p_meas, v_meas, accel = bodies.measure()
                 p_meas, v_meas = self.q(p_meas), self.q(v_meas)
                 if self.ranger is not None and self.ranger.due(k):
-                    self.virtual.step(t, dt, self._reports(p, p_meas, errors))
+                    self.virtual.step(t, dt, self._sense(p, p_meas, errors))
                 else:
                     self.virtual.step(t, dt, None)
                 self._follow_scale(t)

@@ -384,7 +384,8 @@ class Safety:
     ``avoidance`` turns on the inter-agent collision-avoidance filter (:mod:`agent.avoidance`,
     docs/theory.md §8): every agent keeps its centre at least ``avoid_distance`` [m] from every agent within
     ``avoid_radius`` [m], each keeping ``avoid_braking`` [m/s²] of deceleration in reserve, approaching at
-    a rate set by ``avoid_gain`` [1/s]. In a distributed run each agent hears the agents near it on its
+    a rate set by ``avoid_gain`` [1/s]; a leader also keeps its centre ``avoid_wall`` [m] from every surface
+    its own beams see (0: no wall barriers). In a distributed run each agent hears the agents near it on its
     body's relative sensor (:mod:`fcswarm.graph.proximity`), whose range needs a finite
     ``controller.v_max``."""
 
@@ -396,6 +397,7 @@ class Safety:
     avoid_radius: float = 1.0
     avoid_braking: float = 0.5
     avoid_gain: float = 2.0
+    avoid_wall: float = 0.08
 
 
 @dataclass(frozen=True)
@@ -833,6 +835,10 @@ def check_avoidance(s: Scenario) -> None:
     f = s.safety
     for name in ("avoid_distance", "avoid_radius", "avoid_braking", "avoid_gain"):
         _positive(f"safety.{name}", getattr(f, name))
+    if not (math.isfinite(f.avoid_wall) and f.avoid_wall >= 0):
+        raise ScenarioError(
+            f"safety.avoid_wall: must be 0 (off) or a positive distance [m], got {f.avoid_wall}"
+        )
     if not f.avoidance:
         return
     if f.avoid_distance >= f.avoid_radius:

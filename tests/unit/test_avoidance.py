@@ -7,10 +7,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agent.avoidance import Avoidance, constraints, filtered, swarm
+from agent.avoidance import Avoidance, Walls, command, constraints, filtered, swarm
 from agent.protocol import limit_command
+from fcswarm.config.scenario import Safety
 
 AV = Avoidance(distance=0.2, radius=1.0, braking=0.5, gain=2.0)
+AV_WALL = Avoidance(distance=0.2, radius=1.0, braking=0.5, gain=2.0, wall=0.1)
 DT, U_MAX, V_MAX = 0.01, 1.0, 0.5
 
 
@@ -96,3 +98,49 @@ def test_the_filter_is_the_smallest_change_inside_every_half_space():
             and np.linalg.norm(v + x * DT) <= V_MAX
         ):
             assert np.linalg.norm(x - u) >= np.linalg.norm(out - u) - 1e-9
+
+
+@pytest.mark.parametrize("v_max", [0.5, 1.0])
+def test_a_leader_driven_at_a_wall_at_full_speed_stops_short_of_it_on_its_own_beam(v_max):
+    """The wall barrier (agent/avoidance.py Walls): the law heads for a goal behind a wall at x = 2 m; the
+    front beam reads the wall in whole centimetres at 10 Hz, and between readings the leader carries the
+    distance by its own displacement. It keeps its centre avoid_wall from the wall."""
+    av = Avoidance.of(Safety(avoidance=True))  # the defaults: D_w = 0.08 m, a = 0.5 m/s², κ = 2/s
+    assert av is not None and av.wall == 0.08
+    wall_x, goal = 2.0, np.array([4.0, 0.0, 1.0])
+
+    def fly(barrier: bool) -> float:
+        walls = Walls(("front", "left"))
+        p, v = np.array([0.0, 0.0, 1.0]), np.array([v_max, 0.0, 0.0])
+        closest = np.inf
+        for k in range(round(20.0 / DT)):
+            if k % 10 == 0:  # a sensor sample: nothing to the left within 4 m
+                walls.see(p, {"front": round((wall_x - p[0]) * 100) / 100, "left": None})
+            u = limit_command(-2.0 * (p - goal) - 2.0 * v, v, DT, U_MAX, v_max)
+            if barrier:
+                u, _ = command(u, p, v, np.zeros((0, 3)), np.zeros((0, 3)), walls, av, DT, U_MAX, v_max)
+            p, v = p + v * DT + 0.5 * u * DT * DT, v + u * DT
+            closest = min(closest, wall_x - float(p[0]))
+        return closest
+
+    assert fly(barrier=False) < 0  # the law alone flies through it
+    assert fly(barrier=True) >= av.wall - 0.005  # within the centimetre of the readings
+
+
+def test_a_wall_no_beam_sees_leaves_the_command_alone():
+    walls = Walls(("front", "back"))
+    walls.see(np.zeros(3), {"front": None, "back": 3.5})
+    u = np.array([1.0, 0.0, 0.0])
+    out, acted = command(
+        u,
+        np.zeros(3),
+        np.array([0.5, 0, 0]),
+        np.zeros((0, 3)),
+        np.zeros((0, 3)),
+        walls,
+        AV_WALL,
+        DT,
+        U_MAX,
+        V_MAX,
+    )
+    assert not acted and out is u
