@@ -157,6 +157,7 @@ class Agent:
         # a leader's wall barriers, from its own beams (docs/theory.md §8)
         sensing = self.avoidance is not None and self.w.sensing
         self.walls = avoidance.Walls(self.s.sensors.beams) if sensing else None
+        self.walls_tick = -1  # the newest sensor sample the wall barriers have seen
         self.blind = False  # the wall clock: the relative sensor has been silent for links.stale_after
 
     def _subscribe(self) -> None:
@@ -189,8 +190,8 @@ class Agent:
             if sample is None:  # lockstep: the body's sample did not arrive
                 return _stopped(node, k)
             self._share(k, *sample)
-            if self.walls is not None and sample[1] is not None:
-                self.walls.see(sample[0].p, sample[1])
+            if self.walls is not None:
+                self._see_walls(k, sample[0])
             got = self._inputs(k, sample[0])
             if got is None:  # lockstep: the in-neighbours' inputs did not arrive
                 return _stopped(node, k)
@@ -257,6 +258,24 @@ class Agent:
                 {r.beam: r.distance for r in sample} if sensor_tick and len(sample) >= w.beams else None
             )
         return body, readings
+
+    def _see_walls(self, k: int, body: Any) -> None:
+        """Give the wall barriers the newest complete sensor sample of a tick up to k not yet seen, with
+        the body's position of that tick (where the beams were read). In lockstep that is tick k's own at
+        a sensor tick; on the wall clock a sample whose frames came after its body sample is taken on a
+        later tick, not lost."""
+        node, w = self.node, self.w
+        assert self.walls is not None
+        with node.mail.cond:
+            ranges = node.mail.by_tick[w.range]
+            done = [j for j, got in ranges.items() if self.walls_tick < j <= k and len(got) >= w.beams]
+            if not done:
+                return
+            j = max(done)
+            readings = {r.beam: r.distance for r in ranges[j]}
+            at = node.mail.by_tick[w.body].get(j, body)
+        self.walls.see(at.p, readings)
+        self.walls_tick = j
 
     def _share(self, k: int, body: Any, readings: dict[str, float | None] | None) -> None:
         """Publish the body's sample as this agent's shared state and, for a leader, its report to the

@@ -841,6 +841,11 @@ def check_avoidance(s: Scenario) -> None:
         )
     if not f.avoidance:
         return
+    if 0 < f.avoid_wall <= s.bodies.radius:
+        raise ScenarioError(
+            f"safety.avoid_wall: must be 0 (no wall barriers) or more than bodies.radius "
+            f"({s.bodies.radius} m), got {f.avoid_wall}"
+        )
     if f.avoid_distance >= f.avoid_radius:
         raise ScenarioError(
             f"safety.avoid_radius: must be larger than safety.avoid_distance ({f.avoid_distance} m), "

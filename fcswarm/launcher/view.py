@@ -29,6 +29,7 @@ import numpy as np
 
 from fcswarm.config.scenario import Scenario, load
 from fcswarm.errors import FcswarmError
+from fcswarm.protocol.keys import PLANNER_SYSID
 from fcswarm.results import foxglove as fox
 
 DEFAULT_PORT = 8765
@@ -40,7 +41,7 @@ LIVE_RATE = 10.0
 class Server:
     """A Foxglove WebSocket server, a channel per topic of a run (:func:`fcswarm.results.foxglove.topics`)."""
 
-    def __init__(self, s: Scenario, host: str, port: int) -> None:
+    def __init__(self, s: Scenario, names: list[str], host: str, port: int) -> None:
         try:
             import foxglove  # the view extra: only this command loads it
         except ImportError as exc:
@@ -48,7 +49,6 @@ class Server:
                 "fcswarm view needs the foxglove-sdk package: pip install 'fcswarm[view]'"
             ) from exc
         self.s = s
-        names = [a.name for a in s.agents]
         schemas = {
             name: foxglove.Schema(name=name, encoding="jsonschema", data=json.dumps(schema).encode())
             for name, schema in fox.SCHEMAS.items()
@@ -111,17 +111,15 @@ def view(
             f"{folder}: neither a finished run (trajectory.npz) nor a running swarm (plan.json)"
         )
     s = load(str(folder / "scenario.toml"))
-    server = Server(s, host, port)
-    what = "replaying the run" if recorded.exists() else "live from the running swarm"
-    print(
-        f"fcswarm view: {what} {folder.name}; in Foxglove open a connection to {server.url}",
-        file=out,
-        flush=True,
-    )
+    tr = _recorded(recorded) if recorded.exists() else None
+    names = list(tr.names) if tr is not None else [a.name for a in s.agents]
+    what = "replaying the run" if tr is not None else "live from the running swarm"
     until = math.inf if duration is None else time.monotonic() + duration
+    server = Server(s, names, host, port)
     try:
-        if recorded.exists():
-            _replay(server, s, recorded, speed, once, until)
+        print(f"fcswarm view: {what} {folder.name}; in Foxglove open {server.url}", file=out, flush=True)
+        if tr is not None:
+            _replay(server, s, tr, speed, once, until)
         else:
             _live(server, s, folder, until, endpoints, key_file, login, out)
     except KeyboardInterrupt:
@@ -131,13 +129,23 @@ def view(
     return 0
 
 
-def _replay(server: Server, s: Scenario, path: Path, speed: float, once: bool, until: float) -> None:
+def _recorded(path: Path) -> Any:
+    """The run's trajectory, or a one-line error naming what is wrong with the file."""
+    import zipfile
+
     from fcswarm.results.trajectory import Trajectory
 
-    tr = Trajectory.load(path)
-    ks = fox.samples(tr)
-    if len(ks) == 0:
+    try:
+        tr = Trajectory.load(path)
+    except (OSError, EOFError, KeyError, ValueError, zipfile.BadZipFile) as exc:
+        raise FcswarmError(f"{path}: not a readable trajectory ({type(exc).__name__}: {exc})") from exc
+    if len(tr.t) == 0:
         raise FcswarmError(f"{path}: the run recorded no tick")
+    return tr
+
+
+def _replay(server: Server, s: Scenario, tr: Any, speed: float, once: bool, until: float) -> None:
+    ks = fox.samples(tr)
     t0 = float(tr.t[0])
     while True:
         start = time.monotonic()
@@ -155,6 +163,7 @@ def _replay(server: Server, s: Scenario, path: Path, speed: float, once: bool, u
                 server.log(topic, t, message)
         if once:
             return
+        time.sleep(min(1.0, max(0.0, until - time.monotonic())))  # a pause before the run starts again
 
 
 def _live(
@@ -178,8 +187,10 @@ def _live(
             w.keys.scale: "scale",
         }
         senders = {states[a.name]: a.id for a in s.agents}
+        senders |= {w.keys.reference: PLANNER_SYSID, w.keys.scale: PLANNER_SYSID}
         heard = w.follow(kinds, run_secret(folder, key_file), senders)
         seen_alive = False
+        shown: dict[str, float] = {}  # the time of each agent's newest state sent
         tick = time.monotonic()
         while time.monotonic() < until:
             with w.cond:
@@ -190,15 +201,19 @@ def _live(
             if seen_alive and not alive:
                 print("fcswarm view: the swarm has gone", file=out, flush=True)
                 return
-            if len(got) == len(names):  # every body placed at least once
+            fresh = [n for n in names if n in got and shown.get(n) != got[n].t]
+            if len(got) == len(names) and fresh:  # every body placed at least once, and news
+                if not shown:
+                    print(f"fcswarm view: hearing all {len(names)} agents", file=out, flush=True)
                 t = max(x.t for x in got.values())
                 server.now = t
                 p = np.array([got[n].p for n in names])
                 mode = scale.mode if scale is not None else "constant"
                 p_v = ref.p if ref is not None else None
                 server.log("/scene", t, fox.scene_message(t, names, is_leader, p, p_v, mode, s.bodies.radius))
-                for n in names:
+                for n in fresh:
                     server.log(f"/agents/{n}/pose", got[n].t, fox.pose_message(got[n].t, got[n].p))
+                    shown[n] = got[n].t
                 if ref is not None and scale is not None:
                     server.log("/planner", t, fox.planner_message(mode, scale.scale, ref.v))
             tick += 1.0 / LIVE_RATE

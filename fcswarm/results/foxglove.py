@@ -168,7 +168,7 @@ def samples(tr: Trajectory, rate: float = RATE) -> np.ndarray:
 
 def topics(names: Sequence[str]) -> dict[str, str]:
     """Every topic of a run and its schema's name (the MCAP file and ``fcswarm view`` alike)."""
-    out = {"/obstacles": "foxglove.SceneUpdate", "/scene": "foxglove.SceneUpdate"}
+    out = {"/scene": "foxglove.SceneUpdate", "/obstacles": "foxglove.SceneUpdate"}
     out |= {f"/agents/{n}/pose": "foxglove.PoseInFrame" for n in names}
     out |= {f"/agents/{n}/errors": "fcswarm.AgentErrors" for n in names}
     return out | {"/planner": "fcswarm.Planner"}

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from fcswarm.config.scenario import load
+from fcswarm.config.scenario import load, to_toml
 from fcswarm.results.foxglove import mode_at
 from fcswarm.results.trajectory import Trajectory
 
@@ -167,3 +167,7 @@ def test_view_refuses_bad_input_in_one_line(tmp_path, fcswarm):
     assert r.code == 2 and "--speed" in r.err and len(r.err.strip().splitlines()) == 1
     r = fcswarm("view", str(tmp_path))
     assert r.code == 2 and "neither a finished run" in r.err
+    (tmp_path / "scenario.toml").write_text(to_toml(load("experiment1")), encoding="utf-8")
+    (tmp_path / "trajectory.npz").write_bytes(b"PK\x03\x04 torn")
+    r = fcswarm("view", str(tmp_path))
+    assert r.code == 2 and "not a readable trajectory" in r.err and "Traceback" not in r.err
