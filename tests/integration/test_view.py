@@ -125,7 +125,7 @@ def test_a_running_swarm_is_shown_live_where_its_agents_say_they_are(tmp_path):
     mission = threading.Thread(
         target=lambda: result.update(
             zip(
-                ("code", "folder"), launch(load("experiment1", ["run.duration=30"]), str(folder)), strict=True
+                ("code", "folder"), launch(load("experiment1", ["run.duration=20"]), str(folder)), strict=True
             )
         ),
         daemon=True,
@@ -140,7 +140,7 @@ def test_a_running_swarm_is_shown_live_where_its_agents_say_they_are(tmp_path):
     finally:
         _stop(proc)
         mission.join(120)
-    assert result["code"] in (0, 1)  # 1: 30 s are too short for the goal, which this test does not need
+    assert result["code"] in (0, 1)  # 1: 20 s are too short for the goal, which this test does not need
     exits = json.loads((folder / "metrics.json").read_text())["distributed"]["exit_codes"]
     assert set(exits.values()) == {0}, exits
     tr = Trajectory.load(folder / "trajectory.npz")
