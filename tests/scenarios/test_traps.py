@@ -94,7 +94,11 @@ def _fly(ref: str, obstacles: list[Obstacle] | None, overrides: list[str]) -> di
 RUNS: dict[str, tuple[str, list[Obstacle] | None, list[str]]] = {
     **{f"{name} (shipped)": (name, None, []) for name in ("room", "u-trap", "dead-end", "pillars")},
     **{name: (ref, walls, []) for name, (ref, walls) in VARIANTS.items()},
-    **{f"{name}, paper": (name, None, ["planner.mode=paper"]) for name in ("room", "u-trap", "dead-end")},
+    # Algorithms 1 and 2 alone, without the avoidance filter: the claim is the planner's, and it saves time
+    **{
+        f"{name}, paper": (name, None, ["planner.mode=paper", "safety.avoidance=false"])
+        for name in ("room", "u-trap", "dead-end")
+    },
     "closed box": ("room", CLOSED_BOX, ["run.duration=40"]),
 }
 
