@@ -21,7 +21,8 @@ protects a pair that comes into view still able to stop, so agents are considere
 max(``radius``, D + v²/a): two agents closing at 2v from there have h ≥ 0.
 
 The filter is the projection of the limited command onto {n_k·u ≥ β_k for every pair} ∩ {‖u‖ ≤ u_max} ∩
-{‖v + u dt‖ ≤ v_max} (Dykstra's alternating projections). A command that already satisfies every pair's
+{‖v + u dt‖ ≤ v_max}: the projection onto a single missed half-space when that lies in every other set,
+else Dykstra's alternating projections. A command that already satisfies every pair's
 half-space is returned unchanged, so with nobody near the trajectory is that of the law alone. When the
 sets do not intersect (squeezed between several agents), the speed bound is dropped first; if that is
 still empty, the agent pushes away from the pairs that demand most at u_max.
@@ -215,7 +216,14 @@ def filtered(
         return u, False
     command_ball = [(np.zeros(3), u_max)] if math.isfinite(u_max) else []
     speed_ball = [(-v / dt, v_max / dt)] if math.isfinite(v_max) else []
+    missed = np.flatnonzero(normals @ u < bounds)
     for balls in (command_ball + speed_ball, command_ball):
+        # the projection onto one missed half-space, when it lies in every other set, is the projection
+        # onto the intersection (the closest point of a superset that lies in the set): the usual case
+        for k in missed:
+            x = u + (bounds[k] - float(normals[k] @ u)) * normals[k]
+            if _inside(x, normals, bounds, balls):
+                return x, True
         x = _project(u, normals, bounds, balls)
         if _inside(x, normals, bounds, balls):
             return x, True
