@@ -77,6 +77,10 @@ class Avoidance:
         )
 
 
+_NONE = (np.zeros((0, 3)), np.zeros(0))
+"""No half-space: (normals (0, 3), bounds (0,))."""
+
+
 class Walls:
     """What one leader's beams last saw, for the wall barriers: per beam, the reading and where the
     leader was. Between sensor samples a surface is taken to be a plane across the beam, so the distance
@@ -103,11 +107,13 @@ class Walls:
         speed and a the braking reserve (all of it: a wall does not brake), h = √(2a(r − D_w)) − c and
         ḣ ≥ −κh give (−b)·u ≥ a c/√(2a(r − D_w)) − κ h."""
         if av.wall <= 0:
-            return np.zeros((0, 3)), np.zeros(0)
+            return _NONE
         margin = fastest * dt
         reach = av.wall + margin + fastest * fastest / (2.0 * av.braking) + av.radius
         r = self.reading - ((p[None, :] - self.origin) * self.directions).sum(axis=1)
         seen = r < reach
+        if not seen.any():
+            return _NONE
         b, r = self.directions[seen], r[seen]
         c = (b * v[None, :]).sum(axis=1)
         gap = r - (av.wall + margin)
@@ -258,19 +264,19 @@ def swarm(
     rel = p[:, None, :] - p[None, :, :]
     near = np.linalg.norm(rel, axis=-1) < radius
     np.fill_diagonal(near, False)
-    normals, bounds = _half_spaces(rel, v[:, None, :] - v[None, :, :], av, margin)
+    pairs = _half_spaces(rel, v[:, None, :] - v[None, :, :], av, margin) if near.any() else None
     for i in range(len(p)):
         mine = walls[i] if i < len(walls) else None
         n_w, b_w = mine.constraints(p[i], v[i], av, fastest, dt) if mine is not None else _NONE
-        if not near[i].any() and not len(b_w):
-            continue
-        n_i = np.concatenate([normals[i, near[i]], n_w])
-        b_i = np.concatenate([bounds[i, near[i]], b_w])
+        if pairs is None or not near[i].any():
+            if not len(b_w):
+                continue
+            n_i, b_i = n_w, b_w
+        else:
+            n_i = np.concatenate([pairs[0][i, near[i]], n_w])
+            b_i = np.concatenate([pairs[1][i, near[i]], b_w])
         out[i], acted[i] = filtered(out[i], v[i], n_i, b_i, dt, u_max, v_max)
     return out, acted
-
-
-_NONE = (np.zeros((0, 3)), np.zeros(0))
 
 
 def command(

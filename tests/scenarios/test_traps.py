@@ -1,6 +1,7 @@
 """The route layer (docs/planner.md §7) on layouts where Algorithms 1 and 2 alone are trapped: the shipped
 room, U-trap and dead end, a variant of each (other offsets and widths), and a closed box around the
-team; and on pillars. Each is flown in the reference runner, two at a time."""
+team; and on pillars. Each is flown in the reference runner, two at a time, with the sampled loop the agent
+processes fly (neighbour accelerations a tick old, Remark 2: ``delayed``), which also keeps the suite short."""
 
 from __future__ import annotations
 
@@ -76,7 +77,7 @@ route leads to each gap still unseen between their hits, and each gap is closed 
 
 
 def _fly(ref: str, obstacles: list[Obstacle] | None, overrides: list[str]) -> dict[str, Any]:
-    s = load(ref, overrides)
+    s = load(ref, ["controller.acceleration_feedback=delayed", *overrides])
     if obstacles is not None:
         s = s.replace(obstacles=tuple(obstacles))
         validate(s)
