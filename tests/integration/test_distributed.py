@@ -4,6 +4,7 @@ reference runner, and that every process heard exactly what the graph allows."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -28,8 +29,9 @@ SENSING = ["positioning.preset=lighthouse", "positioning.delay=0.03", "positioni
 bias, dropped samples, the acceleration's bandwidth. The agents never hear the truth. The planner runs
 its route layer (docs/planner.md §7), so its evidence grid and searches are checked tick for tick too,
 and every agent its avoidance filter on what its body's relative sensor reports (docs/theory.md §8):
-without the filter two agents of this run come within 0.16 m of each other, so the filter acts."""
-EXTRA = ["planner.mode=route", "safety.avoidance=true"]
+without the filter two agents of this run come within 0.16 m of each other, so the filter acts. The
+leaders' wall barriers are set at 0.2 m, inside the route's 0.15 m clearance, so that they act too."""
+EXTRA = ["planner.mode=route", "safety.avoidance=true", "safety.avoid_wall=0.2"]
 
 
 @pytest.fixture(scope="module")
@@ -77,6 +79,9 @@ def test_distributed_experiment1_equals_the_reference_tick_for_tick(experiment1_
     }
     print(f"experiment1: ticks the avoidance filter changed u_i, per agent: {avoided}")
     assert sum(avoided.values()) >= 100, avoided
+    # and the wall barriers acted: with them where the route keeps clear of every wall, the run differs
+    clear = s.replace(safety=dataclasses.replace(s.safety, avoid_wall=0.08))
+    assert np.abs(ReferenceRunner(clear, wire=True).run().p - distributed.p).max() > 1e-3
 
 
 def _expected_heard(s, keys: Keys) -> dict[str, set[str]]:
