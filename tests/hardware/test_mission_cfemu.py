@@ -77,11 +77,11 @@ def test_experiment1_with_emulated_crazyflies_completes_the_mission(tmp_path):
         heard = {k.split("/")[-2] for k in links[bridge]["heard"] if "/body/" in k}
         assert heard == {a.name for a in s.agents} - set(groups[bridge]), (bridge, heard)
     avoided = sum(
-        r.get("mode") == "avoid"
+        bool(r.get("avoided"))
         for a in s.agents
         for r in read_records(folder / "records" / f"agent-{a.name}.msgpack")
     )
-    assert avoided > 20, avoided
+    assert avoided > 100, avoided
     # one tick clock: both bridges published tick k at the same instant (start agreed, hwbridge.process)
     ticks = [
         {r["k"]: r["wall"] for r in read_records(folder / "records" / f"{b}.msgpack") if "k" in r}

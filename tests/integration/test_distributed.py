@@ -73,7 +73,7 @@ def test_distributed_experiment1_equals_the_reference_tick_for_tick(experiment1_
     # the filter really acted, in the agent processes, on their relative sensors
     avoided = {
         a.name: sum(
-            r.get("mode") == "avoid" for r in read_records(folder / "records" / f"agent-{a.name}.msgpack")
+            bool(r.get("avoided")) for r in read_records(folder / "records" / f"agent-{a.name}.msgpack")
         )
         for a in s.agents
     }
