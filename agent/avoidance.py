@@ -268,14 +268,10 @@ def swarm(
     for i in range(len(p)):
         mine = walls[i] if i < len(walls) else None
         n_w, b_w = mine.constraints(p[i], v[i], av, fastest, dt) if mine is not None else _NONE
-        if pairs is None or not near[i].any():
-            if not len(b_w):
-                continue
-            n_i, b_i = n_w, b_w
-        else:
-            n_i = np.concatenate([pairs[0][i, near[i]], n_w])
-            b_i = np.concatenate([pairs[1][i, near[i]], b_w])
-        out[i], acted[i] = filtered(out[i], v[i], n_i, b_i, dt, u_max, v_max)
+        n_p, b_p = (pairs[0][i, near[i]], pairs[1][i, near[i]]) if pairs is not None else _NONE
+        if len(b_p) or len(b_w):
+            n_i, b_i = np.concatenate([n_p, n_w]), np.concatenate([b_p, b_w])
+            out[i], acted[i] = filtered(out[i], v[i], n_i, b_i, dt, u_max, v_max)
     return out, acted
 
 

@@ -36,7 +36,6 @@ import numpy as np
 
 from fcswarm.config.hardware import budget_warnings
 from fcswarm.errors import FcswarmError
-from fcswarm.graph import proximity
 from fcswarm.protocol.keys import WORLD_SYSID, worlds
 from fcswarm.protocol.limits import accepted
 from fcswarm.runtime import relative
@@ -156,8 +155,8 @@ class Flight:
         self.first_deadline = start + FIRST_COMMAND_TIMEOUT
         self.last_tick = time.monotonic()
         # the relative sensor: this bridge's vehicles and, from their body keys, the other bridges'
-        self.sensing = proximity.sensing_range(self.s) if self.s.safety.avoidance else None
-        self.theirs = [a.name for a in self.s.agents if a.name not in bridge.vehicles] if self.sensing else []
+        self.nearby = relative.Sensor(node) if self.s.safety.avoidance else None
+        self.theirs = [a.name for a in self.s.agents if a.name not in bridge.vehicles] if self.nearby else []
         for n in self.theirs:
             node.subscribe(self.keys.body_state(n), "body_state", sender=WORLD_SYSID)
         self.seen: dict[str, tuple[float, np.ndarray, np.ndarray]] = {}
@@ -248,8 +247,8 @@ class Flight:
                 flown = hw.acceleration == "reference" and vehicles[n].phase == "formation"
                 a = self.u[n] if flown else smp.a  # off formation the HL commander flies
                 node.publish(key, node.encoder.state(key, t, smp.p, smp.v, a))
-        if self.sensing is not None:
-            self._publish_nearby(t, k, samples)
+        if self.nearby is not None:
+            self._publish_nearby(self.nearby, t, k, samples)
         if s.goal is not None and k % self.sensor_every == 0:
             for n in self.leaders:
                 smp = samples[n]
@@ -264,15 +263,15 @@ class Flight:
             for v in vehicles.values():
                 _publish_health(node, v, published)
 
-    def _publish_nearby(self, t: float, k: int, samples: dict[str, Any]) -> None:
+    def _publish_nearby(self, nearby: relative.Sensor, t: float, k: int, samples: dict[str, Any]) -> None:
         """Each flying vehicle's relative sensor: every vehicle within range, this bridge's at their
         estimates of this tick, the other bridges' at their newest body state, carried to this tick at
         its velocity (forward, or back when this bridge runs late). A lost vehicle, this bridge's or
         another's, stays at its last estimate carried forward for ``links.stale_after``, then is left out."""
         node, s, vehicles = self.node, self.s, self.bridge.vehicles
-        for n in self.names:
-            if vehicles[n].phase != "lost":
-                self.seen[n] = (t, samples[n].p, samples[n].v)
+        flying = {n for n in self.names if vehicles[n].phase != "lost"}
+        for n in flying:
+            self.seen[n] = (t, samples[n].p, samples[n].v)
         with node.mail.cond:
             for n in self.theirs:
                 st = node.mail.latest.get(self.keys.body_state(n))
@@ -286,9 +285,7 @@ class Flight:
         names = [a.name for a in s.agents if a.name in estimates]
         p = np.array([estimates[n][0] for n in names], float).reshape(-1, 3)
         v = np.array([estimates[n][1] for n in names], float).reshape(-1, 3)
-        assert self.sensing is not None
-        flying = {n for n in self.names if vehicles[n].phase != "lost"}
-        relative.publish(node, t, k, names, p, v, self.sensing, flying)
+        nearby.publish(t, k, names, p, v, flying)
 
     def _stopped(self, t: float) -> int | None:
         """An emergency stop (a valid frame on the estop key; the node also sets its stop flag) stops

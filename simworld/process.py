@@ -22,7 +22,6 @@ import time
 
 import numpy as np
 
-from fcswarm.graph import proximity
 from fcswarm.protocol.limits import accepted
 from fcswarm.runtime import relative
 from fcswarm.runtime.node import Node
@@ -44,7 +43,7 @@ def run(node: Node) -> int:
     names = [a.name for a in s.agents]
     leader_idx = [k for k, a in enumerate(s.agents) if a.role == "leader"]
     ranger = MultiRanger(s.sensors, World.from_obstacles(s.obstacles), dt) if s.goal is not None else None
-    sensing = proximity.sensing_range(s) if s.safety.avoidance else None
+    nearby = relative.Sensor(node) if s.safety.avoidance else None
     cmd_keys = [keys.agent_command(n) for n in names]
     for agent, key in zip(s.agents, cmd_keys, strict=True):
         node.subscribe(key, "agent_command", sender=agent.id)
@@ -69,8 +68,8 @@ def run(node: Node) -> int:
         for i, name in enumerate(names):
             key = keys.body_state(name)
             node.publish(key, node.encoder.state(key, t, *(x[i] for x in measured)))
-        if sensing is not None:
-            relative.publish(node, t, k, names, measured[0], measured[1], sensing, names)
+        if nearby is not None:
+            nearby.publish(t, k, names, measured[0], measured[1], names)
         if ranger is not None and ranger.due(k):
             readings = ranger.read(p[leader_idx])
             for i, ranges in zip(leader_idx, readings, strict=True):

@@ -151,7 +151,7 @@ class ReferenceRunner:
         for i, ranges in zip(idx, readings, strict=True):
             walls = self.walls[i]
             if walls is not None:
-                walls.see(p_meas[i], {b: None if r is None else self.q_range(r) for b, r in ranges.items()})
+                walls.see(p_meas[i], {b: self.q_range(r) for b, r in ranges.items()})
         return [
             LeaderReport(
                 name,

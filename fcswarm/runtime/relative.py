@@ -12,22 +12,25 @@ from fcswarm.protocol.wire import quantise
 from fcswarm.runtime.node import Node
 
 
-def publish(
-    node: Node,
-    t: float,
-    k: int,
-    names: Sequence[str],
-    p: np.ndarray,
-    v: np.ndarray,
-    radius: float,
-    served: Collection[str],
-) -> None:
-    """For each agent of ``served``, the agents of ``names`` (at estimates ``p``, ``v`` (N, 3)) within
-    ``radius`` of it, as the agents hear them (rounded to float32), in the order of ``names``."""
-    p, v = quantise(p), quantise(v)
-    ids = np.array([node.scenario.agent(n).id for n in names])
-    for name, near in zip(names, proximity.within(p, radius), strict=True):
-        if name in served:
-            key = node.keys.body_nearby(name)
-            for frame in node.encoder.nearby(key, t, k, ids[near], p[near], v[near]):
-                node.publish(key, frame)
+class Sensor:
+    """A body server's relative sensor: its range and the agents' system ids, taken from the scenario
+    once, not on every tick."""
+
+    def __init__(self, node: Node) -> None:
+        self.node = node
+        self.range = proximity.sensing_range(node.scenario)
+        self.ids = {a.name: a.id for a in node.scenario.agents}
+
+    def publish(
+        self, t: float, k: int, names: Sequence[str], p: np.ndarray, v: np.ndarray, served: Collection[str]
+    ) -> None:
+        """For each agent of ``served``, the agents of ``names`` (at estimates ``p``, ``v`` (N, 3)) within
+        range of it, as the agents hear them (rounded to float32), in the order of ``names``."""
+        node = self.node
+        p, v = quantise(p), quantise(v)
+        ids = np.array([self.ids[n] for n in names])
+        for name, near in zip(names, proximity.within(p, self.range), strict=True):
+            if name in served:
+                key = node.keys.body_nearby(name)
+                for frame in node.encoder.nearby(key, t, k, ids[near], p[near], v[near]):
+                    node.publish(key, frame)
