@@ -38,7 +38,8 @@ def position_velocity(values: Mapping[str, float]) -> tuple[np.ndarray, np.ndarr
 def acceleration(values: Mapping[str, float]) -> np.ndarray:
     """stateEstimate.{ax,ay,az} arrive in g, world frame, with gravity already removed from az by the
     firmware (az ≈ 0 at hover): multiply by g to get m/s²."""
-    return np.array([float(values[n]) for n in ACC_VARIABLES]) * GRAVITY
+    a: np.ndarray = np.array([float(values[n]) for n in ACC_VARIABLES]) * GRAVITY
+    return a
 
 
 def range_metres(mm: float, max_range: float) -> float | None:

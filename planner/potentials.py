@@ -29,7 +29,8 @@ def attractive_gradient(p: np.ndarray, goal: np.ndarray, k_a: float, d_goal: flo
     diff: np.ndarray = np.asarray(p, float) - goal
     d = float(np.linalg.norm(diff))
     scale = k_a if d <= d_goal else d_goal * k_a / d
-    return scale * diff
+    gradient: np.ndarray = scale * diff
+    return gradient
 
 
 def repulsive_potential(p: np.ndarray, points: np.ndarray, k_b: float, Q: float) -> float:

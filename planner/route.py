@@ -61,7 +61,8 @@ class EvidenceGrid:
 
     def centre(self, i: np.ndarray, j: np.ndarray) -> np.ndarray:
         """Cell centres (n, 2) [m]."""
-        return self.lo + (np.stack([i, j], axis=-1) + 0.5) * self.cell
+        centres: np.ndarray = self.lo + (np.stack([i, j], axis=-1) + 0.5) * self.cell
+        return centres
 
     def add_beams(
         self, origins: np.ndarray, directions: np.ndarray, lengths: np.ndarray, hit: np.ndarray

@@ -27,9 +27,10 @@ def fibonacci_sphere(n: int, radius: float) -> np.ndarray:
     k = np.arange(n) + 0.5
     polar = np.arccos(1 - 2 * k / n)
     azimuth = np.pi * (1 + 5**0.5) * k
-    return radius * np.column_stack(
+    points: np.ndarray = radius * np.column_stack(
         [np.cos(azimuth) * np.sin(polar), np.sin(azimuth) * np.sin(polar), np.cos(polar)]
     )
+    return points
 
 
 def sphere_swarm(
