@@ -14,6 +14,7 @@ RUN pip wheel --no-cache-dir --no-deps -w /wheels .
 
 FROM python:3.11-slim
 COPY --from=build /wheels /wheels
-RUN pip install --no-cache-dir /wheels/fcswarm-*.whl && rm -rf /wheels
+# with the hw extra (cflib, pure Python): the bridges of a 'compose --bodies cfemu' run fly through it
+RUN pip install --no-cache-dir "$(ls /wheels/fcswarm-*.whl)[hw]" && rm -rf /wheels
 WORKDIR /run
 ENTRYPOINT []

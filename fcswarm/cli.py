@@ -501,7 +501,21 @@ def _add_launch(sub: _Subparsers, name: str) -> None:
     _scenario_args(p)
     p.add_argument("--law", choices=LAWS, help="shorthand for --set controller.law=LAW")
     p.add_argument(
-        "--profile", choices=("mesh", "router"), default="mesh", help="Zenoh topology (default mesh)"
+        "--profile",
+        choices=("mesh", "router"),
+        help="Zenoh topology (default mesh; router with --join)",
+    )
+    p.add_argument(
+        "--join",
+        metavar="ENDPOINT",
+        help="router profile on a router that is already running (fcswarm router, zenohd), e.g. "
+        "tcp/127.0.0.1:7447, instead of starting one; under its ACL give --swarm and --secrets as it has "
+        "them",
+    )
+    p.add_argument(
+        "--swarm",
+        metavar="NAME",
+        help="the swarm's name, the prefix of every key (default: the scenario's name and a random suffix)",
     )
     p.add_argument(
         "--clock",
@@ -559,7 +573,9 @@ def _launch(args: argparse.Namespace) -> int:
         clock=args.clock or ("lockstep" if args.bodies == "sim" else "wall"),
         bodies=args.bodies,
         cfemu_port=args.cfemu_port,
-        profile=args.profile,
+        profile=args.profile or ("router" if args.join else "mesh"),
+        join=args.join,
+        swarm=args.swarm,
         sign=args.sign,
         key_file=args.key_file,
         faults=args.faults,
@@ -590,7 +606,14 @@ def _add_compose(sub: _Subparsers, name: str) -> None:
     _no_acl_option(p)
     _tls_option(p, "between the services and the router")
     p.add_argument(
-        "--clock", choices=("lockstep", "wall"), default="lockstep", help="the run's clock (default lockstep)"
+        "--clock", choices=("lockstep", "wall"), help="the run's clock (default lockstep; wall with cfemu)"
+    )
+    p.add_argument(
+        "--bodies",
+        choices=("sim", "cfemu"),
+        default="sim",
+        help="who flies: simworld (default), or emulated Crazyflies in a 'cfemu' service flown by the "
+        "hardware bridges over cflib's udp:// link (wall clock)",
     )
     p.add_argument(
         "--publish",
@@ -609,7 +632,14 @@ def _compose(args: argparse.Namespace) -> int:
         raise FcswarmError("--tls needs access control (drop --no-acl)")
     publish = parse_publish(args.publish)
     folder = compose(
-        _load(args), args.out, Path.cwd(), access=args.access, tls=args.tls, clock=args.clock, publish=publish
+        _load(args),
+        args.out,
+        Path.cwd(),
+        access=args.access,
+        tls=args.tls,
+        clock=args.clock,
+        publish=publish,
+        bodies=args.bodies,
     )
     compose_file = folder / "docker-compose.yml"
     print(f"wrote {compose_file}; run 'docker compose up' there, then 'fcswarm collect {folder}'")
@@ -1156,6 +1186,11 @@ def _add_cfemu(sub: _Subparsers, name: str) -> None:
     p.add_argument(
         "--base-port", type=int, default=19850, help="UDP port of the first vehicle (default 19850)"
     )
+    p.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address the vehicles listen on (default 127.0.0.1; 0.0.0.0 in a container of a compose run)",
+    )
     p.add_argument("--latency", type=float, default=0.0, metavar="MS", help="added one-way latency [ms]")
     p.add_argument(
         "--loss", type=float, default=0.0, metavar="FRAC", help="fraction of streaming packets lost"
@@ -1177,10 +1212,10 @@ def _cfemu(args: argparse.Namespace) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    emu = Emulator(s, args.base_port, args.latency / 1000.0, args.loss, args.seed)
+    emu = Emulator(s, args.base_port, args.latency / 1000.0, args.loss, args.seed, host=args.host)
     try:
         ports = emu.ports
-        print(f"cfemu: {len(ports)} Crazyflies on udp://127.0.0.1:{ports[0]}..{ports[-1]}", flush=True)
+        print(f"cfemu: {len(ports)} Crazyflies on udp://{args.host}:{ports[0]}..{ports[-1]}", flush=True)
         emu.run(stop)
     finally:
         emu.close()

@@ -1,4 +1,5 @@
-"""``fcswarm compose``: a docker-compose file for a router-profile run (lockstep, or the wall clock).
+"""``fcswarm compose``: a docker-compose file for a router-profile run (lockstep, or the wall clock; with
+``bodies="cfemu"`` emulated Crazyflies in a ``cfemu`` service and the hardware bridges flying them).
 
 One service per process: the Zenoh router (the eclipse/zenoh image, pinned to the Zenoh release fcswarm is
 built against), the world, the planner and one per agent, all from the one image ``deploy/Dockerfile``
@@ -29,8 +30,10 @@ from typing import Any
 from fcswarm.config.scenario import Scenario, to_toml
 from fcswarm.errors import FcswarmError
 from fcswarm.graph.topology import analyse
+from fcswarm.launcher.hwlaunch import CFEMU, DEFAULT_BASE_PORT, cfemu_command, emulated, flown
+from fcswarm.launcher.launch import check_distributable
 from fcswarm.launcher.mesh import ROUTER, command, make_plan, write_plan
-from fcswarm.protocol.keys import PLANNER, swarm_name
+from fcswarm.protocol.keys import PLANNER, is_world, swarm_name
 from fcswarm.protocol.wire import load_key, new_key, write_key
 from fcswarm.results.runfolder import new_folder
 from fcswarm.security import acl, operator
@@ -59,21 +62,32 @@ def compose(
     repo: Path,
     access: bool = True,
     tls: bool = False,
-    clock: str = "lockstep",
+    clock: str | None = None,
     publish: tuple[str, int] = ("127.0.0.1", ROUTER_PORT),
+    bodies: str = "sim",
 ) -> Path:
     """Write docker-compose.yml, scenario.toml, plan.json and (with ``access``) router.json5 and the
     services' credentials into a new folder; returns the folder. The router's port is published on the
-    host at ``publish``, which plan.json names, so ``fcswarm status`` and ``estop`` reach the deployment."""
+    host at ``publish``, which plan.json names, so ``fcswarm status`` and ``estop`` reach the deployment.
+    ``clock``: default lockstep, the wall clock for ``bodies="cfemu"`` (emulated Crazyflies in a ``cfemu``
+    service, flown by the hardware bridges in the world's place)."""
+    if bodies not in ("sim", CFEMU):
+        raise FcswarmError(f"--bodies {bodies!r}: expected sim or cfemu")
+    clock = clock or ("lockstep" if bodies == "sim" else "wall")
     if clock not in ("lockstep", "wall"):
         raise FcswarmError(f"--clock {clock!r}: expected lockstep or wall")
+    if bodies == CFEMU and clock != "wall":
+        raise FcswarmError("--bodies cfemu: Crazyflies fly on the wall clock; use --clock wall")
     s = s.with_controller(acceleration_feedback="delayed")
+    if bodies == CFEMU:
+        s = emulated(flown(s), DEFAULT_BASE_PORT, CFEMU)  # the bridges reach udp://cfemu:19850+i
     analyse(s)
+    check_distributable(s)
     folder = new_folder(out, f"{s.name}-compose")
     swarm = swarm_name(s.name, "-compose")
     (folder / "scenario.toml").write_text(to_toml(s), encoding="utf-8")
     (folder / "logs").mkdir(exist_ok=True)
-    plan = make_plan(s, monitored=False, profile="router", tls=tls)
+    plan = make_plan(s, monitored=False, profile="router", tls=tls, bodies=bodies)
     plan = replace(
         plan, ports={**plan.ports, ROUTER: publish[1]}, hosts={**(plan.hosts or {}), ROUTER: publish[0]}
     )
@@ -112,6 +126,29 @@ def compose(
         else repo.resolve()
     )
     built = False
+
+    def image() -> dict[str, Any]:  # one image, built once (by the first service); the others never pull it
+        nonlocal built
+        first, built = not built, True
+        if first:
+            return {"image": IMAGE, "build": {"context": str(context), "dockerfile": "deploy/Dockerfile"}}
+        return {"image": IMAGE, "pull_policy": "never"}
+
+    run_volumes = [f"./:{RUN}", {"type": "tmpfs", "target": f"{RUN}/secrets"}]
+    if bodies == CFEMU:  # not a swarm process: it speaks UDP to the bridges, no Zenoh, no secrets
+        vehicle_ports = list(range(DEFAULT_BASE_PORT, DEFAULT_BASE_PORT + len(s.agents)))
+        ready = "import sys; from fcswarm.launcher.hwlaunch import wait_ready; "
+        ready += f"sys.exit(not wait_ready({vehicle_ports}, 2))"  # each vehicle answers a null packet
+        services[CFEMU] = {
+            **image(),
+            "init": True,
+            "command": [
+                "fcswarm",
+                *cfemu_command(Path(RUN) / "scenario.toml", DEFAULT_BASE_PORT, "0.0.0.0")[3:],
+            ],
+            "volumes": run_volumes,
+            "healthcheck": {"test": ["CMD", "python", "-c", ready], "interval": "2s", "retries": 15},
+        }
     for name in plan.processes:
         if name == ROUTER:
             continue
@@ -126,24 +163,22 @@ def compose(
             secrets=secrets,
             operator_key=Path(RUN) / "secrets" / operator.PUBLIC,
             scenario_signer=Path(RUN) / "secrets" / operator.PRIVATE if name == PLANNER else None,
+            bodies=bodies,
         )
         cmd = ["fcswarm", *cmd[3:]] if cmd[:3] == [sys.executable, "-m", "fcswarm"] else cmd
-        # one image, built once (by the first service); the others use it and never pull it
-        image: dict[str, Any] = (
-            {"build": {"context": str(context), "dockerfile": "deploy/Dockerfile"}}
-            if not built
-            else {"pull_policy": "never"}
-        )
-        built = True
+        bridge = bodies == CFEMU and is_world(name)  # starts once the emulated Crazyflies answer
         services[name] = {
-            "image": IMAGE,
-            **image,
+            **image(),
             "init": True,  # a PID 1 that forwards SIGTERM and reaps: 'docker compose stop' is a clean stop
             "command": [_router_endpoint(tls) if part == local_router else part for part in cmd],
             # the run folder, with an empty secrets/ over it: a service sees only its own files
-            "volumes": [f"./:{RUN}", {"type": "tmpfs", "target": f"{RUN}/secrets"}],
+            "volumes": run_volumes,
             "secrets": _secrets(name, tls if access else None),
-            "depends_on": [ROUTER],
+            "depends_on": (
+                {ROUTER: {"condition": "service_started"}, CFEMU: {"condition": "service_healthy"}}
+                if bridge
+                else [ROUTER]
+            ),
         }
     files = sorted({entry["source"] for svc in services.values() for entry in svc.get("secrets", [])})
     doc = {

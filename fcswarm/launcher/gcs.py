@@ -3,8 +3,10 @@
 A session on the swarm (the operator's, like ``fcswarm status``) hears every agent's shared state and
 forwards it over UDP with MAVLink's common dialect: each agent a vehicle with its own system id (the
 scenario's ``id``) and component MAV_COMP_ID_AUTOPILOT1, sending HEARTBEAT (1 Hz), LOCAL_POSITION_NED and
-GLOBAL_POSITION_INT (``rate`` Hz), GPS_GLOBAL_ORIGIN and HOME_POSITION (every 5 s). The planner and the
-world are no vehicles and send nothing. Positions become latitude and longitude with the flat-earth
+GLOBAL_POSITION_INT (``rate`` Hz), GPS_GLOBAL_ORIGIN and HOME_POSITION (every 5 s). On Crazyflies (a
+bridge's ``body/<name>/health``) also SYS_STATUS and BATTERY_STATUS with the battery voltage (1 Hz), the
+link's loss as MAV_STATE_CRITICAL, and each change of the vehicle's phase as a STATUSTEXT. The planner and
+the world are no vehicles and send nothing. Positions become latitude and longitude with the flat-earth
 approximation about ``origin`` (good to millimetres over a lab, to 0.1 % over kilometres).
 
 From the ground station it takes COMMAND_LONG NAV_LAND and DO_FLIGHTTERMINATION, addressed to any agent
@@ -42,6 +44,8 @@ DEFAULT_ORIGIN = (47.397742, 8.545594, 488.0)
 default home of PX4's simulator, a place every ground station's map has tiles for."""
 HEARTBEAT_PERIOD = 1.0
 ORIGIN_PERIOD = 5.0
+UINT16_MAX, INT16_MAX = 65535, 32767
+"""MAVLink's "unknown" for a voltage and a temperature."""
 COMMANDS = ("MAV_CMD_NAV_LAND", "MAV_CMD_DO_FLIGHTTERMINATION")
 """What a ground station may ask; either stops the whole swarm (the formation has no single-vehicle land)."""
 
@@ -167,14 +171,40 @@ class Forwarder:
         except OSError:
             pass  # nobody listening (ICMP unreachable) or a full buffer: the next period sends again
 
-    def heartbeat(self, name: str, flying: bool) -> None:
+    def heartbeat(self, name: str, flying: bool, body: dict[str, Any] | None = None) -> None:
+        """``body``: the vehicle's newest health record from its bridge, if any; a lost radio link is
+        MAV_STATE_CRITICAL, a vehicle landed or stopped is not armed."""
         c = self.mav
+        down = body is not None and body.get("phase") in ("landed", "stopped")
+        flying = flying and not down
         mode = c.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (c.MAV_MODE_FLAG_SAFETY_ARMED if flying else 0)
         state = c.MAV_STATE_ACTIVE if flying else c.MAV_STATE_STANDBY
+        if body is not None and body.get("lost"):
+            state = c.MAV_STATE_CRITICAL
         self._send(
             name,
             c.MAVLink_heartbeat_message(c.MAV_TYPE_QUADROTOR, c.MAV_AUTOPILOT_GENERIC, mode, 0, state, 3),
         )
+
+    def battery(self, name: str, body: dict[str, Any]) -> None:
+        """SYS_STATUS and BATTERY_STATUS of the voltage a bridge reads from the Crazyflie (``pm.vbat``);
+        current and charge are not measured (-1), as MAVLink's common dialect says to send them."""
+        c = self.mav
+        vbat = body.get("vbat")
+        mv = round(1e3 * vbat) if isinstance(vbat, (int, float)) and 0 < vbat < 60 else UINT16_MAX
+        self._send(name, c.MAVLink_sys_status_message(0, 0, 0, 0, mv, -1, -1, 0, 0, 0, 0, 0, 0))
+        cells = [mv] + [UINT16_MAX] * 9  # a Crazyflie flies on one cell
+        self._send(
+            name,
+            c.MAVLink_battery_status_message(
+                0, c.MAV_BATTERY_FUNCTION_ALL, c.MAV_BATTERY_TYPE_LIPO, INT16_MAX, cells, -1, -1, -1, -1
+            ),
+        )
+
+    def statustext(self, name: str, text: str, critical: bool = False) -> None:
+        c = self.mav
+        severity = c.MAV_SEVERITY_CRITICAL if critical else c.MAV_SEVERITY_INFO
+        self._send(name, c.MAVLink_statustext_message(severity, text.encode("utf-8")[:50]))
 
     def origin_messages(self, name: str) -> None:
         c = self.mav
@@ -304,6 +334,12 @@ class _Stop:
         print(message, file=out, flush=True)
 
 
+def _phase_text(body: dict[str, Any]) -> str:
+    """What a bridge's health record says of its vehicle in a few words: its phase, or why its link went."""
+    lost = body.get("lost")
+    return f"radio link lost ({lost})" if lost else str(body.get("phase", "unknown"))
+
+
 def passphrase_file(folder: Path, secret: bytes) -> Path:
     """Write the ground station's passphrase beside the run's other secrets (mode 600) and return its path."""
     path = folder / "secrets" / "gcs.passphrase"
@@ -349,6 +385,8 @@ def gcs(
             heard = w.follow(
                 dict.fromkeys(keys.values(), "agent_state"), secret, {keys[n]: ids[n] for n in ids}
             )
+            health = w.follow_bodies()
+            phases: dict[str, str] = {}
             print(
                 f"forwarding {len(ids)} agents of swarm {w.plan['swarm']} to {endpoint[0]}:"
                 f"{endpoint[1][0]}:{endpoint[1][1]} (system ids {', '.join(map(str, ids.values()))})",
@@ -362,7 +400,13 @@ def gcs(
                 now = time.monotonic()
                 with w.cond:
                     states: dict[str, State] = {n: heard[k] for n, k in keys.items() if k in heard}
+                    bodies = {n: health[n] for n in ids if n in health}
                     alive = set(w.alive)
+                for name, body in bodies.items():  # the bridge's phase and link, as the ground station's log
+                    said = _phase_text(body)
+                    if said != phases.get(name, "disconnected"):
+                        fwd.statustext(name, f"{name}: {said}", critical=bool(body.get("lost")))
+                        phases[name] = said
                 seen_alive = seen_alive or bool(alive)
                 if seen_alive and not alive:
                     stop.finish(fwd, out)
@@ -372,7 +416,9 @@ def gcs(
                 positions = now >= next_position
                 for name in ids:
                     if beat:
-                        fwd.heartbeat(name, AGENT.format(name) in alive)
+                        fwd.heartbeat(name, AGENT.format(name) in alive, bodies.get(name))
+                        if name in bodies:
+                            fwd.battery(name, bodies[name])
                     if send_origin:
                         fwd.origin_messages(name)
                     if positions and name in states:

@@ -38,21 +38,32 @@ def prepare(
         return s, None
     if clock != "wall":
         raise FcswarmError(f"--bodies {bodies}: Crazyflies fly on the wall clock; use --clock wall")
-    s = with_avoidance(with_loop_gains(s))
+    s = flown(s)
     names = [a.name for a in s.agents]
     if bodies == "hardware":
         require_vehicles(s.hardware, names)
         return s, None
     port = free_udp_base(len(names), base_port)
+    return emulated(s, port), port
+
+
+def emulated(s: Scenario, port: int, host: str = "127.0.0.1") -> Scenario:
+    """The scenario with each agent's Crazyflie an emulated one on udp://``host``:``port`` + i (the agents'
+    order), keeping the scenario's decks and bridge groups."""
     hw = s.hardware or Hardware()
 
-    def emulated(i: int, name: str) -> Crazyflie:  # the scenario's decks and bridge groups, kept
+    def vehicle(i: int, name: str) -> Crazyflie:
         v = hw.vehicle(name)
-        uri = f"udp://127.0.0.1:{port + i}"
+        uri = f"udp://{host}:{port + i}"
         return Crazyflie(name, uri) if v is None else Crazyflie(name, uri, v.decks, bridge_of(v))
 
-    vehicles = tuple(emulated(i, n) for i, n in enumerate(names))
-    return s.replace(hardware=dataclasses.replace(hw, vehicles=vehicles)), port
+    vehicles = tuple(vehicle(i, a.name) for i, a in enumerate(s.agents))
+    return s.replace(hardware=dataclasses.replace(hw, vehicles=vehicles))
+
+
+def flown(s: Scenario) -> Scenario:
+    """The scenario as Crazyflies fly it: the bridge loop's gain ceilings and the avoidance filter."""
+    return with_avoidance(with_loop_gains(s))
 
 
 def with_avoidance(s: Scenario) -> Scenario:
@@ -101,8 +112,19 @@ def free_udp_base(n: int, start: int | None = None) -> int:
     raise FcswarmError(f"no {n} consecutive free UDP ports on 127.0.0.1")
 
 
-def cfemu_command(scenario_path: Path, base_port: int) -> list[str]:
-    return [sys.executable, "-m", "fcswarm", "cfemu", str(scenario_path), "--base-port", str(base_port)]
+def cfemu_command(scenario_path: Path, base_port: int, host: str | None = None) -> list[str]:
+    """``fcswarm cfemu``'s command line (``host``: the address it binds, default 127.0.0.1)."""
+    where = ["--host", host] if host else []
+    return [
+        sys.executable,
+        "-m",
+        "fcswarm",
+        "cfemu",
+        str(scenario_path),
+        "--base-port",
+        str(base_port),
+        *where,
+    ]
 
 
 def wait_ready(ports: list[int], timeout: float) -> bool:

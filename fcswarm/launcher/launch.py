@@ -32,7 +32,7 @@ from fcswarm.graph.topology import Topology, analyse
 from fcswarm.launcher import hwlaunch
 from fcswarm.launcher.mesh import LAUNCHER, ROUTER, command, make_plan, write_plan
 from fcswarm.launcher.netns import Namespaces, available
-from fcswarm.protocol.keys import AGENT, PLANNER, WORLD, Keys, swarm_name, worlds
+from fcswarm.protocol.keys import AGENT, PLANNER, WORLD, Keys, swarm_name, valid_swarm_name, worlds
 from fcswarm.protocol.wire import ESTOP_REASONS, Decoder, load_key, new_key, swarm_tag, write_key
 from fcswarm.results import metrics
 from fcswarm.results.progress import Progress
@@ -58,7 +58,9 @@ class LaunchOptions:
     every ``bodies.dt`` of real time; needed by ``faults`` and by the ``cfemu`` and ``hardware`` bodies).
 
     ``profile``: the Zenoh topology, ``mesh`` (no router; each process linked only along the graph) or
-    ``router`` (every process a client of one router, started by the launcher).
+    ``router`` (every process a client of one router, started by the launcher). ``join``: the endpoint of a
+    router already running (``fcswarm router``, zenohd) that the run uses instead of starting one; under
+    its ACL the run takes the router's ``swarm`` name and ``secrets_dir`` (``fcswarm keys --scenario``).
 
     ``sign``: MAVLink 2 signing with a swarm key (``None``, the default: on for the router profile, off
     for mesh). The key comes from ``key_file``, else the ``swarm.key`` of ``secrets_dir``, else
@@ -91,6 +93,9 @@ class LaunchOptions:
     cfemu_port: int | None = None
     plots: bool = True
     """Draw the run's figures when it ends (``--no-plots``: data, metrics and logs only, seconds sooner)."""
+    join: str | None = None
+    swarm: str | None = None
+    """The swarm's name, the prefix of every key (default: the scenario's name and a random suffix)."""
 
 
 def launch(s: Scenario, out: str | None, options: LaunchOptions | None = None) -> tuple[int, Path]:
@@ -114,9 +119,9 @@ def launch(s: Scenario, out: str | None, options: LaunchOptions | None = None) -
         shutil.copyfile(faults, fault_path)
     scenario_path = folder / "scenario.toml"
     scenario_path.write_text(to_toml(s), encoding="utf-8")
-    swarm = swarm_name(s.name, f"-{os.getpid()}-{secrets.token_hex(3)}")
+    swarm = o.swarm or swarm_name(s.name, f"-{os.getpid()}-{secrets.token_hex(3)}")
     keys = Keys(swarm)
-    plan = make_plan(s, profile=profile, tls=tls, bodies=bodies)
+    plan = dataclasses.replace(make_plan(s, profile=profile, tls=tls, bodies=bodies), joined=o.join)
     spaces = Namespaces(plan.processes, LAUNCHER) if netns else None
     if spaces is not None:
         plan = dataclasses.replace(plan, hosts=spaces.hosts)
@@ -218,7 +223,7 @@ def launch(s: Scenario, out: str | None, options: LaunchOptions | None = None) -
                 raise FcswarmError(
                     f"cfemu did not answer within {hwlaunch.READY_TIMEOUT:g} s; see logs/cfemu.log"
                 )
-        if profile == "router":
+        if profile == "router" and o.join is None:
             spawn(ROUTER)
         session = bus.open_session(conf)
     except BaseException:
@@ -230,10 +235,11 @@ def launch(s: Scenario, out: str | None, options: LaunchOptions | None = None) -
             session.declare_subscriber(keys.tick, on_tick)
             session.declare_subscriber(keys.estop, on_estop)
             serve(session, keys, operator.served(signer, swarm, s.name, to_toml(s)))  # for late joiners
+            others = {LAUNCHER, ROUTER} if o.join else {LAUNCHER}  # a joined router: started by its owner
             for name in plan.processes:
-                if name not in (LAUNCHER, *children):
+                if name not in (*others, *children):
                     spawn(name)
-            expected = {p for p in plan.processes if p != LAUNCHER}
+            expected = set(plan.processes) - others
             deadline = time.monotonic() + START_TIMEOUT
             with cond:
                 while not expected <= alive:
@@ -310,6 +316,10 @@ def _prepare(
     analyse(s)
     if o.tls and not (o.profile == "router" and o.access):
         raise FcswarmError("--tls needs the router profile with access control")
+    if o.swarm is not None and not valid_swarm_name(o.swarm):
+        raise FcswarmError(f"--swarm {o.swarm!r}: use 1-64 letters, digits, '-' or '_'")
+    if o.join is not None:
+        _check_join(o)
     s = s.with_controller(acceleration_feedback="delayed")  # what separate processes can do (Remark 2)
     s, emulator_port = hwlaunch.prepare(s, o.bodies, o.clock, o.cfemu_port)
     check_distributable(s)  # the run's scenario: on vehicles, with the avoidance filter on
@@ -330,6 +340,23 @@ def _prepare(
     if o.netns and (why := available()) is not None:
         raise FcswarmError(f"--netns: {why}")
     return s, emulator_port, fault_list, served, cuts
+
+
+def _check_join(o: LaunchOptions) -> None:
+    """A run that joins a running router: the router profile, an endpoint of the run's link protocol, and
+    under access control the swarm name and credentials the router was started with."""
+    assert o.join is not None
+    if o.profile != "router":
+        raise FcswarmError("--join needs the router profile (--profile router)")
+    if not bus.ENDPOINT.fullmatch(o.join):
+        raise FcswarmError(f"--join {o.join!r}: expected PROTOCOL/ADDRESS, e.g. tcp/127.0.0.1:7447")
+    if o.tls != o.join.startswith("tls/"):
+        raise FcswarmError(f"--join {o.join!r}: --tls links need a tls/ endpoint, and a tls/ endpoint --tls")
+    if o.access and not (o.secrets_dir and o.swarm):
+        raise FcswarmError(
+            "--join with access control: give --swarm and --secrets DIR as the router has them "
+            "('fcswarm router --scenario --swarm --secrets'), or --no-acl for an open router"
+        )
 
 
 def _swarm_key(folder: Path, o: LaunchOptions) -> tuple[bytes | None, Path | None]:

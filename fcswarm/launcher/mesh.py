@@ -40,6 +40,9 @@ class Plan:
     """Each process's address (default 127.0.0.1; ``fcswarm launch --netns`` gives each its own)."""
     worlds: dict[str, tuple[str, ...]] | None = None
     """The processes that serve the bodies, each with its agents (:func:`worlds`; ``None``: one world)."""
+    joined: str | None = None
+    """Router profile: the endpoint of a router that is already running, which this run joins (``fcswarm
+    launch --join``); ``None``: the launcher starts its own."""
 
     def peers(self, name: str) -> list[str]:
         """The processes ``name`` exchanges data with (sorted by rank)."""
@@ -59,6 +62,8 @@ class Plan:
         return [p for p in self.peers(name) if self.processes.index(p) > rank]
 
     def endpoint(self, name: str) -> str:
+        if name == ROUTER and self.joined is not None:
+            return self.joined
         return bus.endpoint(self.ports[name], (self.hosts or {}).get(name, "127.0.0.1"), self.scheme)
 
 

@@ -83,6 +83,24 @@ class Watch:
             self.tables[name] = table
             self.cond.notify_all()
 
+    def follow_bodies(self) -> dict[str, dict[str, Any]]:
+        """Subscribe to every body's health record (``body/<name>/health``: a bridge's radio link, phase
+        and battery, once a second) and keep the newest of each agent in the dict returned (read it under
+        :attr:`cond`). The simulated world publishes none."""
+        newest: dict[str, dict[str, Any]] = {}
+
+        def take(sample: zenoh.Sample) -> None:
+            try:
+                record = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
+            except (ValueError, TypeError, msgpack.UnpackException):
+                return  # not msgpack
+            if isinstance(record, dict) and isinstance(record.get("agent"), str):
+                with self.cond:
+                    newest[record["agent"]] = record
+
+        self.session.declare_subscriber(self.keys.body_health("*"), take)
+        return newest
+
     def wait(self, ready: Callable[[], bool], timeout: float) -> bool:
         with self.cond:
             return self.cond.wait_for(ready, timeout)

@@ -21,6 +21,7 @@ process            may publish (put)                       may subscribe to
 ``launcher``       ``estop`` (the operator)                 ``world/tick``, ``estop``, every heartbeat,
                                                             agent health table (``fcswarm status``),
                                                             agent state (``fcswarm gcs``, ``view``),
+                                                            body health (``gcs``: battery, link),
                                                             ``planner/{reference,scale}`` (``view``)
 =================  =========================================================================================
 
@@ -163,6 +164,7 @@ def grants(s: Scenario, swarm: str, monitored: bool = True) -> dict[str, Grant]:
                 k.heartbeat("*"),
                 k.agent_health("*"),
                 k.agent_state("*"),
+                k.body_health("*"),  # 'fcswarm gcs': a bridge's battery and link
                 k.reference,  # 'fcswarm view': V and the planner's mode
                 k.scale,
             ),

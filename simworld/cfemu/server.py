@@ -1,5 +1,5 @@
-"""The emulator's socket loop: one UDP socket per vehicle on 127.0.0.1 (base port + i), the flight clock
-at the scenario's dt, the leaders' multi-rangers from simworld, and optional latency and loss.
+"""The emulator's socket loop: one UDP socket per vehicle on 127.0.0.1 (base port + i; ``--host``), the
+flight clock at the scenario's dt, the leaders' multi-rangers from simworld, and optional latency and loss.
 
 Replies go to the address the request came from; log data goes to the vehicle's client, the address
 of the last non-null packet (a scanner's lone 0xFF is answered but does not take the vehicle over).
@@ -66,12 +66,16 @@ class Emulator:
         loss: float = 0.0,
         seed: int = 0,
         clock: Callable[[], float] = time.monotonic,
+        host: str = "127.0.0.1",
     ) -> None:
+        """``host``: the address the vehicles' sockets bind (0.0.0.0 in a container, for the bridges'
+        containers to reach them)."""
         if not 0.0 <= loss < 1.0:
             raise FcswarmError(f"--loss: must be a fraction in [0, 1), got {loss}")
         if latency < 0:
             raise FcswarmError(f"--latency: must be >= 0 ms, got {latency * 1000:g}")
         self.scenario = s
+        self.host = host
         self.dt = s.bodies.dt
         self.names = tuple(a.name for a in s.agents)
         lag = s.bodies.acceleration_lag  # the inner loop of simworld's bodies (τ of eq. 1 + lag)
@@ -80,7 +84,7 @@ class Emulator:
                 (a.position[0], a.position[1], 0.0) if a.position else (0.0, 0.0, 0.0),
                 self.dt,
                 lag,
-                multiranger=a.role == "leader",
+                multiranger=_has_ranger(s, a.name, a.role == "leader"),
                 estimator=Estimator(s.positioning, [a.id], self.dt),
                 decks=_decks(s, a.name),
             )
@@ -106,13 +110,13 @@ class Emulator:
             for i in range(len(self.vehicles)):
                 sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
                 self.sockets.append(sock)
-                sock.bind(("127.0.0.1", 0 if base_port == 0 else base_port + i))
+                sock.bind((host, 0 if base_port == 0 else base_port + i))
                 sock.setblocking(False)
         except OSError as exc:
             self.close()
             port = base_port + len(self.sockets) - 1
             raise FcswarmError(
-                f"--base-port {base_port}: cannot bind udp 127.0.0.1:{port}: {exc.strerror}"
+                f"--base-port {base_port}: cannot bind udp {host}:{port}: {exc.strerror}"
             ) from None
 
     @property
@@ -121,7 +125,8 @@ class Emulator:
 
     @property
     def uris(self) -> list[str]:
-        return [f"udp://127.0.0.1:{p}" for p in self.ports]
+        host = "127.0.0.1" if self.host == "0.0.0.0" else self.host  # where a local client reaches it
+        return [f"udp://{host}:{p}" for p in self.ports]
 
     def vehicle(self, name: str) -> Firmware:
         return self.vehicles[self.names.index(name)]
@@ -254,6 +259,13 @@ def _decks(s: Scenario, name: str) -> tuple[str, ...]:
     """The decks the scenario lists for agent ``name``'s Crazyflie (none without a [hardware] entry)."""
     v = s.hardware.vehicle(name) if s.hardware is not None else None
     return v.decks if v is not None else ()
+
+
+def _has_ranger(s: Scenario, name: str, leader: bool) -> bool:
+    """Whether agent ``name``'s Crazyflie carries a multi-ranger: as its [hardware] entry lists, else
+    every leader (the planner's beams come from them)."""
+    v = s.hardware.vehicle(name) if s.hardware is not None else None
+    return "multiranger" in v.decks if v is not None else leader
 
 
 def _millimetres(readings: dict[str, float | None], height: float) -> dict[str, int]:

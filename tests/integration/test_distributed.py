@@ -234,6 +234,58 @@ def test_router_profile_gives_the_same_run_with_one_link_each(tmp_path):
     assert gap <= 1e-9
 
 
+def test_a_run_joins_a_router_that_is_already_running_under_its_acl(tmp_path):
+    """``fcswarm router`` started on its own with the scenario's ACL (as a lab runs one for a room), and
+    ``launch --join`` on it: the run logs in with the credentials the router was given, equals the
+    reference, and leaves the router to its owner."""
+    from fcswarm.runtime.bus import free_port
+
+    s = load("paper-sim", ["run.duration=1"])
+    secrets_dir, swarm = tmp_path / "keys", "lab-room-1"
+    env = {**os.environ, "PYTHONPATH": os.getcwd()}
+    fcswarm = [sys.executable, "-m", "fcswarm"]
+    subprocess.run(
+        [*fcswarm, "keys", "--out", str(secrets_dir), "--scenario", "paper-sim"], check=True, env=env
+    )
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = subprocess.Popen(
+        [
+            *fcswarm,
+            "router",
+            "-l",
+            endpoint,
+            "--scenario",
+            "paper-sim",
+            "--swarm",
+            swarm,
+            "--secrets",
+            str(secrets_dir),
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        assert router.stdout is not None and "listening" in router.stdout.readline()
+        options = LaunchOptions(join=endpoint, profile="router", swarm=swarm, secrets_dir=str(secrets_dir))
+        code, folder = launch(s, str(tmp_path / "run"), options)
+        assert code == 0, (folder / "logs" / "planner.log").read_text()[-1000:]
+        assert router.poll() is None  # not the launcher's to stop
+        plan = json.loads((folder / "plan.json").read_text())
+        assert plan["endpoints"]["router"] == endpoint and plan["swarm"] == swarm
+        links = json.loads((folder / "links.json").read_text())["processes"]
+        assert all(audit["links"] == 1 for audit in links.values())
+        gap = np.abs(
+            Trajectory.load(folder / "trajectory.npz").p
+            - ReferenceRunner(load(str(folder / "scenario.toml")), wire=True).run().p
+        ).max()
+        assert gap <= 1e-9
+    finally:
+        router.terminate()
+        router.wait(10)
+
+
 def test_every_command_of_the_generated_compose_file_runs_as_a_local_process(tmp_path, fcswarm):
     """Containers cannot start here, so run each service's command as a process, with the service
     name 'router' mapped to the router's published address and, in place of the zenohd image, a Python
@@ -305,11 +357,145 @@ def test_every_command_of_the_generated_compose_file_runs_as_a_local_process(tmp
     assert gap <= 1e-9
 
 
+def test_the_cfemu_compose_file_runs_its_bridges_against_the_emulator_service(tmp_path, fcswarm):
+    """``compose --bodies cfemu``: the emulated Crazyflies in a ``cfemu`` service, the bridges in the
+    world's place flying them over cflib's udp:// link by service name once its health check passes.
+    Run here as local processes, as in the test above: the service names 'router' and 'cfemu' mapped to
+    loopback, the emulator on free ports, the health check run as Docker would run it. ``fcswarm gcs``
+    on the host reaches the deployment through plan.json and shows each vehicle's battery and phase."""
+    import re
+    import time
+
+    import zenoh
+
+    from fcswarm.launcher.hwlaunch import free_udp_base
+    from fcswarm.runtime import bus
+    from tests.groundstation import free_port, ground_station
+
+    fcswarm_cmd = [sys.executable, "-m", "fcswarm"]
+
+    out = tmp_path / "compose"
+    port = bus.free_port()
+    sets = [
+        "--set",
+        "run.duration=6",
+        "--set",
+        "hardware.lost_after=4.0",
+        "--set",
+        "hardware.agent_land_after=5.0",
+    ]
+    r = fcswarm(
+        "compose",
+        "experiment1",
+        "--bodies",
+        "cfemu",
+        *sets,
+        "--out",
+        str(out),
+        "--publish",
+        f"127.0.0.1:{port}",
+    )
+    assert r.code == 0, r.err
+    services = json.loads((out / "docker-compose.yml").read_text())["services"]
+    bridges = ["world-radio0", "world-radio1"]
+    assert set(bridges) <= set(services) and "world" not in services
+    for b in bridges:
+        assert services[b]["depends_on"]["cfemu"] == {"condition": "service_healthy"}
+        assert services[b]["command"][:2] == ["fcswarm", "hwbridge"]
+    toml = (out / "scenario.toml").read_text()
+    assert re.findall(r'uri = "udp://cfemu:(\d+)"', toml) == [str(19850 + i) for i in range(6)]
+    base = free_udp_base(6)
+    for i in range(6):  # what the compose network's DNS does for 'cfemu'
+        toml = toml.replace(f'"udp://cfemu:{19850 + i}"', f'"udp://127.0.0.1:{base + i}"')
+    (out / "scenario.toml").write_text(toml)
+    env = {**os.environ, "PYTHONPATH": os.getcwd()}
+
+    def local(cmd):
+        cmd = [
+            part.replace("tcp/router:7447", f"tcp/127.0.0.1:{port}")
+            .replace("/run", str(out))
+            .replace("0.0.0.0", "127.0.0.1")
+            .replace(str(list(range(19850, 19856))), str(list(range(base, base + 6))))
+            for part in cmd
+        ]
+        cmd = [str(base) if part == "19850" else part for part in cmd]
+        return (
+            [sys.executable, "-m", "fcswarm", *cmd[1:]] if cmd[0] == "fcswarm" else [sys.executable, *cmd[1:]]
+        )
+
+    router_json5 = (out / "router.json5").read_text()
+    router = zenoh.open(
+        zenoh.Config.from_json5(
+            router_json5.replace("tcp/0.0.0.0:7447", f"tcp/127.0.0.1:{port}").replace('"/run/', f'"{out}/')
+        )
+    )
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+    try:
+        procs["cfemu"] = subprocess.Popen(local(services["cfemu"]["command"]), env=env)
+        check = local(services["cfemu"]["healthcheck"]["test"][1:])  # ["CMD", "python", "-c", ...]
+        assert check[1] == "-c"
+        deadline = time.monotonic() + 30
+        while subprocess.run(check, env=env, timeout=30).returncode != 0:
+            assert time.monotonic() < deadline, "the cfemu service never became healthy"
+        for name, svc in services.items():
+            if name not in ("router", "cfemu"):
+                procs[name] = subprocess.Popen(
+                    local(svc["command"]), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+                )
+        # a ground station on the host, through the published port under the operator's login
+        ground = free_port()
+        gs = ground_station(ground)
+        forwarder = subprocess.Popen(
+            [*fcswarm_cmd, "gcs", str(out), "--mavlink", f"udpout:127.0.0.1:{ground}"],
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        procs["gcs"] = forwarder
+        volts: dict[int, list[int]] = {}
+        texts: dict[int, list[str]] = {}
+        while procs["planner"].poll() is None:
+            msg = gs.recv_match(type=["SYS_STATUS", "BATTERY_STATUS", "STATUSTEXT"], timeout=1)
+            if msg is None:
+                continue
+            if msg.get_type() == "STATUSTEXT":
+                texts.setdefault(msg.get_srcSystem(), []).append(msg.text)
+            elif msg.get_type() == "BATTERY_STATUS":
+                assert msg.voltages[0] == volts[msg.get_srcSystem()][-1]  # the SYS_STATUS before it
+            else:
+                volts.setdefault(msg.get_srcSystem(), []).append(msg.voltage_battery)
+        gs.close()
+        codes = {n: p.wait(timeout=180) for n, p in procs.items() if n not in ("cfemu", "gcs")}
+        assert set(codes.values()) == {0}, codes
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.terminate()
+                p.wait(10)
+        router.close()
+    # what the ground station saw of each vehicle: the voltage its emulated firmware reports (4.1 V at
+    # start, draining while it flies) and its phase
+    ids = {a.id: a.name for a in load("experiment1").agents}
+    assert set(volts) == set(ids), volts
+    assert all(v and all(3000 <= x <= 4100 for x in v) for v in volts.values()), volts
+    assert all(v[-1] < v[0] for v in volts.values()), volts
+    assert all(f"{name}: formation" in texts.get(i, []) for i, name in ids.items()), texts
+    fcswarm("collect", str(out))
+    tr = Trajectory.load(out / "trajectory.npz")
+    assert tr.t[-1] >= 5.9
+    travelled = np.linalg.norm(tr.p[-1] - tr.p[0], axis=1)
+    assert (travelled > 0.1).all(), travelled  # every vehicle flew toward its place in the formation
+    links = json.loads((out / "links.json").read_text())["processes"]
+    for b in bridges:
+        assert any(k.endswith("/cmd") for k in links[b]["heard"]), links[b]
+
+
 def test_the_compose_file_follows_the_compose_specification(tmp_path, fcswarm):
     """Checked by check-jsonschema against the compose specification's schema it ships; and one image,
     built once, every service under init, the router's port published on loopback."""
-    for clock, args in (("lockstep", []), ("wall", ["--clock", "wall", "--no-acl"])):
-        out = tmp_path / clock
+    variants = (("lockstep", []), ("wall", ["--clock", "wall", "--no-acl"]), ("wall", ["--bodies", "cfemu"]))
+    for i, (clock, args) in enumerate(variants):
+        out = tmp_path / f"{i}-{clock}"
         r = fcswarm("compose", "experiment1", "--out", str(out), *args)
         assert r.code == 0, r.err
         path = out / "docker-compose.yml"
@@ -330,7 +516,7 @@ def test_the_compose_file_follows_the_compose_specification(tmp_path, fcswarm):
         assert all(
             svc.get("pull_policy") == "never" for svc in fcswarm_services.values() if "build" not in svc
         )
-        assert all(clock in svc["command"] for svc in fcswarm_services.values())
+        assert all(clock in svc["command"] for n, svc in fcswarm_services.items() if n != "cfemu")
     r = fcswarm("compose", "experiment1", "--out", str(tmp_path / "bad"), "--publish", "127.0.0.1:99999")
     assert r.code == 2 and "--publish" in r.err
 

@@ -5,25 +5,20 @@ ground-station key may stop the swarm."""
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 
-from fcswarm.config.scenario import load
 from fcswarm.errors import FcswarmError
 from fcswarm.launcher.gcs import (
     DEFAULT_ORIGIN,
@@ -33,21 +28,8 @@ from fcswarm.launcher.gcs import (
     parse_origin,
     to_global,
 )
-from fcswarm.launcher.launch import LaunchOptions, launch
 from fcswarm.runtime.node import read_records
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _ground_station(port: int):  # type: ignore[no-untyped-def]
-    os.environ["MAVLINK20"] = "1"  # mavutil's own switch to MAVLink 2 (signing needs it)
-    from pymavlink import mavutil
-
-    return mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", dialect="common", source_system=255)
+from tests.groundstation import Swarm, forwarded, free_port, ground_station
 
 
 def test_flat_earth_conversion_round_trips_and_bad_arguments_are_one_line_errors():
@@ -75,58 +57,6 @@ def test_gcs_on_a_folder_that_is_no_run_is_a_one_line_error(tmp_path, fcswarm):
     assert "Traceback" not in text and len(text.strip().splitlines()) == 1
 
 
-@dataclass
-class Swarm:
-    s: Any
-    out: Path
-    forwarder: subprocess.Popen[str]
-    thread: threading.Thread
-    result: dict[str, Any]
-
-    def passphrase(self) -> str:
-        return (self.out / "secrets" / "gcs.passphrase").read_text().strip()
-
-
-@contextlib.contextmanager
-def _forwarded(tmp_path: Path, port: int, profile: str = "mesh") -> Iterator[Swarm]:
-    """A signed experiment1 (lockstep) and ``fcswarm gcs`` sending it to 127.0.0.1:``port``; both stopped
-    on every path. In the router profile the forwarder logs in as the operator, under the ACL."""
-    s = load("experiment1", ["run.duration=60"])
-    out = tmp_path / "run"
-    result: dict[str, Any] = {}
-
-    def run() -> None:
-        result["code"], result["folder"] = launch(s, str(out), LaunchOptions(profile=profile, sign=True))
-
-    thread = threading.Thread(target=run)
-    thread.start()
-    forwarder = None
-    try:
-        deadline = time.monotonic() + 60
-        while not (out / "plan.json").exists() and time.monotonic() < deadline:
-            time.sleep(0.2)
-        env = {**os.environ, "PYTHONPATH": os.getcwd()}
-        forwarder = subprocess.Popen(
-            [sys.executable, "-m", "fcswarm", "gcs", str(out), "--mavlink", f"udpout:127.0.0.1:{port}"],
-            env=env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        while not (out / "secrets" / "gcs.passphrase").exists() and forwarder.poll() is None:
-            time.sleep(0.1)
-        yield Swarm(s, out, forwarder, thread, result)
-    finally:
-        if forwarder is not None and forwarder.poll() is None:
-            forwarder.kill()
-            forwarder.wait()
-        if thread.is_alive():
-            from fcswarm.launcher.monitor import estop
-
-            estop(out)
-        thread.join(60)
-
-
 def _stopped_by_the_operator(sw: Swarm) -> Path:
     folder = Path(str(sw.result["folder"]))
     m = json.loads((folder / "metrics.json").read_text())
@@ -149,10 +79,10 @@ def _recorded(folder: Path, ids: dict[int, str], t: float, sysid: int) -> np.nda
 @pytest.mark.slow
 @pytest.mark.parametrize("profile", ["mesh", "router"])
 def test_a_ground_station_sees_each_agent_and_only_a_signed_land_stops_the_swarm(tmp_path, profile):
-    port = _free_port()
-    gs = _ground_station(port)
+    port = free_port()
+    gs = ground_station(port)
     try:
-        with _forwarded(tmp_path, port, profile) as sw:
+        with forwarded(tmp_path, port, profile) as sw:
             ids = {a.id: a.name for a in sw.s.agents}
             beats: dict[int, set[int]] = {}
             local: list[Any] = []
@@ -223,15 +153,41 @@ def test_a_ground_station_sees_each_agent_and_only_a_signed_land_stops_the_swarm
     assert worst <= 1e-4  # float32 on the wire
 
 
+def test_a_lost_radio_link_is_critical_and_the_battery_voltage_reaches_the_ground_station():
+    """The forwarder's status frames on a real UDP socket, decoded by pymavlink as a ground station does."""
+    from fcswarm.launcher.gcs import Forwarder
+
+    port = free_port()
+    gs = ground_station(port)
+    fwd = Forwarder(("udpout", ("127.0.0.1", port)), {"L1": 3}, DEFAULT_ORIGIN, None)
+    try:
+        fwd.heartbeat("L1", True, {"agent": "L1", "phase": "formation", "lost": None, "vbat": 3.93})
+        fwd.battery("L1", {"agent": "L1", "vbat": 3.93})
+        fwd.heartbeat("L1", True, {"agent": "L1", "phase": "lost", "lost": "silent", "vbat": None})
+        fwd.battery("L1", {"agent": "L1", "vbat": None})
+        fwd.heartbeat("L1", True, {"agent": "L1", "phase": "landed", "lost": None, "vbat": 3.9})
+        got = [gs.recv_match(blocking=True, timeout=2) for _ in range(7)]
+    finally:
+        fwd.close()
+        gs.close()
+    assert all(m is not None and m.get_srcSystem() == 3 for m in got), got
+    beats = [m for m in got if m.get_type() == "HEARTBEAT"]
+    assert [b.system_status for b in beats] == [4, 5, 3]  # ACTIVE, CRITICAL, STANDBY
+    assert [bool(b.base_mode & 128) for b in beats] == [True, True, False]  # landed: not armed
+    status = [m.voltage_battery for m in got if m.get_type() == "SYS_STATUS"]
+    cells = [m.voltages[0] for m in got if m.get_type() == "BATTERY_STATUS"]
+    assert status == cells == [3930, 65535]
+
+
 MAVPROXY = shutil.which("mavproxy.py", path=os.path.dirname(sys.executable)) or shutil.which("mavproxy.py")
 
 
 @pytest.mark.slow
 @pytest.mark.skipif(MAVPROXY is None, reason="MAVProxy is not installed (./dev.sh installs it)")
 def test_mavproxy_detects_every_agent_and_lands_the_swarm_only_once_signing_is_set_up(tmp_path):
-    port = _free_port()
+    port = free_port()
     lines: list[str] = []
-    with _forwarded(tmp_path, port) as sw:
+    with forwarded(tmp_path, port) as sw:
         ids = {a.id: a.name for a in sw.s.agents}
         env = {**os.environ, "MAVLINK20": "1"}
         proxy = subprocess.Popen(

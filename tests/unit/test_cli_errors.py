@@ -52,6 +52,11 @@ def test_distributed_runs_refuse_what_they_cannot_carry(fcswarm, tmp_path):
         fcswarm("launch", "paper-sim", "--set", "agents.L1.id=300", "--out", str(tmp_path / "b")),
         "cannot be a MAVLink system id",
     )
+    join = ["launch", "paper-sim", "--join", "tcp/127.0.0.1:7447"]
+    _one_line(fcswarm(*join, "--out", str(tmp_path / "c")), "give --swarm and --secrets DIR")
+    _one_line(fcswarm(*join, "--profile", "mesh", "--out", str(tmp_path / "d")), "needs the router profile")
+    _one_line(fcswarm(*join, "--tls", "--out", str(tmp_path / "e")), "need a tls/ endpoint")
+    _one_line(fcswarm(*join, "--no-acl", "--swarm", "a.b", "--out", str(tmp_path / "f")), "--swarm 'a.b'")
 
 
 def test_compare_runs_each_law_once(fcswarm, tmp_path):
