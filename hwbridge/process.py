@@ -190,7 +190,7 @@ class Flight:
                 arrival = node.mail.arrival
                 latency = [arrival[key][k] - published for key in self.cmd_keys.values() if k in arrival[key]]
             self._steer(t, k, newest, samples, stalled)
-            self._record(k, samples, latency)
+            self._record(k, published, samples, latency)
             if k % 100 == 0:
                 node.mail.forget_before(k - 2)
             if all(v.phase in ("landing", "landed", "lost", "stopped") for v in bridge.vehicles.values()):
@@ -343,10 +343,13 @@ class Flight:
             if k % self.setpoint_every == 0:
                 v.send(self.u[n])
 
-    def _record(self, k: int, samples: dict[str, Any], latency: list[float]) -> None:
+    def _record(self, k: int, published: float, samples: dict[str, Any], latency: list[float]) -> None:
+        """The tick's record: ``published`` is when tick k's states went out, ``wall`` when its commands
+        were sent on (both ``time.monotonic()``)."""
         self.node.records.write(
             {
                 "k": k,
+                "published": published,
                 "p": [samples[n].p.tolist() for n in self.names],
                 "v": [samples[n].v.tolist() for n in self.names],
                 "u": [self.u[n].tolist() for n in self.names],

@@ -84,7 +84,7 @@ def test_experiment1_with_emulated_crazyflies_completes_the_mission(tmp_path):
     assert avoided > 100, avoided
     # one tick clock: both bridges published tick k at the same instant (start agreed, hwbridge.process)
     ticks = [
-        {r["k"]: r["wall"] for r in read_records(folder / "records" / f"{b}.msgpack") if "k" in r}
+        {r["k"]: r["published"] for r in read_records(folder / "records" / f"{b}.msgpack") if "k" in r}
         for b in bridges
     ]
     common = sorted(set(ticks[0]) & set(ticks[1]))
