@@ -1301,6 +1301,48 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_preflight(sub: _Subparsers, name: str) -> None:
+    p = sub.add_parser(
+        name,
+        help="connect to every Crazyflie of a scenario and check it as the bridge does before take-off",
+        description="Connect to every vehicle of the scenario's [hardware] section (or, with --bodies cfemu, "
+        "to emulated ones this command starts), reset and wait for its estimator, and print one table: "
+        "link and round trip, CRTP protocol version, decks found (and missing), battery, estimator, "
+        "distance from its start, go or NO-GO; then each Crazyradio's packets per second against "
+        "hardware.radio_budget. Nothing flies. Exit 1 when a vehicle would fail the arm check of "
+        "'fcswarm launch --bodies hardware'.",
+    )
+    _scenario_args(p)
+    p.add_argument(
+        "--bodies",
+        choices=("hardware", "cfemu"),
+        default="hardware",
+        help="the scenario's Crazyflies (default), or emulated ones started for the check",
+    )
+
+
+def _preflight(args: argparse.Namespace) -> int:
+    import threading
+
+    from fcswarm.launcher.hwlaunch import emulated, free_udp_base
+    from hwbridge.preflight import check, report
+
+    s = _load(args)
+    emulator = None
+    if args.bodies == "cfemu":
+        from simworld.cfemu.server import Emulator
+
+        base = free_udp_base(len(s.agents))
+        emulator = Emulator(s, base).start()
+        s = emulated(s, base)
+    try:
+        rows, radios = check(s, threading.Event())
+    finally:
+        if emulator is not None:
+            emulator.close()
+    return report(rows, radios, sys.stdout)
+
+
 # Every command: its name (in the order of 'fcswarm --help'), the function that adds its parser, its handler.
 _COMMANDS: tuple[tuple[str, _AddParser, _Handler], ...] = (
     ("scenarios", _add_scenarios, _scenarios),
@@ -1321,6 +1363,7 @@ _COMMANDS: tuple[tuple[str, _AddParser, _Handler], ...] = (
     ("gcs", _add_gcs, _gcs),
     ("view", _add_view, _view),
     ("dialect", _add_dialect, _dialect),
+    ("preflight", _add_preflight, _preflight),
     ("cfemu", _add_cfemu, _cfemu),
     ("compose", _add_compose, _compose),
     ("keys", _add_keys, _keys),

@@ -7,7 +7,9 @@ cflib (docs/design.md §10).
   high-level commander, emergency stop, link health;
 * :mod:`hwbridge.bridge` — all the vehicles of a scenario through the mission phases (arm checks,
   take-off, hand-over, landing, watchdogs, lost vehicles, emergency stop);
-* :mod:`hwbridge.process` — the process on the swarm's keys (``fcswarm hwbridge``).
+* :mod:`hwbridge.process` — the process on the swarm's keys (``fcswarm hwbridge``);
+* :mod:`hwbridge.preflight` — every vehicle connected and checked as before take-off, as one table
+  (``fcswarm preflight``).
 
 cflib is imported lazily (``pip install -e ".[hw]"``).
 """

@@ -68,6 +68,16 @@ class Bridge:
     def connect(self) -> None:
         """Connect and configure every vehicle in parallel; on any failure close them all and raise
         the first failure (one line)."""
+        errors = self.connect_each()
+        if errors:
+            self.close()
+            ordered = [errors[n] for n in self.vehicles if n in errors]
+            more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+            raise FcswarmError(ordered[0] + more)
+
+    def connect_each(self) -> dict[str, str]:
+        """Connect and configure every vehicle in parallel; what went wrong with each that failed (one
+        line each). The others stay connected."""
         errors: dict[str, str] = {}
 
         def one(v: Vehicle) -> None:
@@ -84,62 +94,67 @@ class Bridge:
             t.start()
         for t in threads:
             t.join(self.hw.connect_timeout + 15.0)
-        if errors or any(t.is_alive() for t in threads):
-            self.close()
-            ordered = [errors[n] for n in self.vehicles if n in errors]
-            first = ordered[0] if ordered else "a vehicle did not finish connecting"
-            more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
-            raise FcswarmError(first + more)
+        for (name, v), thread in zip(self.vehicles.items(), threads, strict=True):
+            if thread.is_alive() and name not in errors:
+                errors[name] = f"{name} ({v.uri}): did not finish connecting"
+        return errors
 
     def arm_check(self, stop: threading.Event) -> list[str]:
         """Problems that forbid take-off (empty: go). Waits up to 10 s for the first samples and for
-        every estimator to converge (:meth:`_converged`; the estimators were just reset)."""
+        every estimator to converge (:meth:`converged`; the estimators were just reset)."""
+        self.settle(stop)
+        return [problem for name in self.vehicles for problem in self.problems(name)]
+
+    def settle(self, stop: threading.Event, names: list[str] | None = None) -> None:
+        """Wait up to ARM_WAIT for every vehicle of ``names`` (default all) to send its first samples and
+        for its estimator to converge."""
         deadline = time.monotonic() + ARM_WAIT
+        vehicles = [self.vehicles[n] for n in (self.vehicles if names is None else names)]
         while time.monotonic() < deadline and not stop.is_set():
-            samples = {n: v.snapshot() for n, v in self.vehicles.items()}
-            if all(
-                s.state_count > 0 and not math.isnan(s.vbat) and self._converged(s) for s in samples.values()
-            ):
+            samples = [v.snapshot() for v in vehicles]
+            if all(s.state_count > 0 and not math.isnan(s.vbat) and self.converged(s) for s in samples):
                 break
             stop.wait(0.05)
-        problems = []
-        for name, v in self.vehicles.items():
-            s = v.snapshot()
-            if s.state_count == 0:
-                problems.append(f"{name}: no state estimate arrives over the link")
-                continue
-            if math.isnan(s.vbat):
-                problems.append(f"{name}: no battery reading arrives over the link")
-            elif s.vbat < self.hw.min_vbat:
-                problems.append(f"{name}: battery {s.vbat:.2f} V < hardware.min_vbat {self.hw.min_vbat} V")
-            if not math.isnan(s.variance) and not self._converged(s):
-                if s.variance > self.hw.max_settled_variance:
-                    moving = f"and above hardware.max_settled_variance {self.hw.max_settled_variance}: is a "
-                    moving += "positioning system heard?"
-                elif math.isnan(s.variance_spread):
-                    moving = "too few samples to tell whether it has settled"
-                else:
-                    window = STABLE_SAMPLES / 2
-                    moving = f"and still moving by {s.variance_spread:.3g} m² over the last {window:g} s"
-                problems.append(
-                    f"{name}: estimator not converged (position variance {s.variance:.3g} m² > "
-                    f"hardware.max_variance {self.hw.max_variance}, {moving})"
-                )
-            for deck in self.decks.get(name, []):
-                if not v.deck_found(deck):
-                    why = "; the planner needs a leader's beams" if deck == "multiranger" and v.leader else ""
-                    problems.append(f"{name}: no {deck} deck detected (deck.{DECKS[deck]} is not 1){why}")
-            if s.info & LOCKED_BIT:
-                problems.append(f"{name}: the supervisor is locked (emergency stop or crash); reboot it")
-            start = self.starts.get(name)
-            if start is not None and math.dist(s.p[:2], start[:2]) > START_TOLERANCE:
-                problems.append(
-                    f"{name}: stands {math.dist(s.p[:2], start[:2]):.2f} m from its start; place it under "
-                    f"({start[0]:.2f}, {start[1]:.2f})"
-                )
+
+    def problems(self, name: str) -> list[str]:
+        """What forbids vehicle ``name`` to take off now (empty: go), one line each."""
+        v = self.vehicles[name]
+        problems: list[str] = []
+        s = v.snapshot()
+        if s.state_count == 0:
+            return [f"{name}: no state estimate arrives over the link"]
+        if math.isnan(s.vbat):
+            problems.append(f"{name}: no battery reading arrives over the link")
+        elif s.vbat < self.hw.min_vbat:
+            problems.append(f"{name}: battery {s.vbat:.2f} V < hardware.min_vbat {self.hw.min_vbat} V")
+        if not math.isnan(s.variance) and not self.converged(s):
+            if s.variance > self.hw.max_settled_variance:
+                moving = f"and above hardware.max_settled_variance {self.hw.max_settled_variance}: is a "
+                moving += "positioning system heard?"
+            elif math.isnan(s.variance_spread):
+                moving = "too few samples to tell whether it has settled"
+            else:
+                window = STABLE_SAMPLES / 2
+                moving = f"and still moving by {s.variance_spread:.3g} m² over the last {window:g} s"
+            problems.append(
+                f"{name}: estimator not converged (position variance {s.variance:.3g} m² > "
+                f"hardware.max_variance {self.hw.max_variance}, {moving})"
+            )
+        for deck in self.decks.get(name, []):
+            if not v.deck_found(deck):
+                why = "; the planner needs a leader's beams" if deck == "multiranger" and v.leader else ""
+                problems.append(f"{name}: no {deck} deck detected (deck.{DECKS[deck]} is not 1){why}")
+        if s.info & LOCKED_BIT:
+            problems.append(f"{name}: the supervisor is locked (emergency stop or crash); reboot it")
+        start = self.starts.get(name)
+        if start is not None and math.dist(s.p[:2], start[:2]) > START_TOLERANCE:
+            problems.append(
+                f"{name}: stands {math.dist(s.p[:2], start[:2]):.2f} m from its start; place it under "
+                f"({start[0]:.2f}, {start[1]:.2f})"
+            )
         return problems
 
-    def _converged(self, s: Any) -> bool:
+    def converged(self, s: Any) -> bool:
         """The estimator has converged: its position variance is below ``hardware.max_variance``, or it
         is below ``hardware.max_settled_variance`` and has stopped moving (STABLE_SPREAD over
         STABLE_SAMPLES health samples, as cflib waits). A variance held at the firmware's cap of 100 m²

@@ -259,21 +259,25 @@ def packet_rates(hw: Hardware, leader: bool) -> tuple[float, float]:
     return up, down
 
 
-def budget_warnings(hw: Hardware, leaders: set[str]) -> list[str]:
-    """One line per Crazyradio whose vehicles need more packets per second than it carries."""
-    load: dict[str, list[float]] = {}
+def radio_loads(hw: Hardware, leaders: set[str]) -> dict[str, tuple[float, float, int]]:
+    """(uplink, downlink) packets per second and the number of Crazyflies of each Crazyradio (``radio://``
+    links only), sorted by radio."""
+    load: dict[str, tuple[float, float, int]] = {}
     for v in hw.vehicles:
         radio = radio_of(v.uri)
         if not radio.startswith("radio://"):
             continue
         up, down = packet_rates(hw, v.agent in leaders)
-        total = load.setdefault(radio, [0.0, 0.0, 0.0])
-        total[0] += up
-        total[1] += down
-        total[2] += 1
+        total = load.get(radio, (0.0, 0.0, 0))
+        load[radio] = (total[0] + up, total[1] + down, total[2] + 1)
+    return dict(sorted(load.items()))
+
+
+def budget_warnings(hw: Hardware, leaders: set[str]) -> list[str]:
+    """One line per Crazyradio whose vehicles need more packets per second than it carries."""
     return [
-        f"{radio}: {int(n)} Crazyflies need {max(up, down):.0f} packets/s, more than the "
+        f"{radio}: {n} Crazyflies need {max(up, down):.0f} packets/s, more than the "
         f"{hw.radio_budget:.0f} one Crazyradio carries; lower the rates or add a radio"
-        for radio, (up, down, n) in sorted(load.items())
+        for radio, (up, down, n) in radio_loads(hw, leaders).items()
         if max(up, down) > hw.radio_budget
     ]

@@ -84,7 +84,7 @@ PARAM_DEFAULTS: dict[str, float] = {
     "locSrv.extPosStdDev": 0.01,
     "crtpsrv.echoDelay": 0,
     "deck.bcMultiranger": 0,
-    "deck.bcFlow2": 1,
+    "deck.bcFlow2": 0,
     "deck.bcLighthouse4": 0,
     "deck.bcDWM1000": 0,
     "deck.bcZRanger2": 0,

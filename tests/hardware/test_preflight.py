@@ -1,0 +1,64 @@
+"""``fcswarm preflight``: the emulated Crazyflies of experiment1 all a go; and against a running emulator,
+a vehicle per reason the bridge's arm check refuses a take-off, each its own NO-GO row and the exit 1."""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+
+from fcswarm.config.scenario import load, to_toml
+from fcswarm.launcher.hwlaunch import emulated, free_udp_base
+from simworld.cfemu.server import Emulator
+
+
+def _rows(out: str) -> dict[str, str]:
+    return {line.split()[0]: line for line in out.splitlines() if re.match(r"^(L|F)\d\s", line)}
+
+
+def test_preflight_of_emulated_crazyflies_is_a_go_for_every_vehicle(fcswarm):
+    r = fcswarm("preflight", "experiment1", "--bodies", "cfemu")
+    assert r.code == 0, r.out + r.err
+    rows = _rows(r.out)
+    assert set(rows) == {"L1", "L2", "L3", "L4", "F1", "F2"}, r.out
+    assert all(row.rstrip().endswith(" go") for row in rows.values()), r.out
+    assert all("converged" in row and "4.10 V" in row and "0.00 m off" in row for row in rows.values())
+    assert all("multiranger" in rows[n] for n in ("L1", "L2", "L3", "L4")), r.out
+    assert "preflight: 6 of 6 vehicles ready to fly" in r.out
+
+
+def test_each_reason_the_arm_check_refuses_is_a_no_go_row_and_a_non_zero_exit(fcswarm, tmp_path):
+    s = load("experiment1")
+    hw = s.hardware
+    assert hw is not None
+    without_ranger = tuple(
+        dataclasses.replace(v, decks=("lighthouse",)) if v.agent == "L2" else v for v in hw.vehicles
+    )
+    mounted = s.replace(hardware=dataclasses.replace(hw, vehicles=without_ranger))  # what stands there
+    base = free_udp_base(7)
+    with Emulator(mounted, base) as emu:
+        emu.vehicle("L3").variance_floor = 100.0  # the firmware's cap: no positioning system heard
+        emu.vehicle("F1").vbat = 3.5
+        flown = emulated(load("experiment1", ["agents.L1.position=[-0.2,0.6,0.6]"]), base)
+        vehicles = tuple(  # F2's Crazyflie is switched off: nothing answers on its port
+            dataclasses.replace(v, uri=f"udp://127.0.0.1:{base + 6}") if v.agent == "F2" else v
+            for v in flown.hardware.vehicles
+        )
+        flown = flown.replace(
+            hardware=dataclasses.replace(flown.hardware, vehicles=vehicles, connect_timeout=3.0)
+        )
+        path = tmp_path / "preflight.toml"
+        path.write_text(to_toml(flown))
+        r = fcswarm("preflight", str(path))
+    assert r.code == 1, r.out + r.err
+    rows = _rows(r.out)
+    verdicts = {n: row.split()[-1] for n, row in rows.items()}
+    assert verdicts == {"L1": "NO-GO", "L2": "NO-GO", "L3": "NO-GO", "L4": "go", "F1": "NO-GO", "F2": "NO-GO"}
+    problems = [line for line in r.out.splitlines() if line.startswith("NO-GO ")]
+    assert any(p.startswith("NO-GO L1: stands 1.00 m from its start") for p in problems), problems
+    assert any("L2: no multiranger deck detected" in p and "beams" in p for p in problems), problems
+    assert "MISSING multiranger" in rows["L2"]
+    assert any("L3: estimator not converged" in p for p in problems), problems
+    assert "NOT converged" in rows["L3"]
+    assert any("F1: battery 3.50 V < hardware.min_vbat 3.7 V" in p for p in problems), problems
+    assert "FAILED" in rows["F2"] and any(p.startswith("NO-GO F2 (") for p in problems), problems
+    assert "Traceback" not in r.err
