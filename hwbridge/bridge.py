@@ -62,6 +62,8 @@ class Bridge:
             for a in s.agents
             if a.position is not None and a.name in self.vehicles
         }
+        for name, start in self.starts.items():
+            self.vehicles[name].start = start
 
     # -- set-up ----------------------------------------------------------------------------------
 

@@ -18,7 +18,7 @@ import time
 from dataclasses import dataclass
 from typing import Any, TextIO
 
-from fcswarm.config.hardware import DECKS, radio_loads
+from fcswarm.config.hardware import DECKS, radio_loads, relative_positioning
 from fcswarm.config.scenario import Scenario
 from hwbridge.bridge import Bridge
 
@@ -105,6 +105,8 @@ def _row(bridge: Bridge, name: str) -> Row:
         estimator = f"{'converged' if bridge.converged(s) else 'NOT converged'} ({s.variance:.1e} m²)"
     start = bridge.starts.get(name)
     where = "-" if start is None or s.state_count == 0 else f"{math.dist(s.p[:2], start[:2]):.2f} m off"
+    if start is not None and (v_hw := bridge.hw.vehicle(name)) is not None and relative_positioning(v_hw):
+        where += " (relative)"  # a Flow deck: its estimate starts at the start (docs/crazyflie.md §1.5)
     return Row(name, v.uri, link, _protocol(v.cf), decks, battery, estimator, where, problems)
 
 

@@ -114,6 +114,9 @@ class Vehicle:
         self.lost: str | None = None
         """Why the link is gone (cflib's connection_lost message, or "silent")."""
         self.phase = "disconnected"
+        self.start: np.ndarray | None = None
+        """Where it stands on the floor before take-off (x, y of its scenario start): the estimator's
+        initial position, which a Flow-deck vehicle keeps as its origin."""
         self.track: Track | None = None
         self.setpoints = 0
         self._fully = threading.Event()
@@ -166,8 +169,11 @@ class Vehicle:
         controller = CONTROLLERS[self.hw.controller]
         self._set("stabilizer.estimator", ESTIMATORS[self.hw.estimator])
         self._set("stabilizer.controller", controller)
-        if self.cf.param.toc.get_element_by_complete_name("commander.enHighLevel") is not None:
+        if self._has("commander.enHighLevel"):
             self._set("commander.enHighLevel", 1)  # older builds need it; removed from newer ones
+        if self.start is not None and self._has("kalman.initialX"):  # where the reset starts it
+            for axis, value in zip("XYZ", (self.start[0], self.start[1], 0.0), strict=True):
+                self._set(f"kalman.initial{axis}", float(value))
         self._set("kalman.resetEstimation", 1)  # restart the estimator where the vehicle stands ...
         self._set("kalman.resetEstimation", 0)  # ... the arm check waits for it to converge
         from cflib.crazyflie.log import LogConfig
@@ -213,12 +219,16 @@ class Vehicle:
             return False
         return int(float(self.cf.param.get_value(name))) == 1
 
-    def _set(self, name: str, value: int) -> None:
+    def _has(self, name: str) -> bool:
+        return self.cf.param.toc.get_element_by_complete_name(name) is not None
+
+    def _set(self, name: str, value: float) -> None:
+        """Set a parameter and wait until the vehicle reads it back (a float to float32's precision)."""
         self.cf.param.set_value(name, value)
         deadline = time.monotonic() + PARAM_TIMEOUT
         while time.monotonic() < deadline:
             try:
-                if int(float(self.cf.param.get_value(name))) == value:
+                if abs(float(self.cf.param.get_value(name)) - value) <= 1e-6 * max(1.0, abs(value)):
                     return
             except (KeyError, ValueError):
                 break

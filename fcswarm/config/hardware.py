@@ -54,6 +54,17 @@ class Crazyflie:
     bridge: str = ""
 
 
+ABSOLUTE_DECKS = ("lighthouse", "loco")
+"""Decks that give the Kalman filter an absolute position in the room's frame."""
+
+
+def relative_positioning(v: Crazyflie) -> bool:
+    """Whether the vehicle knows only where it moved since its estimator was reset: a Flow deck and no
+    absolute positioning deck. Its estimate starts at ``kalman.initialX/Y/Z``, which the bridge sets to
+    the scenario's start before the reset (docs/crazyflie.md §1.5)."""
+    return "flow" in v.decks and not any(d in v.decks for d in ABSOLUTE_DECKS)
+
+
 @dataclass(frozen=True)
 class Hardware:
     """How the bridge drives the Crazyflies. Rates in Hz, durations and timeouts in s.

@@ -144,10 +144,18 @@ class Firmware:
         boot: float = 0.0,
         estimator: Estimator | None = None,
         decks: tuple[str, ...] = (),
+        relative: bool = False,
     ) -> None:
         self.body = Bodies(np.array([position], float), np.zeros((1, 3)), np.zeros((1, 3)), lag, estimator)
         """Its flight: the one body model of every simulated world (:class:`simworld.bodies.Bodies`), with
         the scenario's positioning model as its state estimator (:mod:`simworld.positioning`)."""
+        self.relative = relative
+        """Flow-deck positioning: the estimate is where it moved since the estimator's reset, from
+        ``kalman.initialX/Y/Z`` (0 at power-on), not where it is in the room."""
+        self.frame = np.zeros(3)
+        """The estimate's origin minus the room's [m]: ``initial − position`` at the last reset (relative)."""
+        if relative:
+            self.frame = -np.array(position, float)  # switched on where it stands: the estimate reads 0
         self._estimate = self._estimated()
         self.dt, self.boot = dt, boot
         self.params: dict[str, float] = dict(PARAM_DEFAULTS)
@@ -390,6 +398,10 @@ class Firmware:
             self.emergency_stop(now, "stabilizer.stop")
         if name == "kalman.resetEstimation" and value:
             self.variance = 1.0
+            if self.relative:  # the filter restarts at the initial position, wherever it stands
+                initial = np.array([self.params[f"kalman.initial{c}"] for c in "XYZ"], float)
+                self.frame = initial - self.p
+                self._estimate = self._estimated()
 
     # -- commanders ------------------------------------------------------------------------------
 
@@ -552,7 +564,7 @@ class Firmware:
         """(p̂, v̂, â): what its estimator believes, what it logs and what its own controller tracks with
         (with an exact positioning model, the true state itself)."""
         if self.body.exact:
-            return self.p, self.v, self.a
+            return self.p + self.frame, self.v, self.a
         return self._estimate
 
     @property
@@ -566,7 +578,7 @@ class Firmware:
 
     def _estimated(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         p, v, a = self.body.measure()
-        return p[0].copy(), v[0].copy(), a[0].copy()
+        return p[0] + self.frame, v[0].copy(), a[0].copy()
 
     @property
     def flying(self) -> bool:

@@ -22,6 +22,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from fcswarm.config.hardware import relative_positioning
 from fcswarm.config.scenario import BEAM_DIRECTIONS, Beam, Scenario
 from fcswarm.errors import FcswarmError
 from simworld.cfemu import crtp
@@ -87,6 +88,7 @@ class Emulator:
                 multiranger=_has_ranger(s, a.name, a.role == "leader"),
                 estimator=Estimator(s.positioning, [a.id], self.dt),
                 decks=_decks(s, a.name),
+                relative=_relative(s, a.name),
             )
             for a in s.agents
         ]
@@ -259,6 +261,12 @@ def _decks(s: Scenario, name: str) -> tuple[str, ...]:
     """The decks the scenario lists for agent ``name``'s Crazyflie (none without a [hardware] entry)."""
     v = s.hardware.vehicle(name) if s.hardware is not None else None
     return v.decks if v is not None else ()
+
+
+def _relative(s: Scenario, name: str) -> bool:
+    """Whether agent ``name``'s Crazyflie positions itself with a Flow deck alone (its [hardware] decks)."""
+    v = s.hardware.vehicle(name) if s.hardware is not None else None
+    return v is not None and relative_positioning(v)
 
 
 def _has_ranger(s: Scenario, name: str, leader: bool) -> bool:

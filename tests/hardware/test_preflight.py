@@ -4,6 +4,7 @@ a vehicle per reason the bridge's arm check refuses a take-off, each its own NO-
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 
 from fcswarm.config.scenario import load, to_toml
@@ -62,3 +63,56 @@ def test_each_reason_the_arm_check_refuses_is_a_no_go_row_and_a_non_zero_exit(fc
     assert any("F1: battery 3.50 V < hardware.min_vbat 3.7 V" in p for p in problems), problems
     assert "FAILED" in rows["F2"] and any(p.startswith("NO-GO F2 (") for p in problems), problems
     assert "Traceback" not in r.err
+
+
+def test_a_flow_deck_vehicle_away_from_the_origin_passes_with_its_estimate_started_at_its_start(
+    fcswarm, tmp_path
+):
+    """A Flow deck knows only where it moved since its estimator's reset, from kalman.initialX/Y/Z (0 at
+    power-on). The bridge sets those to the scenario's start before the reset, so the estimate of a
+    vehicle placed at its start reads its start, and the start check holds it to where it was placed."""
+    s = load("experiment1")
+    hw = s.hardware
+    assert hw is not None
+    flow = tuple(
+        dataclasses.replace(v, decks=("multiranger", "flow")) if v.agent == "L1" else v for v in hw.vehicles
+    )
+    s = s.replace(hardware=dataclasses.replace(hw, vehicles=flow))
+    start = s.agent("L1").position
+    assert start is not None and math.hypot(start[0], start[1]) > 1.0
+    base = free_udp_base(6)
+    with Emulator(s, base) as emu:
+        fw = emu.vehicle("L1")
+        switched_on = fw.p_hat.copy()  # its estimate before the bridge: the origin, 1.3 m from its start
+        path = tmp_path / "flow.toml"
+        path.write_text(to_toml(emulated(s, base)))
+        r = fcswarm("preflight", str(path))
+        estimate = fw.p_hat.copy()
+        initial = [fw.params[f"kalman.initial{c}"] for c in "XYZ"]
+    assert math.hypot(switched_on[0], switched_on[1]) < 0.01
+    assert r.code == 0, r.out + r.err
+    row = _rows(r.out)["L1"]
+    assert row.rstrip().endswith(" go") and "(relative)" in row and "flow" in row, row
+    assert math.isclose(initial[0], start[0], abs_tol=1e-6) and math.isclose(
+        initial[1], start[1], abs_tol=1e-6
+    )
+    assert math.dist(estimate[:2], start[:2]) < 0.01
+
+
+def test_a_leader_without_its_multiranger_stops_a_launch_with_one_line_naming_it(fcswarm, tmp_path):
+    """The scenario lists L2's multi-ranger (one that lists none is refused at load), but the vehicle
+    that answers has none: the bridge's arm check stops the launch before anything takes off."""
+    s = load("experiment1")
+    hw = s.hardware
+    assert hw is not None
+    vehicles = tuple(
+        dataclasses.replace(v, decks=("lighthouse",)) if v.agent == "L2" else v for v in hw.vehicles
+    )
+    base = free_udp_base(6)
+    with Emulator(s.replace(hardware=dataclasses.replace(hw, vehicles=vehicles)), base):
+        path = tmp_path / "emulated.toml"
+        path.write_text(to_toml(emulated(s, base)))
+        r = fcswarm("launch", str(path), "--bodies", "hardware", "--out", str(tmp_path / "run"))
+    lines = r.err.strip().splitlines()
+    assert r.code != 0 and len(lines) == 1 and lines[0].startswith("fcswarm: error: "), r.err
+    assert "L2: no multiranger deck detected" in lines[0], lines[0]
