@@ -1,5 +1,6 @@
-"""``fcswarm preflight``: the emulated Crazyflies of experiment1 all a go; and against a running emulator,
-a vehicle per reason the bridge's arm check refuses a take-off, each its own NO-GO row and the exit 1."""
+"""``fcswarm preflight`` and the bridge's arm check against emulated Crazyflies: experiment1's all a go (one
+with a Flow deck alone); a vehicle per reason the arm check refuses a take-off, each its own NO-GO row and
+the exit 1; a leader without its multi-ranger stopping a launch."""
 
 from __future__ import annotations
 
@@ -14,17 +15,6 @@ from simworld.cfemu.server import Emulator
 
 def _rows(out: str) -> dict[str, str]:
     return {line.split()[0]: line for line in out.splitlines() if re.match(r"^(L|F)\d\s", line)}
-
-
-def test_preflight_of_emulated_crazyflies_is_a_go_for_every_vehicle(fcswarm):
-    r = fcswarm("preflight", "experiment1", "--bodies", "cfemu")
-    assert r.code == 0, r.out + r.err
-    rows = _rows(r.out)
-    assert set(rows) == {"L1", "L2", "L3", "L4", "F1", "F2"}, r.out
-    assert all(row.rstrip().endswith(" go") for row in rows.values()), r.out
-    assert all("converged" in row and "4.10 V" in row and "0.00 m off" in row for row in rows.values())
-    assert all("multiranger" in rows[n] for n in ("L1", "L2", "L3", "L4")), r.out
-    assert "preflight: 6 of 6 vehicles ready to fly" in r.out
 
 
 def test_each_reason_the_arm_check_refuses_is_a_no_go_row_and_a_non_zero_exit(fcswarm, tmp_path):
@@ -65,12 +55,13 @@ def test_each_reason_the_arm_check_refuses_is_a_no_go_row_and_a_non_zero_exit(fc
     assert "Traceback" not in r.err
 
 
-def test_a_flow_deck_vehicle_away_from_the_origin_passes_with_its_estimate_started_at_its_start(
+def test_every_vehicle_is_a_go_and_a_flow_deck_one_away_from_the_origin_starts_its_estimate_at_its_start(
     fcswarm, tmp_path
 ):
-    """A Flow deck knows only where it moved since its estimator's reset, from kalman.initialX/Y/Z (0 at
-    power-on). The bridge sets those to the scenario's start before the reset, so the estimate of a
-    vehicle placed at its start reads its start, and the start check holds it to where it was placed."""
+    """experiment1's emulated Crazyflies all pass, L1 with a Flow deck alone. A Flow deck knows only where
+    it moved since its estimator's reset, from kalman.initialX/Y/Z (0 at power-on). The bridge sets
+    those to the scenario's start before the reset, so the estimate of a vehicle placed at its start
+    reads its start, and the start check holds it to where it was placed."""
     s = load("experiment1")
     hw = s.hardware
     assert hw is not None
@@ -89,10 +80,16 @@ def test_a_flow_deck_vehicle_away_from_the_origin_passes_with_its_estimate_start
         r = fcswarm("preflight", str(path))
         estimate = fw.p_hat.copy()
         initial = [fw.params[f"kalman.initial{c}"] for c in "XYZ"]
-    assert math.hypot(switched_on[0], switched_on[1]) < 0.01
     assert r.code == 0, r.out + r.err
-    row = _rows(r.out)["L1"]
-    assert row.rstrip().endswith(" go") and "(relative)" in row and "flow" in row, row
+    rows = _rows(r.out)
+    assert set(rows) == {"L1", "L2", "L3", "L4", "F1", "F2"}, r.out
+    assert all(row.rstrip().endswith(" go") for row in rows.values()), r.out
+    assert all("converged" in row and "4.10 V" in row and "0.00 m off" in row for row in rows.values())
+    assert all("multiranger" in rows[n] for n in ("L1", "L2", "L3", "L4")), r.out
+    assert "preflight: 6 of 6 vehicles ready to fly" in r.out
+    assert math.hypot(switched_on[0], switched_on[1]) < 0.01
+    assert "(relative)" in rows["L1"] and "flow" in rows["L1"], rows["L1"]
+    assert not any("(relative)" in rows[n] for n in ("L2", "L3", "L4", "F1", "F2"))
     assert math.isclose(initial[0], start[0], abs_tol=1e-6) and math.isclose(
         initial[1], start[1], abs_tol=1e-6
     )
