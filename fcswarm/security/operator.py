@@ -21,14 +21,14 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import msgpack
-from cryptography.exceptions import InvalidSignature
-from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
-from cryptography.hazmat.primitives.serialization import Encoding, NoEncryption, PrivateFormat, PublicFormat
 
 from fcswarm.errors import FcswarmError
+
+if TYPE_CHECKING:  # cryptography (about 9 MB resident) loads only in a process that signs or verifies
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
 PRIVATE = "operator.key"
 PUBLIC = "operator.pub"
@@ -36,12 +36,21 @@ _CONTEXT = b"fcswarm-scenario\x00"
 
 
 def new_signer() -> Ed25519PrivateKey:
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
     return Ed25519PrivateKey.generate()
 
 
 def write_signer(folder: Path, signer: Ed25519PrivateKey, private: bool = True) -> Path:
     """Write ``operator.pub`` (and, with ``private``, ``operator.key`` readable by its owner only) into
     ``folder``; returns the public key's path."""
+    from cryptography.hazmat.primitives.serialization import (
+        Encoding,
+        NoEncryption,
+        PrivateFormat,
+        PublicFormat,
+    )
+
     if private:
         raw = signer.private_bytes(Encoding.Raw, PrivateFormat.Raw, NoEncryption())
         fd = os.open(folder / PRIVATE, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
@@ -68,10 +77,14 @@ def _raw(path: str | Path, what: str) -> bytes:
 
 
 def load_signer(path: str | Path) -> Ed25519PrivateKey:
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
     return Ed25519PrivateKey.from_private_bytes(_raw(path, "private"))
 
 
 def load_verifier(path: str | Path) -> Ed25519PublicKey:
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+
     return Ed25519PublicKey.from_public_bytes(_raw(path, "public"))
 
 
@@ -95,6 +108,8 @@ def accepted(verifier: Ed25519PublicKey | None, swarm: str, payload: bytes) -> s
         return None
     if verifier is None:
         return toml
+    from cryptography.exceptions import InvalidSignature
+
     try:
         verifier.verify(sig, _message(swarm, toml))
     except InvalidSignature:

@@ -17,7 +17,9 @@ from pathlib import Path
 
 import pytest
 
-HEAVY = ("scipy", "matplotlib")
+HEAVY = ("scipy", "matplotlib", "cryptography")
+"""cryptography (about 9 MB resident) only signs and checks the operator's signature on a served scenario
+(fcswarm/security/operator.py): no role process of a launch needs it, since the launcher serves it."""
 ROLES = ("agent", "planner", "world")
 
 
