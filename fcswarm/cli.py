@@ -1328,18 +1328,14 @@ def _preflight(args: argparse.Namespace) -> int:
     from hwbridge.preflight import check, report
 
     s = _load(args)
-    emulator = None
-    if args.bodies == "cfemu":
-        from simworld.cfemu.server import Emulator
-
-        base = free_udp_base(len(s.agents))
-        emulator = Emulator(s, base).start()
-        s = emulated(s, base)
-    try:
+    if args.bodies == "hardware":
         rows, radios = check(s, threading.Event())
-    finally:
-        if emulator is not None:
-            emulator.close()
+        return report(rows, radios, sys.stdout)
+    from simworld.cfemu.server import Emulator
+
+    base = free_udp_base(len(s.agents))
+    with Emulator(s, base):  # stopped on every path
+        rows, radios = check(emulated(s, base), threading.Event())
     return report(rows, radios, sys.stdout)
 
 

@@ -18,6 +18,7 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -208,16 +209,26 @@ class Bridge:
                 except Exception as exc:
                     log.error("%s: land failed: %s", name, exc)
 
-    def wait_landed(self, timeout: float) -> bool:
+    def wait_landed(self, timeout: float, report: Callable[[Vehicle], None] | None = None) -> bool:
+        """Wait until no landing vehicle is above 0.05 m (each below it is then ``landed``), at most
+        ``timeout`` s; ``report`` is called with every vehicle at the start, twice a second and at the
+        end (its health on the swarm's keys, so a ground station sees the landing)."""
         deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            flying = [
-                n for n, v in self.vehicles.items() if v.phase == "landing" and v.snapshot().p[2] > 0.05
-            ]
-            if not flying:
-                return True
+        reported = -math.inf
+        landed = False
+        while True:
+            for v in self.vehicles.values():
+                if v.phase == "landing" and v.snapshot().p[2] <= 0.05:
+                    v.phase = "landed"
+            landed = not any(v.phase == "landing" for v in self.vehicles.values())
+            now = time.monotonic()
+            if report is not None and (landed or now >= deadline or now - reported >= 0.5):
+                for v in self.vehicles.values():
+                    report(v)
+                reported = now
+            if landed or now >= deadline:
+                return landed
             time.sleep(0.05)
-        return False
 
     def emergency_stop(self) -> None:
         for name, v in self.vehicles.items():

@@ -86,7 +86,7 @@ def run(node: Node) -> int:
         return _fly(node, bridge, start, peers, ticking=names is None or node.name == next(iter(served)))
     finally:
         bridge.land()
-        bridge.wait_landed(hw.land_duration + 3.0)
+        bridge.wait_landed(hw.land_duration + 3.0, lambda v: _publish_health(node, v, time.monotonic()))
         bridge.close()
 
 
@@ -199,7 +199,9 @@ class Flight:
         else:  # the mission's last tick: a normal end, which the others must not take for a failure
             if self.peers is not None:
                 self.peers.say("done")
-        node.records.write({**node.summary(), "missed_ticks": self.missed, "events": self.events})
+        tick0 = time.time() - (time.monotonic() - self.start)  # tick 0 on the wall clock the bridges agree on
+        summary = {**node.summary(), "missed_ticks": self.missed, "events": self.events, "tick0": tick0}
+        node.records.write(summary)
         return code
 
     # -- the steps of a tick ---------------------------------------------------------------------------

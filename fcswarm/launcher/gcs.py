@@ -43,6 +43,9 @@ DEFAULT_ORIGIN = (47.397742, 8.545594, 488.0)
 """Latitude [deg], longitude [deg] and altitude [m, AMSL] of the local origin when none is given: the
 default home of PX4's simulator, a place every ground station's map has tiles for."""
 HEARTBEAT_PERIOD = 1.0
+BODY_SILENT = 3.0
+"""A bridge's health record older than this [s] (it sends one a second) stands for a silent bridge: the
+vehicle is shown as lost, its battery unknown."""
 ORIGIN_PERIOD = 5.0
 UINT16_MAX, INT16_MAX = 65535, 32767
 """MAVLink's "unknown" for a voltage and a temperature."""
@@ -173,13 +176,16 @@ class Forwarder:
 
     def heartbeat(self, name: str, flying: bool, body: dict[str, Any] | None = None) -> None:
         """``body``: the vehicle's newest health record from its bridge, if any; a lost radio link is
-        MAV_STATE_CRITICAL, a vehicle landed or stopped is not armed."""
+        MAV_STATE_CRITICAL, an emergency stop MAV_STATE_FLIGHT_TERMINATION, a vehicle landed or stopped is
+        not armed."""
         c = self.mav
-        down = body is not None and body.get("phase") in ("landed", "stopped")
-        flying = flying and not down
+        phase = body.get("phase") if body is not None else None
+        flying = flying and phase not in ("landed", "stopped")
         mode = c.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (c.MAV_MODE_FLAG_SAFETY_ARMED if flying else 0)
         state = c.MAV_STATE_ACTIVE if flying else c.MAV_STATE_STANDBY
-        if body is not None and body.get("lost"):
+        if phase == "stopped":  # the emergency stop: motors off and locked until rebooted
+            state = c.MAV_STATE_FLIGHT_TERMINATION
+        elif body is not None and body.get("lost"):
             state = c.MAV_STATE_CRITICAL
         self._send(
             name,
@@ -334,6 +340,14 @@ class _Stop:
         print(message, file=out, flush=True)
 
 
+def _current(body: dict[str, Any], now: float) -> dict[str, Any]:
+    """A bridge's newest health record as of ``now``; once it is older than BODY_SILENT, the vehicle is
+    lost to the ground station (whatever it said last) and its battery unknown."""
+    if now - float(body.get("heard_at", now)) <= BODY_SILENT:
+        return body
+    return {**body, "lost": "its bridge is silent", "vbat": None}
+
+
 def _phase_text(body: dict[str, Any]) -> str:
     """What a bridge's health record says of its vehicle in a few words: its phase, or why its link went."""
     lost = body.get("lost")
@@ -400,7 +414,7 @@ def gcs(
                 now = time.monotonic()
                 with w.cond:
                     states: dict[str, State] = {n: heard[k] for n, k in keys.items() if k in heard}
-                    bodies = {n: health[n] for n in ids if n in health}
+                    bodies = {n: _current(health[n], now) for n in ids if n in health}
                     alive = set(w.alive)
                 for name, body in bodies.items():  # the bridge's phase and link, as the ground station's log
                     said = _phase_text(body)

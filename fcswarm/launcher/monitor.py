@@ -85,8 +85,9 @@ class Watch:
 
     def follow_bodies(self) -> dict[str, dict[str, Any]]:
         """Subscribe to every body's health record (``body/<name>/health``: a bridge's radio link, phase
-        and battery, once a second) and keep the newest of each agent in the dict returned (read it under
-        :attr:`cond`). The simulated world publishes none."""
+        and battery, once a second) and keep the newest of each agent, with ``heard_at`` (when it arrived,
+        ``time.monotonic()``), in the dict returned (read it under :attr:`cond`). The simulated world
+        publishes none."""
         newest: dict[str, dict[str, Any]] = {}
 
         def take(sample: zenoh.Sample) -> None:
@@ -95,6 +96,7 @@ class Watch:
             except (ValueError, TypeError, msgpack.UnpackException):
                 return  # not msgpack
             if isinstance(record, dict) and isinstance(record.get("agent"), str):
+                record["heard_at"] = time.monotonic()  # when it arrived: a silent bridge's goes stale
                 with self.cond:
                     newest[record["agent"]] = record
 

@@ -153,9 +153,10 @@ class Firmware:
         """Flow-deck positioning: the estimate is where it moved since the estimator's reset, from
         ``kalman.initialX/Y/Z`` (0 at power-on), not where it is in the room."""
         self.frame = np.zeros(3)
-        """The estimate's origin minus the room's [m]: ``initial − position`` at the last reset (relative)."""
-        if relative:
-            self.frame = -np.array(position, float)  # switched on where it stands: the estimate reads 0
+        """The estimate's origin minus the room's [m]: ``initial − position`` in x and y at the last reset
+        (relative); 0 in z."""
+        if relative:  # switched on where it stands: it reads (0, 0) there, its height from the z-ranger
+            self.frame[:2] = -np.array(position, float)[:2]
         self._estimate = self._estimated()
         self.dt, self.boot = dt, boot
         self.params: dict[str, float] = dict(PARAM_DEFAULTS)
@@ -399,8 +400,8 @@ class Firmware:
         if name == "kalman.resetEstimation" and value:
             self.variance = 1.0
             if self.relative:  # the filter restarts at the initial position, wherever it stands
-                initial = np.array([self.params[f"kalman.initial{c}"] for c in "XYZ"], float)
-                self.frame = initial - self.p
+                initial = np.array([self.params[f"kalman.initial{c}"] for c in "XY"], float)
+                self.frame[:2] = initial - self.p[:2]  # height stays absolute: the deck's z-ranger
                 self._estimate = self._estimated()
 
     # -- commanders ------------------------------------------------------------------------------

@@ -51,7 +51,8 @@ def test_experiment1_with_emulated_crazyflies_completes_the_mission(tmp_path):
     s = load("experiment1", tolerant)
     code, folder = launch(s, str(tmp_path / "cfemu"), LaunchOptions(clock="wall", bodies="cfemu"))
     m = json.loads((folder / "metrics.json").read_text())
-    assert code == 0, (m["modes"], (folder / "logs" / "world.log").read_text()[-2000:])
+    logs = {log.name: log.read_text()[-1500:] for log in sorted((folder / "logs").glob("world*.log"))}
+    assert code == 0, (m["modes"], m["distributed"]["exit_codes"], logs)  # the bridges' logs say why
     assert m["goal_reached"] and m["collisions"] == 0
     # 100 % in most runs; 93 % seen with the machine at load 15-25 (followers lag after the escape)
     assert m["fraction_followers_inside_hull_after_T"] >= 0.9
@@ -82,14 +83,24 @@ def test_experiment1_with_emulated_crazyflies_completes_the_mission(tmp_path):
         for r in read_records(folder / "records" / f"agent-{a.name}.msgpack")
     )
     assert avoided > 100, avoided
-    # one tick clock: both bridges published tick k at the same instant (start agreed, hwbridge.process)
+    # one tick clock: both bridges put tick 0 at the same instant of the wall clock (the start they agree
+    # on, hwbridge.process.agree_start), and each then publishes tick k on time: on this loaded 2-core box
+    # a bridge's loop runs late now and then (medians of 0.06 ms idle, 8 ms under load), so the median gap
+    # is held to two ticks: a bridge that could not keep up at all
+    tick0 = [
+        next(r for r in reversed(read_records(folder / "records" / f"{b}.msgpack")) if r.get("summary"))[
+            "tick0"
+        ]
+        for b in bridges
+    ]
+    assert abs(tick0[0] - tick0[1]) < 0.002, tick0
     ticks = [
         {r["k"]: r["published"] for r in read_records(folder / "records" / f"{b}.msgpack") if "k" in r}
         for b in bridges
     ]
     common = sorted(set(ticks[0]) & set(ticks[1]))
     skew = np.median([abs(ticks[0][k] - ticks[1][k]) for k in common])
-    assert len(common) > 5000 and skew < 0.005, skew
+    assert len(common) > 5000 and skew < 2 * s.bodies.dt, skew
     print(
         f"cfemu mission: goal at {m['time_to_goal']:.1f} s, collisions {m['collisions']}, clearance "
         f"{m['min_obstacle_clearance']:.3f} m, off V's height {height:.3f} m, hull {100 * m['fraction_followers_inside_hull_after_T']:.1f} %, "

@@ -55,45 +55,35 @@ def test_each_reason_the_arm_check_refuses_is_a_no_go_row_and_a_non_zero_exit(fc
     assert "Traceback" not in r.err
 
 
-def test_every_vehicle_is_a_go_and_a_flow_deck_one_away_from_the_origin_starts_its_estimate_at_its_start(
+def test_every_emulated_vehicle_is_a_go_and_a_flow_deck_one_away_from_the_origin_reads_its_start(
     fcswarm, tmp_path
 ):
-    """experiment1's emulated Crazyflies all pass, L1 with a Flow deck alone. A Flow deck knows only where
-    it moved since its estimator's reset, from kalman.initialX/Y/Z (0 at power-on). The bridge sets
-    those to the scenario's start before the reset, so the estimate of a vehicle placed at its start
-    reads its start, and the start check holds it to where it was placed."""
+    """``preflight --bodies cfemu`` starts and stops its own emulated Crazyflies: experiment1's all pass,
+    L1 with a Flow deck alone. A Flow deck knows only where it moved since its estimator's reset, from
+    kalman.initialX/Y/Z (0 at power-on: the emulated L1 reads (0, 0) where it stands, 1.3 m from its
+    start, which the start check would refuse). The bridge sets those to the scenario's start before
+    the reset, so L1 reads its start: 0.00 m off."""
     s = load("experiment1")
     hw = s.hardware
     assert hw is not None
     flow = tuple(
         dataclasses.replace(v, decks=("multiranger", "flow")) if v.agent == "L1" else v for v in hw.vehicles
     )
-    s = s.replace(hardware=dataclasses.replace(hw, vehicles=flow))
     start = s.agent("L1").position
     assert start is not None and math.hypot(start[0], start[1]) > 1.0
-    base = free_udp_base(6)
-    with Emulator(s, base) as emu:
-        fw = emu.vehicle("L1")
-        switched_on = fw.p_hat.copy()  # its estimate before the bridge: the origin, 1.3 m from its start
-        path = tmp_path / "flow.toml"
-        path.write_text(to_toml(emulated(s, base)))
-        r = fcswarm("preflight", str(path))
-        estimate = fw.p_hat.copy()
-        initial = [fw.params[f"kalman.initial{c}"] for c in "XYZ"]
+    path = tmp_path / "flow.toml"
+    path.write_text(to_toml(s.replace(hardware=dataclasses.replace(hw, vehicles=flow))))
+    r = fcswarm("preflight", str(path), "--bodies", "cfemu")
     assert r.code == 0, r.out + r.err
     rows = _rows(r.out)
     assert set(rows) == {"L1", "L2", "L3", "L4", "F1", "F2"}, r.out
     assert all(row.rstrip().endswith(" go") for row in rows.values()), r.out
     assert all("converged" in row and "4.10 V" in row and "0.00 m off" in row for row in rows.values())
     assert all("multiranger" in rows[n] for n in ("L1", "L2", "L3", "L4")), r.out
-    assert "preflight: 6 of 6 vehicles ready to fly" in r.out
-    assert math.hypot(switched_on[0], switched_on[1]) < 0.01
     assert "(relative)" in rows["L1"] and "flow" in rows["L1"], rows["L1"]
     assert not any("(relative)" in rows[n] for n in ("L2", "L3", "L4", "F1", "F2"))
-    assert math.isclose(initial[0], start[0], abs_tol=1e-6) and math.isclose(
-        initial[1], start[1], abs_tol=1e-6
-    )
-    assert math.dist(estimate[:2], start[:2]) < 0.01
+    assert "no Crazyradio: every link is udp://" in r.out
+    assert "preflight: 6 of 6 vehicles ready to fly" in r.out
 
 
 def test_a_leader_without_its_multiranger_stops_a_launch_with_one_line_naming_it(fcswarm, tmp_path):

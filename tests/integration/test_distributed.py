@@ -454,7 +454,7 @@ def test_the_cfemu_compose_file_runs_its_bridges_against_the_emulator_service(tm
         procs["gcs"] = forwarder
         volts: dict[int, list[int]] = {}
         texts: dict[int, list[str]] = {}
-        while procs["planner"].poll() is None:
+        while any(procs[b].poll() is None for b in bridges):  # until every vehicle has landed
             msg = gs.recv_match(type=["SYS_STATUS", "BATTERY_STATUS", "STATUSTEXT"], timeout=1)
             if msg is None:
                 continue
@@ -474,12 +474,15 @@ def test_the_cfemu_compose_file_runs_its_bridges_against_the_emulator_service(tm
                 p.wait(10)
         router.close()
     # what the ground station saw of each vehicle: the voltage its emulated firmware reports (4.1 V at
-    # start, draining while it flies) and its phase
+    # start, draining while it flies) and its phases, the landing at the end included
     ids = {a.id: a.name for a in load("experiment1").agents}
     assert set(volts) == set(ids), volts
     assert all(v and all(3000 <= x <= 4100 for x in v) for v in volts.values()), volts
     assert all(v[-1] < v[0] for v in volts.values()), volts
-    assert all(f"{name}: formation" in texts.get(i, []) for i, name in ids.items()), texts
+    for i, name in ids.items():  # what it flew through, in order, as the ground station's log has it
+        said = texts.get(i, [])
+        assert f"{name}: formation" in said and f"{name}: landed" in said, texts
+        assert said.index(f"{name}: formation") < said.index(f"{name}: landed"), said
     fcswarm("collect", str(out))
     tr = Trajectory.load(out / "trajectory.npz")
     assert tr.t[-1] >= 5.9

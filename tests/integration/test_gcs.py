@@ -155,7 +155,7 @@ def test_a_ground_station_sees_each_agent_and_only_a_signed_land_stops_the_swarm
 
 def test_a_lost_radio_link_is_critical_and_the_battery_voltage_reaches_the_ground_station():
     """The forwarder's status frames on a real UDP socket, decoded by pymavlink as a ground station does."""
-    from fcswarm.launcher.gcs import Forwarder
+    from fcswarm.launcher.gcs import BODY_SILENT, Forwarder, _current
 
     port = free_port()
     gs = ground_station(port)
@@ -166,17 +166,24 @@ def test_a_lost_radio_link_is_critical_and_the_battery_voltage_reaches_the_groun
         fwd.heartbeat("L1", True, {"agent": "L1", "phase": "lost", "lost": "silent", "vbat": None})
         fwd.battery("L1", {"agent": "L1", "vbat": None})
         fwd.heartbeat("L1", True, {"agent": "L1", "phase": "landed", "lost": None, "vbat": 3.9})
-        got = [gs.recv_match(blocking=True, timeout=2) for _ in range(7)]
+        fwd.heartbeat("L1", True, {"agent": "L1", "phase": "stopped", "lost": None, "vbat": 3.9})
+        old = {"agent": "L1", "phase": "formation", "lost": None, "vbat": 3.9, "heard_at": 0.0}
+        silent = _current(old, BODY_SILENT + 0.1)  # a bridge that has said nothing for too long
+        fwd.heartbeat("L1", True, silent)
+        fwd.battery("L1", silent)
+        got = [gs.recv_match(blocking=True, timeout=2) for _ in range(11)]
     finally:
         fwd.close()
         gs.close()
     assert all(m is not None and m.get_srcSystem() == 3 for m in got), got
     beats = [m for m in got if m.get_type() == "HEARTBEAT"]
-    assert [b.system_status for b in beats] == [4, 5, 3]  # ACTIVE, CRITICAL, STANDBY
-    assert [bool(b.base_mode & 128) for b in beats] == [True, True, False]  # landed: not armed
+    # ACTIVE, CRITICAL (link lost), STANDBY (landed), FLIGHT_TERMINATION (emergency stop), CRITICAL (silent)
+    assert [b.system_status for b in beats] == [4, 5, 3, 8, 5]
+    assert [bool(b.base_mode & 128) for b in beats] == [True, True, False, False, True]
     status = [m.voltage_battery for m in got if m.get_type() == "SYS_STATUS"]
     cells = [m.voltages[0] for m in got if m.get_type() == "BATTERY_STATUS"]
-    assert status == cells == [3930, 65535]
+    assert status == cells == [3930, 65535, 65535]
+    assert _current(old, BODY_SILENT - 0.1) is old
 
 
 MAVPROXY = shutil.which("mavproxy.py", path=os.path.dirname(sys.executable)) or shutil.which("mavproxy.py")
