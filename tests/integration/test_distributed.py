@@ -480,8 +480,10 @@ def test_the_cfemu_compose_file_runs_its_bridges_against_the_emulator_service(tm
     # start, draining while it flies) and its phases, the landing at the end included
     ids = {a.id: a.name for a in load("experiment1").agents}
     assert set(volts) == set(ids), volts
-    assert all(v and all(3000 <= x <= 4100 for x in v) for v in volts.values()), volts
-    assert all(v[-1] < v[0] for v in volts.values()), volts
+    # 65535 is MAVLink's "unknown": sent while a bridge has said nothing for 3 s (before its flight starts)
+    known = {i: [x for x in v if x != 65535] for i, v in volts.items()}
+    assert all(v and all(3000 <= x <= 4100 for x in v) for v in known.values()), volts
+    assert all(v[-1] < v[0] for v in known.values()), volts
     for i, name in ids.items():  # what it flew through, in order, as the ground station's log has it
         said = texts.get(i, [])
         # "landing" is in each health record of the landing (twice a second); "landed" is in its bridge's last,
