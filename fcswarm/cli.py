@@ -1322,20 +1322,18 @@ def _add_preflight(sub: _Subparsers, name: str) -> None:
 
 
 def _preflight(args: argparse.Namespace) -> int:
-    import threading
-
     from fcswarm.launcher.hwlaunch import emulated, free_udp_base
     from hwbridge.preflight import check, report
 
     s = _load(args)
     if args.bodies == "hardware":
-        rows, radios = check(s, threading.Event())
+        rows, radios = check(s)
         return report(rows, radios, sys.stdout)
     from simworld.cfemu.server import Emulator
 
     base = free_udp_base(len(s.agents))
     with Emulator(s, base):  # stopped on every path
-        rows, radios = check(emulated(s, base), threading.Event())
+        rows, radios = check(emulated(s, base))
     return report(rows, radios, sys.stdout)
 
 

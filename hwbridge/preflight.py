@@ -15,7 +15,7 @@ import logging
 import math
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import astuple, dataclass
 from typing import Any, TextIO
 
 from fcswarm.config.hardware import DECKS, radio_loads, relative_positioning
@@ -119,10 +119,7 @@ def _protocol(cf: Any) -> str:
 
 def report(rows: list[Row], radios: list[str], out: TextIO) -> int:
     """Print the table, each radio's load and every problem; 0 when every vehicle is a go."""
-    cells = [COLUMNS] + [
-        (r.vehicle, r.uri, r.link, r.protocol, r.decks, r.battery, r.estimator, r.start, r.verdict)
-        for r in rows
-    ]
+    cells = [COLUMNS] + [(*astuple(r)[:-1], r.verdict) for r in rows]  # every field but the problems
     widths = [max(len(row[k]) for row in cells) for k in range(len(COLUMNS))]
     for k, row in enumerate(cells):
         print("  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)).rstrip(), file=out)

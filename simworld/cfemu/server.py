@@ -23,7 +23,7 @@ from dataclasses import replace
 import numpy as np
 
 from fcswarm.config.hardware import relative_positioning
-from fcswarm.config.scenario import BEAM_DIRECTIONS, Beam, Scenario
+from fcswarm.config.scenario import BEAM_DIRECTIONS, Agent, Beam, Scenario
 from fcswarm.errors import FcswarmError
 from simworld.cfemu import crtp
 from simworld.cfemu.firmware import INVALID_RANGE, Firmware
@@ -80,18 +80,7 @@ class Emulator:
         self.dt = s.bodies.dt
         self.names = tuple(a.name for a in s.agents)
         lag = s.bodies.acceleration_lag  # the inner loop of simworld's bodies (τ of eq. 1 + lag)
-        self.vehicles = [
-            Firmware(
-                (a.position[0], a.position[1], 0.0) if a.position else (0.0, 0.0, 0.0),
-                self.dt,
-                lag,
-                multiranger=_has_ranger(s, a.name, a.role == "leader"),
-                estimator=Estimator(s.positioning, [a.id], self.dt),
-                decks=_decks(s, a.name),
-                relative=_relative(s, a.name),
-            )
-            for a in s.agents
-        ]
+        self.vehicles = [_firmware(s, a, self.dt, lag) for a in s.agents]
         self.leaders = [i for i, a in enumerate(s.agents) if a.role == "leader"]
         sensors = replace(s.sensors, beams=RANGER_BEAMS, range=min(s.sensors.range, RANGER_MAX), rate=10.0)
         self.ranger = MultiRanger(sensors, World.from_obstacles(s.obstacles), self.dt)
@@ -257,23 +246,20 @@ class Emulator:
                 self._send(i, packet, self.clients[i], t)
 
 
-def _decks(s: Scenario, name: str) -> tuple[str, ...]:
-    """The decks the scenario lists for agent ``name``'s Crazyflie (none without a [hardware] entry)."""
-    v = s.hardware.vehicle(name) if s.hardware is not None else None
-    return v.decks if v is not None else ()
-
-
-def _relative(s: Scenario, name: str) -> bool:
-    """Whether agent ``name``'s Crazyflie positions itself with a Flow deck alone (its [hardware] decks)."""
-    v = s.hardware.vehicle(name) if s.hardware is not None else None
-    return v is not None and relative_positioning(v)
-
-
-def _has_ranger(s: Scenario, name: str, leader: bool) -> bool:
-    """Whether agent ``name``'s Crazyflie carries a multi-ranger: as its [hardware] entry lists, else
-    every leader (the planner's beams come from them)."""
-    v = s.hardware.vehicle(name) if s.hardware is not None else None
-    return "multiranger" in v.decks if v is not None else leader
+def _firmware(s: Scenario, a: Agent, dt: float, lag: float) -> Firmware:
+    """Agent ``a``'s emulated Crazyflie, standing at its start, with the decks its [hardware] entry lists:
+    a multi-ranger as listed (without an entry, every leader has one: the planner's beams come from
+    them), and a Flow deck alone making its estimate relative."""
+    v = s.hardware.vehicle(a.name) if s.hardware is not None else None
+    return Firmware(
+        (a.position[0], a.position[1], 0.0) if a.position else (0.0, 0.0, 0.0),
+        dt,
+        lag,
+        multiranger="multiranger" in v.decks if v is not None else a.role == "leader",
+        estimator=Estimator(s.positioning, [a.id], dt),
+        decks=v.decks if v is not None else (),
+        relative=v is not None and relative_positioning(v),
+    )
 
 
 def _millimetres(readings: dict[str, float | None], height: float) -> dict[str, int]:
