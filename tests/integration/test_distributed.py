@@ -30,8 +30,9 @@ bias, dropped samples, the acceleration's bandwidth. The agents never hear the t
 its route layer (docs/planner.md §7), so its evidence grid and searches are checked tick for tick too,
 and every agent its avoidance filter on what its body's relative sensor reports (docs/theory.md §8):
 without the filter two agents of this run come within 0.16 m of each other, so the filter acts. The
-leaders' wall barriers are set at 0.2 m, inside the route's 0.15 m clearance, so that they act too."""
-EXTRA = ["planner.mode=route", "safety.avoidance=true", "safety.avoid_wall=0.2"]
+leaders' wall barriers are set at 0.2 m, inside the route's 0.15 m clearance, so that they act too. It
+runs at 50 Hz, half the scenario's rate, which halves the suite's longest lockstep run."""
+EXTRA = ["planner.mode=route", "safety.avoidance=true", "safety.avoid_wall=0.2", "bodies.dt=0.02"]
 
 
 @pytest.fixture(scope="module")

@@ -4,6 +4,7 @@ claims of the planner issue, each a number that a broken planner, sensor or law 
 from __future__ import annotations
 
 import json
+from typing import Any
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ import pytest
 from fcswarm.config.scenario import load
 from fcswarm.results import metrics
 from simworld.reference import simulate
+from tests.flights import two_at_a_time
 
 pytestmark = pytest.mark.slow
 
@@ -24,25 +26,34 @@ MISSIONS = [
 ]
 
 
+def _fly(name: str, law: str) -> dict[str, Any]:
+    s = load(name, [f"controller.law={law}", "planner.mode=paper"])
+    tr = simulate(s)
+    return {"m": metrics.compute(s, tr), "radius": s.bodies.radius, "final_scale": tr.scale[-1]}
+
+
+@pytest.fixture(scope="module")
+def flown() -> dict[tuple[str, str], dict[str, Any]]:
+    return two_at_a_time(_fly, {(name, law): (name, law) for name, law, _ in MISSIONS})
+
+
 @pytest.mark.parametrize(("name", "law", "choked"), MISSIONS)
-def test_mission_reaches_the_goal_safely_and_squeezes_only_the_blocked_axes(name, law, choked):
+def test_mission_reaches_the_goal_safely_and_squeezes_only_the_blocked_axes(flown, name, law, choked):
     """Algorithm 2's sequence at each layout's choke point, with Algorithms 1 and 2 alone (pillars, whose
     default is the route layer, as its figure in docs/planner.md §5 is; with the route layer:
     tests/scenarios/test_traps.py)."""
-    s = load(name, [f"controller.law={law}", "planner.mode=paper"])
-    tr = simulate(s)
-    m = metrics.compute(s, tr)
+    m, radius = flown[name, law]["m"], flown[name, law]["radius"]
     assert m["goal_reached"], m["modes"]
     assert m["collisions"] == 0
-    assert m["min_obstacle_clearance"] > s.bodies.radius
-    assert m["min_agent_separation"] > 2 * s.bodies.radius
+    assert m["min_obstacle_clearance"] > radius
+    assert m["min_agent_separation"] > 2 * radius
     assert m["fraction_followers_inside_hull_after_T"] >= 0.99
     for axis in range(3):
         if axis in choked:
             assert m["min_scale"][axis] < 1.0  # shrunk at the choke point ...
         else:
             assert m["min_scale"][axis] == 1.0
-    np.testing.assert_allclose(tr.scale[-1], 1.0)  # ... and restored afterwards
+    np.testing.assert_allclose(flown[name, law]["final_scale"], 1.0)  # ... and restored afterwards
     modes = [e["mode"] for e in m["modes"]]
     for expected in ("choke-stop", "shrink", "pass", "restore", "arrived"):
         assert expected in modes, modes

@@ -6,18 +6,36 @@ tests/integration/test_distributed.py; the success rates over many seeds and und
 
 from __future__ import annotations
 
+from typing import Any
+
 import pytest
 
 from simworld.sweep import fly
+from tests.flights import two_at_a_time
+
+pytestmark = pytest.mark.slow
+
+NAMES = ["experiment1", "experiment2"]
+SEEDS = [0, 2]
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("seed", [0, 2])
-@pytest.mark.parametrize("name", ["experiment1", "experiment2"])
-def test_the_mission_succeeds_on_a_lighthouse_estimate_30_ms_late(name, seed):
+def _fly(name: str, seed: int) -> dict[str, Any]:
     sets = ["positioning.preset=lighthouse", "positioning.delay=0.03"]
     row, s, tr, _ = fly(name, [*sets, f"positioning.seed={seed}", f"sensors.seed={seed}"])
     assert not s.positioning.exact and s.positioning.delay == 0.03
-    assert row["goal_reached"], [(e["t"], e["mode"]) for e in tr.events]
+    return {"row": row, "radius": s.bodies.radius, "events": [(e["t"], e["mode"]) for e in tr.events]}
+
+
+@pytest.fixture(scope="module")
+def flown() -> dict[tuple[str, int], dict[str, Any]]:
+    return two_at_a_time(_fly, {(name, seed): (name, seed) for name in NAMES for seed in SEEDS})
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("name", NAMES)
+def test_the_mission_succeeds_on_a_lighthouse_estimate_30_ms_late(flown, name, seed):
+    run = flown[name, seed]
+    row = run["row"]
+    assert row["goal_reached"], run["events"]
     assert row["collisions"] == 0 and row["success"]
-    assert row["min_agent_separation"] > 2 * s.bodies.radius
+    assert row["min_agent_separation"] > 2 * run["radius"]

@@ -5,7 +5,6 @@ processes fly (neighbour accelerations a tick old, Remark 2: ``delayed``), which
 
 from __future__ import annotations
 
-from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -14,6 +13,7 @@ import pytest
 from fcswarm.config.scenario import Obstacle, load, validate
 from fcswarm.results import metrics
 from simworld.reference import simulate
+from tests.flights import two_at_a_time
 
 pytestmark = pytest.mark.slow
 
@@ -106,9 +106,7 @@ RUNS: dict[str, tuple[str, list[Obstacle] | None, list[str]]] = {
 
 @pytest.fixture(scope="module")
 def flown() -> dict[str, dict[str, Any]]:
-    with ProcessPoolExecutor(2) as pool:
-        futures = {name: pool.submit(_fly, *args) for name, args in RUNS.items()}
-        return {name: f.result() for name, f in futures.items()}
+    return two_at_a_time(_fly, RUNS)
 
 
 ROUTED = [name for name in RUNS if not name.endswith(", paper") and name != "closed box"]
