@@ -43,6 +43,14 @@ TIMEOUT = 30.0
 """How long a lockstep tick may wait for its inputs [s] before the agent gives up."""
 LATENCY_TAU = 1.0
 """Time constant [s] of the agent's running mean of its neighbours' sample age (for the gain clip)."""
+DELAYED_LINK = 1.5
+"""Mean age of the in-neighbour agents' samples [ticks] above which an agent's links count as delayed
+(the virtual leader's reference, carried forward on its own, does not count): it then feeds none of
+its in-neighbour agents' accelerations forward (the virtual leader's still), because feeding forward
+accelerations that left their senders a link delay ago closes a loop around the graph's cycles that
+rings instead of converging. Below it the samples are at most about one tick old, the lag of Remark 2's
+one-sample-late loop, which converges (docs/theory.md §3.4, items 2 and 5); an idle wall-clock run's
+mean is 0.7-0.9 tick."""
 LATE_JOIN = 1.0
 """An agent whose first full set of inputs comes after this mission time [s] has joined late; one whose
 body samples resume after a gap this long (a frozen process) is back: either re-arms its own window."""
@@ -152,6 +160,7 @@ class Agent:
         self.started = False  # wall clock: every input heard at least once
         self.hold: np.ndarray | None = None  # where the agent hovers while no in-neighbour is live
         self.latency = 0.0  # the age of the neighbour samples used, smoothed over LATENCY_TAU
+        self.agent_latency = 0.0  # the same over the in-neighbour agents only (not V's reference)
         self.alarms = Alarms(node, self.s.safety.min_separation)
         self.avoidance = avoidance.Avoidance.of(self.s.safety)
         # a leader's wall barriers, from its own beams (docs/theory.md §8)
@@ -370,10 +379,18 @@ class Agent:
         use = [w.names[j] for j in live]
         received = [got.reference if n == VIRTUAL_LEADER else got.states[n] for n in use]
         age_s = [t - x.t for x in received]  # of what arrived, before the reference is extrapolated
+        if self.wall:  # the neighbours' information is this old on top of the tick
+            step = min(1.0, dt / LATENCY_TAU)
+            self.latency += step * (float(np.mean(age_s)) - self.latency)
+            agents = [a for n, a in zip(use, age_s, strict=True) if n != VIRTUAL_LEADER]
+            if agents:
+                self.agent_latency += step * (float(np.mean(agents)) - self.agent_latency)
         used = [_extrapolated(x, t) if n == VIRTUAL_LEADER else x for n, x in zip(use, received, strict=True)]
         p_nb = np.array([x.p for x in used])
         v_nb = np.array([x.v for x in used])
         a_nb = np.array([x.a for x in used])
+        if self.agent_latency > DELAYED_LINK * dt:  # no agent's delayed acceleration fed forward
+            a_nb[[n != VIRTUAL_LEADER for n in use]] = 0.0
         weights = w.weights[live]
         if w.leader:
             delta = np.array([self.watch.scale * (w.offsets[w.name] - w.offsets[n]) for n in use])
@@ -384,9 +401,7 @@ class Agent:
             delta, delta_dot = None, None
         xi, zeta = local_errors(body.p, body.v, p_nb, v_nb, weights, delta, delta_dot)
         k1, k2 = w.schedule.gains(t, self.t0, self.rearmed)
-        if self.wall:  # the neighbours' information is this old on top of the tick: clip for it
-            age = float(np.mean(age_s))
-            self.latency += min(1.0, dt / LATENCY_TAU) * (age - self.latency)
+        if self.wall:  # clip the gains for the neighbours' sample age
             k1, k2 = delay_clip(k1, k2, dt, self.latency)
         mode = "normal" if len(live) == len(w.names) else "degraded"
         u = local_command(xi, zeta, weights, a_nb, k1, k2)

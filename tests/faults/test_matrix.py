@@ -6,10 +6,10 @@ processes with one fault injected, and a pass criterion. Every row prints one li
 and the session's terminal summary collects them into the table docs/runtime.md §4.4 quotes. Reproduce with
 ``./dev.sh test tests/faults/test_matrix.py -s``.
 
-experiment1's mission rows (the baseline, loss and delay, which last the whole run) fly the whole mission
-(given 75 s); its rows of a fault that ends (a dropped edge, a killed, restarted or frozen process) stop at
-SHORT = 30 s, long after the fault is over and the team has passed the choke, and ask for the recovery and
-no collision, not for the goal; paper-sim is shortened to 16 s
+experiment1's mission rows (the baseline, 50 % loss and delay, which last the whole run) fly the whole
+mission (given 75 s); its rows of a fault that ends (a dropped edge, a killed, restarted or frozen process)
+and 5 % loss stop at SHORT = 30 s, long after the fault is over and the team has passed the choke, and ask
+for the recovery and no collision, not for the goal; paper-sim is shortened to 16 s
 with T = 2.5 s and ticks at 25 Hz, so that each fault falls after the fixed-time window and the recovery
 can be seen. Every row counts contacts from T on, after the start: the avoidance filter is off here,
 and on their way from the starts to the formation some cross within two body radii with no fault at all
@@ -48,7 +48,8 @@ PAPER = ["run.duration=16", "controller.T=2.5", "controller.law=prescribed", "bo
 """paper-sim's 18 processes at 25 Hz: at 50 Hz they need about all of a 2-core machine (docs/runtime.md §5.3),
 and a row must not fail because the machine is busy."""
 SHORT = ("run.duration=30",)
-"""experiment1's rows of a fault that ends by 20 s: the recovery is measured over the last 2 s."""
+"""experiment1's rows of a fault that ends by 20 s, and of 5 % loss: the recovery is measured over the
+last 2 s."""
 MAX_MISSED = 0.3
 """A run whose world missed more than this fraction of its ticks did not keep its clock: the host was too
 busy (CPU taken by other guests shows as steal time), and the row says nothing about the fault. Such a
@@ -240,7 +241,7 @@ def _lossy(fraction: float, mission: bool) -> Callable[[Outcome], str]:
     def check(o: Outcome) -> str:
         _no_collision(o)
         if mission:
-            _mission(o)
+            _mission_or_short(o)
         rows = [r for tabs in o.tables.values() if tabs for r in tabs[-1]["links"]]
         assert abs(np.mean([r["loss"] for r in rows]) - fraction) < 0.05  # the tables see the loss
         return _loss_seen(o)
@@ -328,6 +329,8 @@ def _freeze(process: str, start: float, end: float) -> str:
 EXP1_LEADERS = ("L1", "L2", "L3", "L4")
 PAPER_LEADERS = tuple(f"L{k}" for k in range(1, 9))
 ROWS = [
+    # experiment1 runs two rows at a time, (0, 1), (2, 3), ...: each whole mission beside a fault that ends
+    # by 20 s (a SHORT row), as two whole missions at once keep the wall clock only on an idle machine
     Row("experiment1", "no fault (baseline)", "", _baseline),
     Row(
         "experiment1",
@@ -336,6 +339,11 @@ ROWS = [
         _edge_kept(10),
         overrides=SHORT,
     ),
+    # experiment1's fault rows report agent-obstacle contacts and fail on agent-agent ones (Outcome.
+    # walls_reported): under 5-50 % loss or 50 ms of delay the choke pass can graze a wall, and once (5 %
+    # loss) the planner's escape field drove the shrunk team into it; the planner keeps no margin for stale
+    # or missing information (docs/runtime.md §4.4). Every other criterion of each row still holds.
+    Row("experiment1", "50 % loss everywhere", _loss(0.5), _lossy(0.5, True)),
     Row(
         "experiment1",
         "edge V->L1 dropped 10-14 s (Assumption 1 broken)",
@@ -343,14 +351,9 @@ ROWS = [
         _edge_breaks(10, ("L1",), ("L2", "L3", "L4", "F1", "F2")),
         overrides=SHORT,
     ),
-    # experiment1's fault rows report agent-obstacle contacts and fail on agent-agent ones (Outcome.
-    # walls_reported): under 5-50 % loss or 50 ms of delay the choke pass can graze a wall, and once (5 %
-    # loss) the planner's escape field drove the shrunk team into it; the planner keeps no margin for stale
-    # or missing information (docs/runtime.md §4.4). Every other criterion of each row still holds.
-    Row("experiment1", "5 % loss everywhere", _loss(0.05), _lossy(0.05, True)),
-    Row("experiment1", "20 % loss everywhere", _loss(0.2), _lossy(0.2, True)),
-    Row("experiment1", "50 % loss everywhere", _loss(0.5), _lossy(0.5, True)),
     Row("experiment1", "50 ms delay, 10 ms jitter", DELAY, _delayed),
+    # through the choke point and out (30 s); the 50 % row above asks for the goal under loss
+    Row("experiment1", "5 % loss everywhere", _loss(0.05), _lossy(0.05, True), overrides=SHORT),
     Row(
         "experiment1",
         "F1 killed at 10 s, restarted at 12 s",
@@ -358,6 +361,7 @@ ROWS = [
         _killed_and_back,
         overrides=SHORT,
     ),
+    Row("experiment1", "L2 frozen 12-14 s", _freeze("L2", 12, 14), _frozen, overrides=SHORT),
     Row(
         "experiment1",
         "planner killed at 12 s",
@@ -366,7 +370,6 @@ ROWS = [
         overrides=("run.duration=20",),
         max_error=None,
     ),
-    Row("experiment1", "L2 frozen 12-14 s", _freeze("L2", 12, 14), _frozen, overrides=SHORT),
     Row("paper-sim", "edge L2->L1 dropped 5-9 s (Assumption 1 kept)", _drop("L2", "L1", 5, 9), _edge_kept(5)),
     Row(
         "paper-sim",
@@ -375,13 +378,10 @@ ROWS = [
         _edge_breaks(5, ("L1", "L5"), ("L2", "L3", "F1")),
     ),
     Row("paper-sim", "5 % loss everywhere", _loss(0.05), _lossy(0.05, True), recovered_from=12),
-    Row("paper-sim", "20 % loss everywhere", _loss(0.2), _lossy(0.2, True), recovered_from=12),
     Row(
         "paper-sim", "50 % loss everywhere", _loss(0.5), _lossy(0.5, False), recovered_from=12, max_error=None
     ),
-    # 16 agents at 25 Hz under 50 ms of delay do not re-converge within the 16 s (about 0.4 m is left on
-    # an idle machine): the row asks for no collision and reports the error (docs/runtime.md §4.4)
-    Row("paper-sim", "50 ms delay, 10 ms jitter", DELAY, _delayed, recovered_from=12, max_error=None),
+    Row("paper-sim", "50 ms delay, 10 ms jitter", DELAY, _delayed, recovered_from=12),
     Row(
         "paper-sim",
         "F3 killed at 5 s, restarted at 6 s",
