@@ -10,6 +10,10 @@ Each tick k of the lockstep clock:
    accelerations of tick k (their bodies' measured accelerations: one sample late, Remark 2) and sends
    u_i to its body.
 
+On the wall clock an agent uses the newest samples it has, clips its gains for their age, and once its
+in-neighbour agents' samples are on average over DELAYED_LINK ticks old feeds none of their
+accelerations forward (docs/theory.md §3.4, item 5).
+
 The window of the fixed-time law re-arms, for a leader, when s jumps (its offsets move faster than the
 planner's shrink and restore rates allow) and when a change of s ends; during a smooth change the δ̂̇
 feed-forward follows the moving offsets under the running window. A follower has no offsets and does not
@@ -50,7 +54,9 @@ its in-neighbour agents' accelerations forward (the virtual leader's still), bec
 accelerations that left their senders a link delay ago closes a loop around the graph's cycles that
 rings instead of converging. Below it the samples are at most about one tick old, the lag of Remark 2's
 one-sample-late loop, which converges (docs/theory.md §3.4, items 2 and 5); an idle wall-clock run's
-mean is 0.7-0.9 tick."""
+mean is 0.7-0.9 tick. Whatever makes the samples old counts: a link delay, heavy loss (50 % loss adds
+about a tick), or a host too busy to deliver them in time. The mean runs over LATENCY_TAU and starts at
+0, so under a delay from the start the rule takes about a second to act."""
 LATE_JOIN = 1.0
 """An agent whose first full set of inputs comes after this mission time [s] has joined late; one whose
 body samples resume after a gap this long (a frozen process) is back: either re-arms its own window."""
@@ -161,6 +167,7 @@ class Agent:
         self.hold: np.ndarray | None = None  # where the agent hovers while no in-neighbour is live
         self.latency = 0.0  # the age of the neighbour samples used, smoothed over LATENCY_TAU
         self.agent_latency = 0.0  # the same over the in-neighbour agents only (not V's reference)
+        self.delayed = False  # the wall clock: agent_latency is over DELAYED_LINK ticks
         self.alarms = Alarms(node, self.s.safety.min_separation)
         self.avoidance = avoidance.Avoidance.of(self.s.safety)
         # a leader's wall barriers, from its own beams (docs/theory.md §8)
@@ -373,8 +380,9 @@ class Agent:
         self, t: float, got: Inputs, live: list[int], rate: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, str, list[int]]:
         """ξ_i, ζ_i (eqs. 3-6) and u_i (eq. 15/23 or the prescribed-time law) over the live in-neighbours,
-        with their accelerations fed forward (Remark 2); the gains clipped for the neighbours' sample
-        age on the wall clock. Returns (ξ, ζ, u, mode, ages in ticks)."""
+        with their accelerations fed forward (Remark 2); on the wall clock the gains clipped for the
+        neighbours' sample age, and no agent's acceleration fed forward over delayed links
+        (:data:`DELAYED_LINK`). Returns (ξ, ζ, u, mode, ages in ticks)."""
         w, body, dt = self.w, got.body, self.dt
         use = [w.names[j] for j in live]
         received = [got.reference if n == VIRTUAL_LEADER else got.states[n] for n in use]
@@ -389,7 +397,8 @@ class Agent:
         p_nb = np.array([x.p for x in used])
         v_nb = np.array([x.v for x in used])
         a_nb = np.array([x.a for x in used])
-        if self.agent_latency > DELAYED_LINK * dt:  # no agent's delayed acceleration fed forward
+        self._delayed_links(t, self.agent_latency > DELAYED_LINK * dt)
+        if self.delayed:  # no agent's delayed acceleration fed forward
             a_nb[[n != VIRTUAL_LEADER for n in use]] = 0.0
         weights = w.weights[live]
         if w.leader:
@@ -406,6 +415,23 @@ class Agent:
         mode = "normal" if len(live) == len(w.names) else "degraded"
         u = local_command(xi, zeta, weights, a_nb, k1, k2)
         return xi, zeta, u, mode, [round(a / dt) for a in age_s]
+
+    def _delayed_links(self, t: float, delayed: bool) -> None:
+        """Say (log, record) when the links start and stop counting as delayed (:data:`DELAYED_LINK`)."""
+        if delayed == self.delayed:
+            return
+        self.delayed = delayed
+        age = 1e3 * self.agent_latency
+        if delayed:
+            self.node.log.warning(
+                "t = %.2f s: in-neighbours' samples %.0f ms old on average: their accelerations are no "
+                "longer fed forward",
+                t,
+                age,
+            )
+        else:
+            self.node.log.info("t = %.2f s: in-neighbours' samples timely again (%.0f ms)", t, age)
+        self.node.records.write({"event": "links-delayed" if delayed else "links-timely", "t": t})
 
     def _limits(self, u: np.ndarray, body: Any, mode: str) -> tuple[np.ndarray, str]:
         """Safety limits in every mode: the geofence, then the bounds on |u| and |v|."""

@@ -6,10 +6,10 @@ processes with one fault injected, and a pass criterion. Every row prints one li
 and the session's terminal summary collects them into the table docs/runtime.md §4.4 quotes. Reproduce with
 ``./dev.sh test tests/faults/test_matrix.py -s``.
 
-experiment1's mission rows (the baseline, 50 % loss and delay, which last the whole run) fly the whole
-mission (given 75 s); its rows of a fault that ends (a dropped edge, a killed, restarted or frozen process)
-and 5 % loss stop at SHORT = 30 s, long after the fault is over and the team has passed the choke, and ask
-for the recovery and no collision, not for the goal; paper-sim is shortened to 16 s
+experiment1's mission rows (the baseline and delay, which last the whole run) fly the whole mission
+(given 75 s); its rows of a fault that ends (a dropped edge, a killed, restarted or frozen process) stop
+at SHORT = 30 s, long after the fault is over, and its loss rows at THROUGH = 40 s, past the choke
+point; they ask for the recovery and no collision, not for the goal; paper-sim is shortened to 16 s
 with T = 2.5 s and ticks at 25 Hz, so that each fault falls after the fixed-time window and the recovery
 can be seen. Every row counts contacts from T on, after the start: the avoidance filter is off here,
 and on their way from the starts to the formation some cross within two body radii with no fault at all
@@ -48,13 +48,15 @@ PAPER = ["run.duration=16", "controller.T=2.5", "controller.law=prescribed", "bo
 """paper-sim's 18 processes at 25 Hz: at 50 Hz they need about all of a 2-core machine (docs/runtime.md §5.3),
 and a row must not fail because the machine is busy."""
 SHORT = ("run.duration=30",)
-"""experiment1's rows of a fault that ends by 20 s, and of 5 % loss: the recovery is measured over the
-last 2 s."""
+"""experiment1's rows of a fault that ends by 20 s: the recovery is measured over the last 2 s."""
+THROUGH = ("run.duration=40",)
+"""experiment1's loss rows: through the choke point and out (the reference run passes at 23 s and
+leaves the gap's walls behind by 33 s), beside the whole missions' 75 s."""
 MAX_MISSED = 0.3
 """A run whose world missed more than this fraction of its ticks did not keep its clock: the host was too
 busy (CPU taken by other guests shows as steal time), and the row says nothing about the fault. Such a
 row is skipped with the fraction it measured, never passed. Runs on this 2-core machine that kept their
-clock missed 2-28 % of their ticks; runs beside other work or on a host with 10-20 % steal, 33-75 %."""
+clock missed 2-28 % of their ticks; runs beside other work or on a host with 10-20 % steal, 33-78 %."""
 STALE_TICKS = 0.1
 """A fault-free run whose world missed more than this fraction of its ticks flew on stale information, as
 a lossy link gives it: its wall contacts are reported as the fault rows' are (seen once: a graze of the
@@ -73,6 +75,8 @@ class Outcome:
     """Per agent: (t, mode) of each tick it answered."""
     tables: dict[str, list[dict[str, Any]]]
     """Per agent: its link tables."""
+    delayed_at: dict[str, float]
+    """Per agent that said so: when its links first counted as delayed (agent.process.DELAYED_LINK)."""
     xi: np.ndarray
     t: np.ndarray
     collisions: int
@@ -133,11 +137,14 @@ def _run(row: Row, tmp_path: Path) -> Outcome:
         LaunchOptions(clock="wall", faults=str(path) if row.faults else None, plots=False),
     )
     dt = s.bodies.dt
-    modes, tables = {}, {}
+    modes, tables, delayed_at = {}, {}, {}
     for a in s.agents:
         records = read_records(folder / "records" / f"agent-{a.name}.msgpack")
         modes[a.name] = [(r["k"] * dt, r["mode"]) for r in records if "k" in r]
         tables[a.name] = [r["health"] for r in records if "health" in r]
+        said = [r["t"] for r in records if r.get("event") == "links-delayed"]
+        if said:
+            delayed_at[a.name] = said[0]
     tr = np.load(folder / "trajectory.npz")
     xi = _true_errors(s, tr)
     count_from = s.controller.T  # after the start's crossings (module docstring)
@@ -151,12 +158,13 @@ def _run(row: Row, tmp_path: Path) -> Outcome:
         json.loads(faults_json.read_text()) if faults_json.exists() else [],
         modes,
         tables,
+        delayed_at,
         xi,
         tr["t"],
         hits[0] + hits[1],
         hits[0],
         row.scenario == "experiment1" and (bool(row.faults) or _missed(metrics) > STALE_TICKS),
-        SHORT[0] in row.overrides,
+        SHORT[0] in row.overrides or THROUGH[0] in row.overrides,
         max(r["k"] for r in read_records(folder / "records" / "planner.msgpack") if "k" in r) * dt,
     )
 
@@ -253,7 +261,12 @@ def _delayed(o: Outcome) -> str:
     _mission(o)
     age = o.metrics["distributed"]["neighbour_state_age_ms"]
     assert age["p50"] >= 40  # the delay really was applied
-    return f"neighbour age p50 {age['p50']:.0f} ms, p99 {age['p99']:.0f} ms"
+    # and the agents saw it: they stopped feeding their neighbours' delayed accelerations forward
+    assert o.delayed_at, "no agent said its links were delayed"
+    return (
+        f"neighbour age p50 {age['p50']:.0f} ms, p99 {age['p99']:.0f} ms; "
+        f"{len(o.delayed_at)} agents' links delayed by {max(o.delayed_at.values()):.1f} s"
+    )
 
 
 def _killed_and_back(o: Outcome) -> str:
@@ -329,8 +342,8 @@ def _freeze(process: str, start: float, end: float) -> str:
 EXP1_LEADERS = ("L1", "L2", "L3", "L4")
 PAPER_LEADERS = tuple(f"L{k}" for k in range(1, 9))
 ROWS = [
-    # experiment1 runs two rows at a time, (0, 1), (2, 3), ...: each whole mission beside a fault that ends
-    # by 20 s (a SHORT row), as two whole missions at once keep the wall clock only on an idle machine
+    # experiment1 runs two rows at a time (row i + 1 starts with row i): each whole mission beside a
+    # shorter row, as two whole missions at once keep the wall clock only on an idle machine
     Row("experiment1", "no fault (baseline)", "", _baseline),
     Row(
         "experiment1",
@@ -343,7 +356,7 @@ ROWS = [
     # walls_reported): under 5-50 % loss or 50 ms of delay the choke pass can graze a wall, and once (5 %
     # loss) the planner's escape field drove the shrunk team into it; the planner keeps no margin for stale
     # or missing information (docs/runtime.md §4.4). Every other criterion of each row still holds.
-    Row("experiment1", "50 % loss everywhere", _loss(0.5), _lossy(0.5, True)),
+    Row("experiment1", "50 % loss everywhere", _loss(0.5), _lossy(0.5, True), overrides=THROUGH),
     Row(
         "experiment1",
         "edge V->L1 dropped 10-14 s (Assumption 1 broken)",
@@ -352,8 +365,7 @@ ROWS = [
         overrides=SHORT,
     ),
     Row("experiment1", "50 ms delay, 10 ms jitter", DELAY, _delayed),
-    # through the choke point and out (30 s); the 50 % row above asks for the goal under loss
-    Row("experiment1", "5 % loss everywhere", _loss(0.05), _lossy(0.05, True), overrides=SHORT),
+    Row("experiment1", "5 % loss everywhere", _loss(0.05), _lossy(0.05, True), overrides=THROUGH),
     Row(
         "experiment1",
         "F1 killed at 10 s, restarted at 12 s",

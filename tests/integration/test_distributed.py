@@ -24,8 +24,8 @@ from simworld.reference import ReferenceRunner
 pytestmark = pytest.mark.slow
 
 
-SENSING = ["positioning.preset=lighthouse", "positioning.delay=0.03", "positioning.seed=1"]
-"""experiment1 as a Lighthouse deck estimates it, 30 ms late (docs/sensing.md §2): noise, a drifting
+SENSING = ["positioning.preset=lighthouse", "positioning.delay=0.04", "positioning.seed=1"]
+"""experiment1 as a Lighthouse deck estimates it, 40 ms (two ticks) late (docs/sensing.md §2): noise, a drifting
 bias, dropped samples, the acceleration's bandwidth. The agents never hear the truth. The planner runs
 its route layer (docs/planner.md §7), so its evidence grid and searches are checked tick for tick too,
 and every agent its avoidance filter on what its body's relative sensor reports (docs/theory.md §8):
@@ -62,7 +62,7 @@ def test_distributed_experiment1_equals_the_reference_tick_for_tick(experiment1_
     assert distributed.p.shape == reference.p.shape
     gap = float(np.abs(distributed.p - reference.p).max())
     print(f"experiment1: max position difference distributed vs reference = {gap:.3g} m")
-    assert gap <= 1e-9  # docs/runtime.md §5.3: 1.2e-15 m
+    assert gap <= 1e-9  # docs/runtime.md §5.3: 0 m at 50 Hz, about 1e-15 m at 100 Hz
     # every applied command; the last tick's are only recorded, and an agent may end before the world
     # hears its last one (the world then records the one it held: simworld/process.py)
     assert np.abs(distributed.u[:-1] - reference.u[:-1]).max() <= 1e-9
