@@ -33,6 +33,12 @@ from fcswarm.runtime.tlog import Tlog
 from fcswarm.security import operator
 from fcswarm.security.credentials import load as load_credentials
 
+LINK_GRACE = 5.0
+"""On the wall clock, how long [s] a process that has heard every linked process's ``alive`` token waits
+for all its links before it goes on with those it has: a process restarted into a running swarm once
+waited out the whole run for a peer that did not dial it again (the fault matrix, a loaded machine),
+while the swarm flew on without it. Lockstep waits, as a tick cannot start without every input."""
+
 
 @dataclass(frozen=True)
 class NodeOptions:
@@ -260,7 +266,16 @@ class Node:
         if not ok:
             missing = sorted(set(self.options.peers) - self._alive)
             raise FcswarmError(f"{self.name}: no sign of {', '.join(missing)} within {timeout:g} s")
+        grace = time.monotonic() + LINK_GRACE
         while self.link_count() < self.options.links and not self.stop.is_set():
+            if self.options.clock == "wall" and time.monotonic() > grace:
+                self.log.warning(
+                    "%d of %d links up after %g s; going on (the others may still come up)",
+                    self.link_count(),
+                    self.options.links,
+                    LINK_GRACE,
+                )
+                break
             if time.monotonic() > deadline:
                 raise FcswarmError(f"{self.name}: only {self.link_count()} of {self.options.links} links up")
             time.sleep(0.01)
