@@ -387,19 +387,20 @@ class Agent:
         use = [w.names[j] for j in live]
         received = [got.reference if n == VIRTUAL_LEADER else got.states[n] for n in use]
         age_s = [t - x.t for x in received]  # of what arrived, before the reference is extrapolated
+        agent = np.array([n != VIRTUAL_LEADER for n in use], dtype=bool)  # the in-neighbours that are agents
         if self.wall:  # the neighbours' information is this old on top of the tick
             step = min(1.0, dt / LATENCY_TAU)
-            self.latency += step * (float(np.mean(age_s)) - self.latency)
-            agents = [a for n, a in zip(use, age_s, strict=True) if n != VIRTUAL_LEADER]
-            if agents:
-                self.agent_latency += step * (float(np.mean(agents)) - self.agent_latency)
+            ages = np.array(age_s)
+            self.latency += step * (float(ages.mean()) - self.latency)
+            if agent.any():
+                self.agent_latency += step * (float(ages[agent].mean()) - self.agent_latency)
         used = [_extrapolated(x, t) if n == VIRTUAL_LEADER else x for n, x in zip(use, received, strict=True)]
         p_nb = np.array([x.p for x in used])
         v_nb = np.array([x.v for x in used])
         a_nb = np.array([x.a for x in used])
         self._delayed_links(t, self.agent_latency > DELAYED_LINK * dt)
         if self.delayed:  # no agent's delayed acceleration fed forward
-            a_nb[[n != VIRTUAL_LEADER for n in use]] = 0.0
+            a_nb[agent] = 0.0
         weights = w.weights[live]
         if w.leader:
             delta = np.array([self.watch.scale * (w.offsets[w.name] - w.offsets[n]) for n in use])

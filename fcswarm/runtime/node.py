@@ -35,9 +35,10 @@ from fcswarm.security.credentials import load as load_credentials
 
 LINK_GRACE = 5.0
 """On the wall clock, how long [s] a process that has heard every linked process's ``alive`` token waits
-for all its links before it goes on with those it has: a process restarted into a running swarm once
-waited out the whole run for a peer that did not dial it again (the fault matrix, a loaded machine),
-while the swarm flew on without it. Lockstep waits, as a tick cannot start without every input."""
+for all its links before it goes on with those it has: a process restarted into a running swarm may
+wait for a peer that does not dial it again soon, while the swarm flies on without it; what arrives over
+the links it has is already used, and a missing link shows in the link table. Lockstep waits, as a tick
+cannot start without every input."""
 
 
 @dataclass(frozen=True)

@@ -36,6 +36,7 @@ from fcswarm.graph.topology import Topology
 from fcswarm.launcher.launch import LaunchOptions, launch
 from fcswarm.results.metrics import contacts
 from fcswarm.runtime.node import read_records
+from tests.wallclock import MAX_MISSED, missed
 
 pytestmark = [pytest.mark.slow, pytest.mark.matrix]
 
@@ -52,11 +53,6 @@ SHORT = ("run.duration=30",)
 THROUGH = ("run.duration=40",)
 """experiment1's loss rows: through the choke point and out (the reference run passes at 23 s and
 leaves the gap's walls behind by 33 s), beside the whole missions' 75 s."""
-MAX_MISSED = 0.3
-"""A run whose world missed more than this fraction of its ticks did not keep its clock: the host was too
-busy (CPU taken by other guests shows as steal time), and the row says nothing about the fault. Such a
-row is skipped with the fraction it measured, never passed. Runs on this 2-core machine that kept their
-clock missed 2-28 % of their ticks; runs beside other work or on a host with 10-20 % steal, 33-78 %."""
 STALE_TICKS = 0.1
 """A fault-free run whose world missed more than this fraction of its ticks flew on stale information, as
 a lossy link gives it: its wall contacts are reported as the fault rows' are (seen once: a graze of the
@@ -121,10 +117,6 @@ class Row:
     the planner is gone and the team holds wherever it was)."""
 
 
-def _missed(metrics: dict[str, Any]) -> float:
-    return float(metrics["distributed"]["missed_tick_fraction"] or 0.0)
-
-
 def _run(row: Row, tmp_path: Path) -> Outcome:
     path = tmp_path / "faults.toml"
     path.write_text(row.faults)
@@ -163,7 +155,7 @@ def _run(row: Row, tmp_path: Path) -> Outcome:
         tr["t"],
         hits[0] + hits[1],
         hits[0],
-        row.scenario == "experiment1" and (bool(row.faults) or _missed(metrics) > STALE_TICKS),
+        row.scenario == "experiment1" and (bool(row.faults) or missed(metrics) > STALE_TICKS),
         SHORT[0] in row.overrides or THROUGH[0] in row.overrides,
         max(r["k"] for r in read_records(folder / "records" / "planner.msgpack") if "k" in r) * dt,
     )
@@ -438,14 +430,12 @@ def _outcome(i: int, tmp_path_factory: pytest.TempPathFactory) -> Outcome:
 def test_fault_matrix_row(i, tmp_path_factory):
     row = ROWS[i]
     o = _outcome(i, tmp_path_factory)
-    missed = _missed(o.metrics)
-    if missed > MAX_MISSED:
-        line = (
-            f"MATRIX | {row.scenario} | {row.label} | - | - | - | - | skipped: {missed:.0%} of ticks missed"
-        )
+    late = missed(o.metrics)
+    if late > MAX_MISSED:
+        line = f"MATRIX | {row.scenario} | {row.label} | - | - | - | - | skipped: {late:.0%} of ticks missed"
         print(line)
         MATRIX.append(line)
-        pytest.skip(f"the host did not keep the wall clock: {missed:.0%} of the world's ticks missed")
+        pytest.skip(f"the host did not keep the wall clock: {late:.0%} of the world's ticks missed")
     detection = "-"
     verdict = "FAIL"  # until every check has passed
     after = row.recovered_from or o.t[-1] - 2.0

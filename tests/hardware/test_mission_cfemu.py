@@ -15,7 +15,7 @@ from fcswarm.launcher.hwlaunch import prepare
 from fcswarm.launcher.mesh import WORLD, command, make_plan
 from fcswarm.protocol.keys import worlds
 from fcswarm.runtime.node import read_records
-from tests.faults.test_matrix import MAX_MISSED
+from tests.wallclock import MAX_MISSED, missed
 
 
 def test_agents_start_with_the_same_command_lines_as_in_simulation(tmp_path):
@@ -52,9 +52,9 @@ def test_experiment1_with_emulated_crazyflies_completes_the_mission(tmp_path):
     s = load("experiment1", tolerant)
     code, folder = launch(s, str(tmp_path / "cfemu"), LaunchOptions(clock="wall", bodies="cfemu"))
     m = json.loads((folder / "metrics.json").read_text())
-    missed = m["distributed"]["missed_tick_fraction"] or 0.0
-    if missed > MAX_MISSED:  # the fault matrix's rule: such a run says nothing about the mission
-        pytest.skip(f"the host did not keep the wall clock: the bridges missed {missed:.0%} of their ticks")
+    late = missed(m)
+    if late > MAX_MISSED:
+        pytest.skip(f"the host did not keep the wall clock: the bridges missed {late:.0%} of their ticks")
     logs = {log.name: log.read_text()[-1500:] for log in sorted((folder / "logs").glob("world*.log"))}
     assert code == 0, (m["modes"], m["distributed"]["exit_codes"], logs)  # the bridges' logs say why
     assert m["goal_reached"] and m["collisions"] == 0
