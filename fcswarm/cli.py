@@ -1041,6 +1041,8 @@ _ROLES = {
     "planner": "the planner process: the virtual leader, hears only the leaders",
     "world": "the world process: bodies and the leaders' range beams",
     "hwbridge": "the hardware bridge: the scenario's Crazyflies over cflib, in the world's place",
+    "mocap": "the motion-capture adapter: [hardware.mocap]'s rigid bodies (Qualisys QTM real-time "
+    "protocol) as each vehicle's pose, which its bridge forwards as external positions",
 }
 
 
@@ -1062,6 +1064,14 @@ def _add_process(sub: _Subparsers, name: str) -> None:
             metavar="GROUP",
             help="drive only this bridge group of the [hardware] section (default one per Crazyradio: "
             "radio0, radio1, ...); the process is then world-GROUP. Without it, one bridge drives all",
+        )
+    if name == "mocap":
+        p.add_argument(
+            "--rate",
+            type=float,
+            default=100.0,
+            metavar="HZ",
+            help="frames per second asked of QTM (default 100; the bridges forward at hardware.mocap.rate)",
         )
     p.add_argument("--swarm", required=True, help="the run's swarm name (the key prefix)")
     _zenoh_options(p)
@@ -1092,7 +1102,16 @@ def _process(args: argparse.Namespace) -> int:
     import logging
     from pathlib import Path
 
-    from fcswarm.protocol.keys import AGENT, PLANNER, PLANNER_SYSID, WORLD, WORLD_SYSID, valid_swarm_name
+    from fcswarm.protocol.keys import (
+        AGENT,
+        MOCAP,
+        MOCAP_SYSID,
+        PLANNER,
+        PLANNER_SYSID,
+        WORLD,
+        WORLD_SYSID,
+        valid_swarm_name,
+    )
     from fcswarm.runtime.lifetime import tie
     from fcswarm.runtime.node import Node, NodeOptions, parse_list
 
@@ -1135,7 +1154,11 @@ def _process(args: argparse.Namespace) -> int:
         agent = matches[0]
         name, sysid = AGENT.format(agent.name), agent.id
     else:
-        name, sysid = (PLANNER, PLANNER_SYSID) if args.command == "planner" else (WORLD, WORLD_SYSID)
+        name, sysid = {"planner": (PLANNER, PLANNER_SYSID), "mocap": (MOCAP, MOCAP_SYSID)}.get(
+            args.command, (WORLD, WORLD_SYSID)
+        )
+    if args.command == "mocap" and not 0 < args.rate <= 1000:
+        raise FcswarmError(f"--rate {args.rate:g}: QTM streams 1..1000 frames per second")
     if args.command == "hwbridge" and args.bridge is not None:
         from fcswarm.config.hardware import bridge_groups
 
@@ -1145,7 +1168,7 @@ def _process(args: argparse.Namespace) -> int:
             known = ", ".join(groups) or "none: the scenario lists no Crazyflies"
             raise FcswarmError(f"--bridge {args.bridge!r}: no such bridge group (groups: {known})")
         name = f"{WORLD}-{args.bridge}" if len(groups) > 1 else WORLD  # one group: the world, as planned
-    if args.command == "hwbridge":  # the bridge takes the world's place; it only knows the wall clock
+    if args.command in ("hwbridge", "mocap"):  # Crazyflies and cameras only know the wall clock
         options = dataclasses.replace(options, clock="wall")
         logging.getLogger("cflib").setLevel(logging.WARNING)  # cflib logs every packet step at INFO
     if args.command == "agent" and not 1 <= sysid <= 250:
@@ -1166,6 +1189,10 @@ def _process(args: argparse.Namespace) -> int:
             from hwbridge.process import run as run_bridge
 
             return run_bridge(node)
+        if args.command == "mocap":
+            from hwbridge.mocap import run as run_mocap
+
+            return run_mocap(node, args.rate)
         from simworld.process import run as run_world
 
         return run_world(node)
@@ -1216,6 +1243,8 @@ def _cfemu(args: argparse.Namespace) -> int:
     try:
         ports = emu.ports
         print(f"cfemu: {len(ports)} Crazyflies on udp://{args.host}:{ports[0]}..{ports[-1]}", flush=True)
+        if emu.mocap is not None:
+            print(f"cfemu: motion capture (QTM real-time protocol) on tcp://{args.host}:{emu.mocap.port}")
         emu.run(stop)
     finally:
         emu.close()
@@ -1352,6 +1381,7 @@ _COMMANDS: tuple[tuple[str, _AddParser, _Handler], ...] = (
     ("planner", _add_process, _process),
     ("world", _add_process, _process),
     ("hwbridge", _add_process, _process),
+    ("mocap", _add_process, _process),
     ("status", _add_status, _status),
     ("estop", _add_estop, _estop),
     ("gcs", _add_gcs, _gcs),

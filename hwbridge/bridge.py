@@ -2,10 +2,11 @@
 :mod:`hwbridge.process`'s):
 
 1. connect (all in parallel, each within ``hardware.connect_timeout``), set parameters, start logs;
-2. arm checks: a state estimate arriving, battery ≥ ``min_vbat``, the estimator converged (Kalman position
-   variance ≤ ``max_variance``, or no longer moving over 5 s, as cflib waits for it), the decks it must
-   carry detected (those the scenario lists, a leader's multiranger when the planner needs beams), not
-   locked, standing within 0.5 m (horizontally) of its start;
+2. arm checks: a state estimate arriving (with motion capture, its poses being forwarded), battery ≥
+   ``min_vbat``, the estimator converged (Kalman position variance ≤ ``max_variance``, or no longer
+   moving over 5 s, as cflib waits for it), the decks it must carry detected (those the scenario
+   lists, a leader's multiranger when the planner needs beams), not locked, standing within 0.5 m
+   (horizontally) of its start;
 3. take-off through the high-level commander to the start height, then go-to the start position;
 4. hand-over: each reference starts at its measured state; the formation controller flies;
 5. landing (mission end, Ctrl-C, a quiet agent, a lost vehicle with ``land-all``) through the HL
@@ -130,6 +131,13 @@ class Bridge:
             problems.append(f"{name}: no battery reading arrives over the link")
         elif s.vbat < self.hw.min_vbat:
             problems.append(f"{name}: battery {s.vbat:.2f} V < hardware.min_vbat {self.hw.min_vbat} V")
+        if self.hw.mocap is not None and s.pose_count == 0:
+            entry = self.hw.vehicle(name)
+            body = entry.rigid_body if entry is not None else name
+            problems.append(
+                f"{name}: no motion-capture pose forwarded (nothing on mocap/{name}/pose: is fcswarm mocap "
+                f"running, and does the tracking system see rigid body {body!r}?)"
+            )  # the cause, before the estimator it leaves without a position
         if not math.isnan(s.variance) and not self.converged(s):
             if s.variance > self.hw.max_settled_variance:
                 moving = f"and above hardware.max_settled_variance {self.hw.max_settled_variance}: is a "
@@ -259,4 +267,6 @@ def health(v: Vehicle, now: float) -> dict[str, Any]:
         "vbat": None if math.isnan(s.vbat) else s.vbat,
         "supervisor": s.info,
         "variance": None if math.isnan(s.variance) else s.variance,
+        "since_pose_s": None if s.pose_count == 0 else now - s.pose_at,
+        "poses": s.pose_count,
     }

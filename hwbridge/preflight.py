@@ -105,7 +105,11 @@ def _row(bridge: Bridge, name: str) -> Row:
         estimator = f"{'converged' if bridge.converged(s) else 'NOT converged'} ({s.variance:.1e} m²)"
     start = bridge.starts.get(name)
     where = "-" if start is None or s.state_count == 0 else f"{math.dist(s.p[:2], start[:2]):.2f} m off"
-    if start is not None and (v_hw := bridge.hw.vehicle(name)) is not None and relative_positioning(v_hw):
+    if (
+        start is not None
+        and (v_hw := bridge.hw.vehicle(name)) is not None
+        and relative_positioning(v_hw, bridge.hw)
+    ):
         where += " (relative)"  # a Flow deck: its estimate starts at the start (docs/crazyflie.md §1.5)
     return Row(name, v.uri, link, _protocol(v.cf), decks, battery, estimator, where, problems)
 

@@ -15,6 +15,9 @@ Failures and how they end (exit code):
   stops); quiet for ``hardware.agent_land_after`` (or silent for 10 s after the hand-over): it lands; the
   others fly on. A stall of the bridge itself (its loop late by more than 0.2 s, as on a loaded
   machine) does not count against agents or vehicles;
+* with motion capture, a vehicle in formation whose poses stop for ``hardware.lost_after`` (the cameras
+  lost it, or ``fcswarm mocap`` stopped): it lands, and with ``on_vehicle_lost = "land-all"`` every
+  vehicle lands and the run ends (5);
 * a vehicle whose log stream stops for ``hardware.lost_after``: reported (log, health record); with
   ``on_vehicle_lost = "land-all"`` every other vehicle lands and the run ends (5); with "continue" the
   others fly on (the lost one's own firmware levels out after 0.5 s and stops its motors after 2 s);
@@ -42,6 +45,7 @@ from fcswarm.runtime import relative
 from fcswarm.runtime.node import Node
 from hwbridge import convert
 from hwbridge.bridge import Bridge, health
+from hwbridge.extpos import Forwarder
 from hwbridge.peers import SYNC_TIMEOUT, PeerBridges
 
 START_MARGIN = 0.5
@@ -65,6 +69,8 @@ def run(node: Node) -> int:
     mine = dataclasses.replace(hw, vehicles=tuple(v for v in hw.vehicles if v.agent in bridge.vehicles))
     for line in budget_warnings(mine, {a.name for a in s.leaders}):
         node.log.warning("radio budget: %s", line)
+    if hw.mocap is not None:  # from the connect on: the estimators need poses before the arm check
+        Forwarder(node, bridge.vehicles, hw.mocap)
     bridge.connect()
     try:
         problems = bridge.arm_check(node.stop)
@@ -215,6 +221,22 @@ class Flight:
             if v.phase == "lost" or (stalled and v.lost is None):
                 continue
             silent = published - samples[n].state_at
+            unseen = published - samples[n].pose_at if hw.mocap is not None else 0.0
+            if (
+                v.lost is None
+                and silent <= hw.lost_after
+                and unseen > hw.lost_after
+                and v.phase == "formation"
+            ):
+                # still on the radio, but the cameras lost it: its estimate drifts on the IMU alone
+                node.log.error("%s: no motion-capture pose for %.1f s; landing", n, unseen)
+                self.event(t, n, f"no motion-capture pose for {unseen:.1f} s: landing")
+                v.land(hw.land_duration)
+                if hw.on_vehicle_lost == "land-all":
+                    node.log.error("hardware.on_vehicle_lost = land-all: landing every vehicle")
+                    bridge.land()
+                    code = EXIT_VEHICLE_LOST
+                continue
             if v.lost is not None or silent > hw.lost_after:
                 v.lost = v.lost or f"no log data for {silent:.1f} s"
                 v.phase, v.track = "lost", None

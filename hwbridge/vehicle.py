@@ -100,6 +100,9 @@ class Sample:
     """min(host receipt − vehicle time) [s]: the clock offset plus the smallest link delay."""
     log_age: float = math.nan
     """How old the newest state sample was when it arrived, beyond the smallest delay seen [s]."""
+    pose_at: float = -math.inf
+    """When the newest motion-capture pose was forwarded to it (host monotonic time)."""
+    pose_count: int = 0
 
 
 class Vehicle:
@@ -301,6 +304,19 @@ class Vehicle:
         pos, vel, acc, quat = full_state(self.track, u)
         self.cf.commander.send_full_state_setpoint(pos, vel, acc, quat, 0.0, 0.0, 0.0)
         self.setpoints += 1
+
+    def send_pose(self, p: np.ndarray, q: tuple[float, float, float, float] | None) -> None:
+        """An external pose for its estimator (motion capture): extpose with the attitude ``q`` (w, x, y,
+        z), else extpos (position only), in the room's frame [m]."""
+        x, y, z = (float(c) for c in p)
+        if q is None:
+            self.cf.extpos.send_extpos(x, y, z)
+        else:
+            w, qx, qy, qz = q
+            self.cf.extpos.send_extpose(x, y, z, qx, qy, qz, w)  # cflib's order: x, y, z, w
+        with self.lock:
+            self.sample.pose_at = time.monotonic()
+            self.sample.pose_count += 1
 
     def land(self, duration: float) -> None:
         """Hand the commander back to the HL planner and land straight down: notify-stop immediately

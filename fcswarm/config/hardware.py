@@ -8,6 +8,15 @@ them (rates, take-off and landing, watchdogs, arm checks, what to do when a vehi
       ...
     ]
 
+With motion capture, ``[hardware.mocap]`` says where the tracking system streams (``fcswarm mocap``
+reads it and publishes each vehicle's pose; the vehicle's ``body`` names its rigid body, default its
+agent's name) and how often the bridge forwards a pose to each vehicle:
+
+    [hardware.mocap]
+    system = "qualisys"     # the QTM real-time protocol
+    host = "192.168.1.20"
+    rate = 50.0             # extpos/extpose per vehicle per second, counted in the radio budget
+
 Each ``bridge`` group is one ``fcswarm hwbridge`` process (by default one per Crazyradio).
 URIs are cflib's: ``radio://DONGLE/CHANNEL/RATE/ADDRESS`` (a Crazyradio), ``udp://HOST:PORT`` (an
 emulated Crazyflie or a SITL firmware), ``usb://N``. The Crazyflies that share a dongle share its
@@ -52,17 +61,45 @@ class Crazyflie:
     uri: str
     decks: tuple[str, ...] = ()
     bridge: str = ""
+    body: str = ""
+    """Its rigid body's name in the motion-capture system (default: the agent's name)."""
+
+    @property
+    def rigid_body(self) -> str:
+        return self.body or self.agent
+
+
+MOCAP_SYSTEMS = ("qualisys",)
+"""The motion-capture protocols ``fcswarm mocap`` speaks (hwbridge/mocap.py)."""
+QTM_PORT = 22223
+"""QTM's real-time protocol port (little-endian)."""
+
+
+@dataclass(frozen=True)
+class Mocap:
+    """A motion-capture system that tracks every vehicle: ``fcswarm mocap`` connects to it at
+    ``host``:``port`` and publishes each tracked rigid body's pose on ``mocap/<agent>/pose``; each
+    bridge forwards its vehicles' newest poses at ``rate`` [Hz] as external positions, with their
+    attitude (extpose) when ``attitude`` is true, else positions only (extpos)."""
+
+    system: Literal["qualisys"] = "qualisys"
+    host: str = "127.0.0.1"
+    port: int = QTM_PORT
+    rate: float = 50.0
+    attitude: bool = True
 
 
 ABSOLUTE_DECKS = ("lighthouse", "loco")
 """Decks that give the Kalman filter an absolute position in the room's frame."""
 
 
-def relative_positioning(v: Crazyflie) -> bool:
-    """Whether the vehicle knows only where it moved since its estimator was reset: a Flow deck and no
-    absolute positioning deck. Its estimate starts at ``kalman.initialX/Y/Z``, which the bridge sets to
-    the scenario's start before the reset (docs/crazyflie.md §1.5)."""
-    return "flow" in v.decks and not any(d in v.decks for d in ABSOLUTE_DECKS)
+def relative_positioning(v: Crazyflie, hw: Hardware | None = None) -> bool:
+    """Whether the vehicle knows only where it moved since its estimator was reset: a Flow deck, no
+    absolute positioning deck and no motion capture (``hw.mocap``). Its estimate starts at
+    ``kalman.initialX/Y/Z``, which the bridge sets to the scenario's start before the reset
+    (docs/crazyflie.md §1.5)."""
+    tracked = hw is not None and hw.mocap is not None
+    return "flow" in v.decks and not tracked and not any(d in v.decks for d in ABSOLUTE_DECKS)
 
 
 @dataclass(frozen=True)
@@ -82,7 +119,8 @@ class Hardware:
     integrated reference may run ahead of the measured position before it is pulled back.
     ``max_acceleration`` [m/s²] and ``max_speed`` [m/s] bound the command and the reference velocity the
     bridge sends (what a deck-laden Crazyflie 2.1 can do, whatever an agent asks). ``radio_budget``:
-    packets per second one Crazyradio carries each way.
+    packets per second one Crazyradio carries each way. ``mocap``: the motion-capture system, if the
+    vehicles are positioned by one (:class:`Mocap`).
 
     ``acceleration``: what the bridge publishes as a_i on ``body/<name>/state``. ``"reference"`` (the
     default): the command u_i (saturated at ``max_acceleration``) it integrated into the vehicle's
@@ -100,6 +138,7 @@ class Hardware:
     """
 
     vehicles: tuple[Crazyflie, ...] = ()
+    mocap: Mocap | None = None
     controller: Literal["mellinger", "lee"] = "mellinger"
     estimator: Literal["kalman"] = "kalman"
     setpoint_rate: float = 50.0
@@ -211,6 +250,23 @@ def validate(hw: Hardware, agents: list[str], rangers: list[str] | tuple[str, ..
     ):
         if getattr(hw, name) <= 0:
             raise ScenarioError(f"hardware.{name}: must be > 0, got {getattr(hw, name)}")
+    if hw.mocap is not None:
+        if not 0 < hw.mocap.rate <= 100:
+            raise ScenarioError(
+                f"hardware.mocap.rate: external positions go at 1..100 Hz per vehicle, got {hw.mocap.rate}"
+            )
+        if not 1 <= hw.mocap.port <= 65535:
+            raise ScenarioError(f"hardware.mocap.port: must be 1..65535, got {hw.mocap.port}")
+        if not hw.mocap.host.strip():
+            raise ScenarioError("hardware.mocap.host: the address of the motion-capture server is empty")
+        bodies: dict[str, str] = {}
+        for v in hw.vehicles:
+            if v.rigid_body in bodies:
+                raise ScenarioError(
+                    f"hardware.vehicles ({v.agent}).body: rigid body {v.rigid_body!r} also tracks "
+                    f"{bodies[v.rigid_body]}"
+                )
+            bodies[v.rigid_body] = v.agent
     agents_seen: dict[str, int] = {}
     uris: dict[str, int] = {}
     for k, v in enumerate(hw.vehicles):
@@ -263,9 +319,9 @@ def require_vehicles(hw: Hardware | None, agents: list[str]) -> None:
 
 
 def packet_rates(hw: Hardware, leader: bool) -> tuple[float, float]:
-    """(uplink, downlink) packets per second of one Crazyflie: setpoints + pings up; the log blocks
-    (one packet per block per period) + ping answers down."""
-    up = hw.setpoint_rate + PING_RATE
+    """(uplink, downlink) packets per second of one Crazyflie: setpoints + pings (+ external positions,
+    with motion capture) up; the log blocks (one packet per block per period) + ping answers down."""
+    up = hw.setpoint_rate + PING_RATE + (hw.mocap.rate if hw.mocap is not None else 0.0)
     down = hw.state_rate + (hw.range_rate if leader else 0.0) + 2.0 + PING_RATE
     return up, down
 

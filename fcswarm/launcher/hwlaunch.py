@@ -2,7 +2,8 @@
 
 ``cfemu``: the scenario's Crazyflies become emulated ones on consecutive free UDP ports of 127.0.0.1
 (from 19850 up), each kept in its bridge group (one bridge per Crazyradio of the scenario); the
-launcher starts ``fcswarm cfemu`` first and waits until every port answers a null packet. The bridges
+launcher starts ``fcswarm cfemu`` first and waits until every port answers a null packet (and, with
+motion capture, until its emulated QTM listens). The bridges
 (``fcswarm hwbridge``) take the world's place. ``hardware``: the bridges fly the URIs of the scenario's
 ``[hardware]`` section; nothing is emulated. Either way the run is on the wall clock, and agents and
 planner start with the same command lines as in simulation.
@@ -17,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-from fcswarm.config.hardware import Crazyflie, Hardware, bridge_of, require_vehicles
+from fcswarm.config.hardware import Crazyflie, Hardware, Mocap, bridge_of, require_vehicles
 from fcswarm.config.scenario import Scenario, check_avoidance, loop_clips
 from fcswarm.errors import FcswarmError
 
@@ -47,18 +48,25 @@ def prepare(
     return emulated(s, port), port
 
 
-def emulated(s: Scenario, port: int, host: str = "127.0.0.1") -> Scenario:
+def emulated(s: Scenario, port: int, host: str = "127.0.0.1", mocap_port: int | None = None) -> Scenario:
     """The scenario with each agent's Crazyflie an emulated one on udp://``host``:``port`` + i (the agents'
-    order), keeping the scenario's decks and bridge groups."""
+    order), keeping the scenario's decks, bridge groups and rigid bodies. With motion capture (a
+    ``[hardware.mocap]`` section, or ``positioning.preset = "mocap"``) the emulator's QTM on ``host``
+    (``mocap_port``, default a free one) tracks them."""
     hw = s.hardware or Hardware()
 
     def vehicle(i: int, name: str) -> Crazyflie:
         v = hw.vehicle(name)
         uri = f"udp://{host}:{port + i}"
-        return Crazyflie(name, uri) if v is None else Crazyflie(name, uri, v.decks, bridge_of(v))
+        return Crazyflie(name, uri) if v is None else Crazyflie(name, uri, v.decks, bridge_of(v), v.body)
 
     vehicles = tuple(vehicle(i, a.name) for i, a in enumerate(s.agents))
-    return s.replace(hardware=dataclasses.replace(hw, vehicles=vehicles))
+    mocap = hw.mocap if hw.mocap is not None or s.positioning.preset != "mocap" else Mocap()
+    if mocap is not None:
+        from fcswarm.runtime.bus import free_port
+
+        mocap = dataclasses.replace(mocap, host=host, port=free_port() if mocap_port is None else mocap_port)
+    return s.replace(hardware=dataclasses.replace(hw, vehicles=vehicles, mocap=mocap))
 
 
 def flown(s: Scenario) -> Scenario:
@@ -143,3 +151,16 @@ def wait_ready(ports: list[int], timeout: float) -> bool:
             except OSError:
                 time.sleep(0.05)
     return not pending
+
+
+def wait_listening(port: int, timeout: float) -> bool:
+    """Whether a TCP server (the emulator's QTM) accepts connections on 127.0.0.1:``port`` within
+    ``timeout`` [s]."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                return True
+        except OSError:
+            time.sleep(0.05)
+    return False

@@ -32,7 +32,7 @@ from fcswarm.graph.topology import Topology, analyse
 from fcswarm.launcher import hwlaunch
 from fcswarm.launcher.mesh import LAUNCHER, ROUTER, command, make_plan, write_plan
 from fcswarm.launcher.netns import Namespaces, available
-from fcswarm.protocol.keys import AGENT, PLANNER, WORLD, Keys, swarm_name, valid_swarm_name, worlds
+from fcswarm.protocol.keys import AGENT, MOCAP, PLANNER, WORLD, Keys, swarm_name, valid_swarm_name, worlds
 from fcswarm.protocol.wire import ESTOP_REASONS, Decoder, load_key, new_key, swarm_tag, write_key
 from fcswarm.results import metrics
 from fcswarm.results.progress import Progress
@@ -219,7 +219,10 @@ def launch(s: Scenario, out: str | None, options: LaunchOptions | None = None) -
         if emulator_port is not None:
             spawn(hwlaunch.CFEMU, argv=hwlaunch.cfemu_command(scenario_path, emulator_port))
             ports = list(range(emulator_port, emulator_port + len(s.agents)))
-            if not hwlaunch.wait_ready(ports, hwlaunch.READY_TIMEOUT):
+            mocap = s.hardware.mocap if s.hardware is not None else None
+            if not hwlaunch.wait_ready(ports, hwlaunch.READY_TIMEOUT) or (
+                mocap is not None and not hwlaunch.wait_listening(mocap.port, hwlaunch.READY_TIMEOUT)
+            ):
                 raise FcswarmError(
                     f"cfemu did not answer within {hwlaunch.READY_TIMEOUT:g} s; see logs/cfemu.log"
                 )
@@ -263,7 +266,8 @@ def launch(s: Scenario, out: str | None, options: LaunchOptions | None = None) -
                 if any(c.poll() not in (None, 0) for n, c in children.items() if n not in injected):
                     break
                 time.sleep(0.02)
-            _wait_all({n: c for n, c in children.items() if n not in (ROUTER, hwlaunch.CFEMU)}, STOP_GRACE)
+            sources = (ROUTER, hwlaunch.CFEMU, MOCAP)  # they serve until stopped
+            _wait_all({n: c for n, c in children.items() if n not in sources}, STOP_GRACE)
         except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM / SIGHUP (Terminated): the same stop
             interrupted = True
             if isinstance(exc, Terminated):

@@ -5,6 +5,8 @@ how they are linked, and the command line of each.
 between two agents, a leader and the planner, an agent and the world, and (for monitoring only) the
 launcher and each process; every process listens on its own loopback port and the lower-ranked end of a
 link dials.
+With motion capture (``[hardware.mocap]``, Crazyflies only) the adapter ``mocap`` is linked with each
+bridge.
 ``router`` profile: every process is a client of one router (``fcswarm router``, or zenohd in a
 container); the same processes talk to each other, but the links all go through the router.
 """
@@ -19,7 +21,7 @@ from typing import Any
 
 from fcswarm.config.scenario import VIRTUAL_LEADER, Scenario
 from fcswarm.errors import FcswarmError
-from fcswarm.protocol.keys import AGENT, PLANNER, WORLD, is_world, worlds
+from fcswarm.protocol.keys import AGENT, MOCAP, PLANNER, WORLD, is_world, worlds
 from fcswarm.protocol.keys import LAUNCHER as LAUNCHER  # re-exported: the plan names its processes
 from fcswarm.protocol.keys import ROUTER as ROUTER
 from fcswarm.runtime import bus
@@ -112,16 +114,18 @@ def make_plan(
             )
     agents = [AGENT.format(a.name) for a in s.agents]
     served = worlds(s, bodies)
+    tracked = [MOCAP] if tracks(s, bodies) else []
     processes = (
         ([LAUNCHER] if monitored else [])
         + ([ROUTER] if profile == "router" else [])
-        + [*served, PLANNER, *agents]
+        + [*served, *tracked, PLANNER, *agents]
     )
     links: set[frozenset[str]] = set()
     for src, dst, _ in s.directed_edges():
         if src != VIRTUAL_LEADER:
             links.add(frozenset((AGENT.format(src), AGENT.format(dst))))
     links |= {frozenset((w, other)) for w in served for other in served if w != other}
+    links |= {frozenset((MOCAP, w)) for w in served for _ in tracked}  # the poses each bridge forwards
     for world, names in served.items():
         links |= {frozenset((AGENT.format(name), world)) for name in names}
     for a in s.agents:
@@ -133,6 +137,12 @@ def make_plan(
     ports = dict(zip(listening, bus.free_ports(len(listening)), strict=True))
     scheme = "tls" if tls else "tcp"
     return Plan(tuple(processes), ports, frozenset(links), profile, scheme, worlds=served)
+
+
+def tracks(s: Scenario, bodies: str) -> bool:
+    """Whether a run of ``s`` on ``bodies`` has a motion-capture adapter (``fcswarm mocap``): Crazyflies
+    positioned by the ``[hardware.mocap]`` system."""
+    return bodies != "sim" and s.hardware is not None and s.hardware.mocap is not None
 
 
 def command(
@@ -168,6 +178,8 @@ def command(
             role += ["--bridge", name.removeprefix(f"{WORLD}-")]
     elif name == PLANNER:
         role = ["planner"]
+    elif name == MOCAP:
+        role = ["mocap"]
     else:
         role = ["agent", "--name", name.removeprefix("agent-")]
     args = [sys.executable, "-m", "fcswarm", *role, str(scenario), "--swarm", swarm]
@@ -178,7 +190,9 @@ def command(
     for peer in plan.dials(name):
         args += ["-e", plan.endpoint(peer)]
     args += ["--links", str(len(plan.linked(name)))]
-    peers = [p for p in plan.peers(name) if p != LAUNCHER]
+    # the adapter waits for nobody: the bridges announce themselves only once its poses have let their
+    # vehicles' estimators converge
+    peers = [p for p in plan.peers(name) if p != LAUNCHER] if name != MOCAP else []
     if peers:
         args += ["--peers", ",".join(peers)]
     args += ["--run-dir", str(run_dir), "--clock", clock]

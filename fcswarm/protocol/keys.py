@@ -12,6 +12,7 @@ key                                    payload                                  
 ``body/<name>/range``                  DISTANCE_SENSOR, one frame per beam         world / its bridge
 ``body/<name>/nearby``                 FCSWARM_NEARBY, the agents near it          world / its bridge
 ``body/<name>/health``                 msgpack: radio link and log staleness       its bridge
+``mocap/<name>/pose``                  ATT_POS_MOCAP (p, attitude if tracked)      a pose source
 ``planner/reference``                  POSITION_TARGET_LOCAL_NED (virtual leader)  planner
 ``planner/scale``                      FCSWARM_SCALE (s, ds/dt, mode)              planner
 ``world/tick``                         FCSWARM_TICK (lockstep clock)               world / first bridge
@@ -82,6 +83,12 @@ class Keys:
     def body_health(self, name: str) -> str:
         return f"{self.prefix}/body/{name}/health"
 
+    def mocap_pose(self, name: str) -> str:
+        """Where a pose source (``fcswarm mocap``, or any motion-capture adapter sending as
+        :data:`MOCAP_SYSID`) puts the tracked pose of ``name``'s vehicle; its bridge forwards it to the
+        vehicle's estimator (docs/crazyflie.md §1.11)."""
+        return f"{self.prefix}/mocap/{name}/pose"
+
     @property
     def reference(self) -> str:
         return f"{self.prefix}/planner/reference"
@@ -126,6 +133,8 @@ WORLD = "world"
 LAUNCHER = "launcher"
 """The operator's process: ``fcswarm launch`` (and ``status``/``estop``, which log in as it)."""
 ROUTER = "router"
+MOCAP = "mocap"
+"""Process name of the motion-capture adapter (``fcswarm mocap``)."""
 
 PLANNER_SYSID = 251
 """MAVLink system id of the planner (agents use their scenario ids, 1..250)."""
@@ -133,6 +142,8 @@ WORLD_SYSID = 252
 """MAVLink system id of every body server: the world, or each hardware bridge in its place."""
 LAUNCHER_SYSID = 253
 """MAVLink system id of the operator: the launcher, ``fcswarm status`` and ``fcswarm estop``."""
+MOCAP_SYSID = 254
+"""MAVLink system id of the pose source on the ``mocap/<name>/pose`` keys."""
 
 
 def is_world(process: str) -> bool:

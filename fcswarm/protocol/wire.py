@@ -149,6 +149,15 @@ def ned_to_enu(v: Any) -> np.ndarray:
     return np.array([e, n, -d])
 
 
+def flu_enu_to_frd_ned(q: Any) -> tuple[float, float, float, float]:
+    """An attitude quaternion (w, x, y, z) of a body frame FLU (x forward, y left, z up) in the ENU world
+    frame as the same attitude of FRD in NED, MAVLink's convention: R' = P R Q with P the ENU ↔ NED swap and
+    Q = diag(1, −1, −1), which works out to √½ (w + z, x + y, x − y, w − z). The map is its own inverse."""
+    w, x, y, z = (float(c) for c in q)
+    h = math.sqrt(0.5)
+    return h * (w + z), h * (x + y), h * (x - y), h * (w - z)
+
+
 def quantise(x: Any) -> np.ndarray:
     """What a float value becomes after a trip through a MAVLink float field."""
     return np.asarray(x, dtype=np.float32).astype(float)
@@ -230,6 +239,17 @@ class Nearby:
     ids: tuple[int, ...]
     p: np.ndarray
     v: np.ndarray
+    sysid: int
+
+
+@dataclass(frozen=True)
+class Pose:
+    """A tracked vehicle's pose at time t (the pose source's clock): position (ENU, m) and attitude (w, x,
+    y, z of the FLU body in ENU), ``None`` when the source gives only a position."""
+
+    t: float
+    p: np.ndarray
+    q: tuple[float, float, float, float] | None
     sysid: int
 
 
@@ -334,6 +354,13 @@ class Encoder:
             *enu_to_ned(a),
             0,
             0,
+        )
+
+    def pose(self, key: str, t: float, p: Any, q: Any = None) -> bytes:
+        """ATT_POS_MOCAP: a tracked pose; without an attitude ``q`` its first element is NaN."""
+        attitude = _NO_ATTITUDE if q is None else flu_enu_to_frd_ned(q)
+        return self._pack(
+            key, mav.MAVLink_att_pos_mocap_message, usec(t), attitude, *enu_to_ned(p), _NO_POSE_COVARIANCE
         )
 
     def range(self, key: str, t: float, beam: str, distance: float | None, max_range: float) -> bytes:
@@ -465,6 +492,11 @@ _NO_COVARIANCE = (math.nan,) + (0.0,) * 44
 """LOCAL_POSITION_NED_COV.covariance: NaN first means "unknown"."""
 
 
+_NO_ATTITUDE = (math.nan, 0.0, 0.0, 0.0)
+"""ATT_POS_MOCAP.q of a position without an attitude (fcswarm's convention: NaN first, as for covariances)."""
+_NO_POSE_COVARIANCE = (math.nan,) + (0.0,) * 20
+
+
 def _swap(s: Any) -> tuple[float, float, float]:
     """Per-axis factors follow the axis swap of ENU ↔ NED without the sign."""
     x, y, z = (float(c) for c in s)
@@ -482,6 +514,7 @@ _EXPECTED = {
     "scale": "FCSWARM_SCALE",
     "leader_report": "FCSWARM_LEADER_REPORT",
     "tick": "FCSWARM_TICK",
+    "mocap_pose": "ATT_POS_MOCAP",
     "body_nearby": "FCSWARM_NEARBY",
     "estop": "COMMAND_LONG",
     "heartbeat": "HEARTBEAT",
@@ -745,6 +778,16 @@ def _convert(kind: str, m: dict[str, Any], sysid: int) -> Any:
             float(m["formation_error"]),
             sysid,
         )
+    if kind == "mocap_pose":
+        p, q = (m["x"], m["y"], m["z"]), tuple(m["q"])
+        if not _finite(p) or any(math.isinf(c) for c in q):
+            return None
+        if math.isnan(q[0]):
+            return Pose(m["time_usec"] / 1e6, ned_to_enu(p), None, sysid)
+        norm = math.sqrt(sum(c * c for c in q))
+        if not _finite(q) or abs(norm - 1.0) > 1e-3:
+            return None
+        return Pose(m["time_usec"] / 1e6, ned_to_enu(p), flu_enu_to_frd_ned(q), sysid)
     if kind == "tick":
         return Tick(m["time_usec"] / 1e6, m["tick"], sysid)
     if kind == "body_nearby":

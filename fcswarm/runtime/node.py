@@ -25,7 +25,7 @@ import zenoh
 from fcswarm.config.scenario import VIRTUAL_LEADER, Scenario, load, to_toml
 from fcswarm.errors import FcswarmError
 from fcswarm.protocol.keys import PLANNER, PLANNER_SYSID, WORLD_SYSID, Keys, is_world
-from fcswarm.protocol.wire import ESTOP_REASONS, Decoder, Encoder, Estop, load_key, swarm_tag
+from fcswarm.protocol.wire import ESTOP_REASONS, MAX_FRAME, Decoder, Encoder, Estop, load_key, swarm_tag
 from fcswarm.runtime import bus, lifetime
 from fcswarm.runtime.faults import Injector, load_faults
 from fcswarm.runtime.health import LinkRow, link_state
@@ -308,6 +308,30 @@ class Node:
         # run on Zenoh's receiving thread: no Python thread per subscription and no hand-off per sample
         direct = zenoh.handlers.Callback(handler, indirect=False)
         self._subscribers.append(self.session.declare_subscriber(key, direct))
+
+    def subscribe_samples(self, key: str, kind: str, sender: int, on_sample: Callable[[Any], None]) -> None:
+        """Every sample of ``kind`` on ``key`` from system ``sender`` to ``on_sample``, on Zenoh's receiving
+        thread as it arrives (no mailbox: a stream to pass on, not a tick's input); what does not decode,
+        or comes from another system, is dropped and counted."""
+        assert self.session is not None
+
+        def handler(sample: zenoh.Sample) -> None:
+            if len(sample.payload) > MAX_FRAME:
+                with self.mail.cond:
+                    self.decoder.dropped["oversized"] += 1
+                return
+            with self.mail.cond:  # one decoder for every callback thread
+                self.mail.heard.add(str(sample.key_expr))
+                mark = self.decoder.mark(key)
+                decoded = self.decoder.decode(key, kind, sample.payload.to_bytes())
+                if decoded is not None and decoded.sysid != sender:
+                    self.decoder.forget(key, mark)
+                    self.decoder.dropped["wrong sender"] += 1
+                    decoded = None
+            if decoded is not None:
+                on_sample(decoded)
+
+        self._subscribers.append(self.session.declare_subscriber(key, handler))
 
     def subscribe_records(self, key: str, on_record: Callable[[dict[str, Any]], None]) -> None:
         """msgpack records (not telemetry) on ``key`` to ``on_record``; what is not a map is dropped."""

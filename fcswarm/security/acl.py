@@ -18,6 +18,8 @@ process            may publish (put)                       may subscribe to
                    ``world/tick``, heartbeat; with          a bridge of several: the other bridges'
                    avoidance: ``body/<i>/nearby``           ``ready``, and with ``safety.avoidance``
                                                             their vehicles' ``body/<j>/state``
+``mocap``          ``mocap/<i>/pose`` of every agent,       ``estop``; a bridge subscribes to the poses of its
+                   heartbeat (motion capture only)          vehicles
 ``launcher``       ``estop`` (the operator)                 ``world/tick``, ``estop``, every heartbeat,
                                                             agent health table (``fcswarm status``),
                                                             agent state (``fcswarm gcs``, ``view``),
@@ -47,7 +49,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from fcswarm.config.scenario import VIRTUAL_LEADER, Scenario
-from fcswarm.protocol.keys import AGENT, LAUNCHER, PLANNER, WORLD, Keys, worlds
+from fcswarm.protocol.keys import AGENT, LAUNCHER, MOCAP, PLANNER, WORLD, Keys, worlds
 
 
 @dataclass(frozen=True)
@@ -72,11 +74,16 @@ def body_servers(s: Scenario) -> dict[str, tuple[str, ...]]:
     return out if WORLD in bridges else {**out, **bridges}
 
 
+def tracked(s: Scenario) -> bool:
+    """Whether the scenario's Crazyflies are positioned by motion capture (the ``mocap`` adapter)."""
+    return s.hardware is not None and s.hardware.mocap is not None
+
+
 def processes(s: Scenario, monitored: bool = True) -> list[str]:
     """The client processes of a router-profile run of ``s`` (the names they authenticate as)."""
     return (
         ([LAUNCHER] if monitored else [])
-        + [*body_servers(s), PLANNER]
+        + [*body_servers(s), *([MOCAP] if tracked(s) else []), PLANNER]
         + [AGENT.format(a.name) for a in s.agents]
     )
 
@@ -151,9 +158,25 @@ def grants(s: Scenario, swarm: str, monitored: bool = True) -> dict[str, Grant]:
                 k.estop,
                 *(k.bridge_ready(b) for b in others),
                 *theirs,
+                *((k.mocap_pose(n) for n in names) if tracked(s) else ()),
             ),
             tokens=(k.alive(world),),
-            watches=tuple(k.alive(p) for p in [*(AGENT.format(n) for n in names), *others, *monitor]),
+            watches=tuple(
+                k.alive(p)
+                for p in [
+                    *(AGENT.format(n) for n in names),
+                    *others,
+                    *([MOCAP] if tracked(s) else []),
+                    *monitor,
+                ]
+            ),
+        )
+    if tracked(s):
+        out[MOCAP] = Grant(
+            publishes=(*(k.mocap_pose(a.name) for a in s.agents), k.heartbeat(MOCAP)),
+            subscribes=(k.estop,),
+            tokens=(k.alive(MOCAP),),
+            watches=tuple(k.alive(p) for p in [*servers, *monitor]),
         )
     if monitored:
         out[LAUNCHER] = Grant(  # also 'fcswarm status', 'estop' and 'gcs', which log in as the launcher

@@ -14,6 +14,11 @@ What it reproduces (docs/crazyflie.md; firmware module in brackets):
   degrees), velocity-world, stop, RPYT; notify-setpoint-stop [crtp_commander_generic.c];
 * the high-level commander: take-off, land, go-to (v2 commands), stop, with group masks; low-level
   setpoints win over it and stop its planner [crtp_commander_high_level.c];
+* external positions (motion capture): extpos (localization port, channel 0) and extpose (channel 1,
+  type 8) are the estimator's only position source when the vehicle has no positioning deck
+  (``external``): the estimate is then the newest external position, carried forward with the
+  vehicle's motion; each one updates the Kalman variance P to P·R/(P + R), R = ``locSrv.extPosStdDev``²,
+  and it grows once they stop [crtp_localization_service.c, kalman_core.c];
 * the commander watchdog: 0.5 s without a low-level setpoint → level out (x/y released, height held),
   2 s → motors off and locked; the emergency stop (supervisor port, legacy localization packet, the
   1 s emergency-stop watchdog) → motors off and locked [supervisor.c];
@@ -53,6 +58,14 @@ WDT_SHUTDOWN = 2.0
 ESTOP_WATCHDOG = 1.0
 RADIO_TIMEOUT = 1.0
 INVALID_RANGE = 32767
+VARIANCE_CAP = 100.0
+"""The Kalman filter's cap on a position variance [m²]: what it reads with no position source."""
+EXTPOS_FRESH = 0.1
+"""External positions no older than this [s] keep the variance falling; after it, it grows (at
+EXTPOS_GROWTH m²/s, to VARIANCE_CAP): dead reckoning on the IMU."""
+EXTPOS_GROWTH = 1.0
+EXT_POSE = 8
+"""The generic localization packet type of an extpose (cflib's ``Localization.EXT_POSE``)."""
 LANDED_HEIGHT = 0.03
 # Mellinger-like tracking gains (the firmware's mass-normalised defaults, roughly) [1/s², 1/s]
 KP_XY, KD_XY, KP_Z, KD_Z = 15.0, 7.5, 40.0, 13.0
@@ -145,6 +158,7 @@ class Firmware:
         estimator: Estimator | None = None,
         decks: tuple[str, ...] = (),
         relative: bool = False,
+        external: bool = False,
     ) -> None:
         self.body = Bodies(np.array([position], float), np.zeros((1, 3)), np.zeros((1, 3)), lag, estimator)
         """Its flight: the one body model of every simulated world (:class:`simworld.bodies.Bodies`), with
@@ -157,12 +171,18 @@ class Firmware:
         (relative); 0 in z."""
         if relative:  # switched on where it stands: it reads (0, 0) there, its height from the z-ranger
             self.frame[:2] = -np.array(position, float)[:2]
-        self._estimate = self._estimated()
+        self.external = external
+        """Motion capture: the position estimate comes from external positions (extpos, extpose) only."""
+        self.extpos: np.ndarray | None = None
+        """The newest external position's offset from the true position when it arrived [m] (``None``
+        until one arrives after the last reset: the estimate then sits at ``kalman.initialX/Y``, 0)."""
+        self.extpos_at = -math.inf
         self.dt, self.boot = dt, boot
         self.params: dict[str, float] = dict(PARAM_DEFAULTS)
         self.params["deck.bcMultiranger"] = 1 if multiranger else 0
         for deck in decks:  # what the scenario says is mounted (fcswarm.config.hardware.DECKS)
             self.params[f"deck.{DECKS[deck]}"] = 1
+        self._estimate = self._estimated()
         self.vbat = vbat
         self.blocks: dict[int, _Block] = {}
         self.motors = False
@@ -177,7 +197,7 @@ class Firmware:
         self.landing = False
         self.estop_deadline: float | None = None
         self.last_rx = -math.inf
-        self.variance = 1e-4
+        self.variance = VARIANCE_CAP if external else 1e-4
         self.variance_floor = 1e-4
         """Where the position variance settles after a reset (Lighthouse-like; a Loco or Flow estimate
         settles higher, above hardware.max_variance)."""
@@ -399,6 +419,7 @@ class Firmware:
             self.emergency_stop(now, "stabilizer.stop")
         if name == "kalman.resetEstimation" and value:
             self.variance = 1.0
+            self.extpos = None
             if self.relative:  # the filter restarts at the initial position, wherever it stands
                 initial = np.array([self.params[f"kalman.initial{c}"] for c in "XY"], float)
                 self.frame[:2] = initial - self.p[:2]  # height stays absolute: the deck's z-ranger
@@ -508,11 +529,27 @@ class Firmware:
         return []
 
     def _localization(self, ch: int, data: bytes, now: float) -> list[tuple[int, bytes]]:
-        if ch == 1 and data[0] == 3:
+        if ch == 0:  # extpos: x, y, z float [m]
+            self._external(np.array(struct.unpack("<fff", data[:12]), float), now, "extpos")
+        elif ch == 1 and data[0] == EXT_POSE:  # extpose: x, y, z, qx, qy, qz, qw
+            self._external(np.array(struct.unpack("<fff", data[1:13]), float), now, "extpose")
+        elif ch == 1 and data[0] == 3:
             self.emergency_stop(now, "localization")
         elif ch == 1 and data[0] == 4:
             self.estop_deadline = now + ESTOP_WATCHDOG
         return []
+
+    def _external(self, p: np.ndarray, now: float, kind: str) -> None:
+        """An external position (in the room's frame), as the Kalman filter takes it: with ``external``
+        the estimate moves to it; a vehicle with its own positioning deck only counts it."""
+        self.counts[kind] += 1
+        if not self.external or not np.isfinite(p).all():
+            return
+        self.extpos = p - self.p
+        self.extpos_at = now
+        self._estimate = self._estimated()
+        r = self.params["locSrv.extPosStdDev"] ** 2  # the Kalman update of a position measured with it
+        self.variance = self.variance * r / (self.variance + r)
 
     def emergency_stop(self, now: float, source: str) -> None:
         if not self.emergency:
@@ -564,7 +601,7 @@ class Firmware:
     def estimate(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(p̂, v̂, â): what its estimator believes, what it logs and what its own controller tracks with
         (with an exact positioning model, the true state itself)."""
-        if self.body.exact:
+        if self.body.exact and not self.external:
             return self.p + self.frame, self.v, self.a
         return self._estimate
 
@@ -578,6 +615,11 @@ class Firmware:
         return self.estimate[1]
 
     def _estimated(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self.external:
+            if self.extpos is None:  # nothing heard since the reset: where the filter was started
+                initial = np.array([self.params[f"kalman.initial{c}"] for c in "XY"] + [0.0], float)
+                return initial, np.zeros(3), np.zeros(3)
+            return self.p + self.extpos, self.v.copy(), self.a.copy()
         p, v, a = self.body.measure()
         return p[0] + self.frame, v[0].copy(), a[0].copy()
 
@@ -593,7 +635,9 @@ class Firmware:
         if self.estop_deadline is not None and now > self.estop_deadline:
             self.emergency_stop(now, "watchdog")
             self.estop_deadline = None
-        if self.variance > self.variance_floor:
+        if self.external and now - self.extpos_at > EXTPOS_FRESH:
+            self.variance = min(VARIANCE_CAP, self.variance + EXTPOS_GROWTH * dt)
+        elif self.variance > self.variance_floor:
             self.variance = max(self.variance_floor, self.variance * math.exp(-dt / 0.3))
         u = self._command(now)
         if u is None:  # motors off: it falls

@@ -26,7 +26,8 @@ from fcswarm.config.hardware import relative_positioning
 from fcswarm.config.scenario import BEAM_DIRECTIONS, Agent, Beam, Scenario
 from fcswarm.errors import FcswarmError
 from simworld.cfemu import crtp
-from simworld.cfemu.firmware import INVALID_RANGE, Firmware
+from simworld.cfemu.firmware import EXT_POSE, INVALID_RANGE, Firmware
+from simworld.cfemu.qtm import QtmServer
 from simworld.positioning import Estimator
 from simworld.sensors import MultiRanger
 from simworld.world import World
@@ -49,11 +50,15 @@ def streaming(datagram: bytes) -> bool:
         or (port == crtp.PORT_SETPOINT_GENERIC and channel == 0)
         or (port == crtp.PORT_LINK and channel == 0)
         or (port == crtp.PORT_LOG and channel == 2)
+        or (port == crtp.PORT_LOCALIZATION and (channel == 0 or datagram[1:2] == bytes([EXT_POSE])))
     )
 
 
 class Emulator:
-    """Emulated Crazyflies for every agent of a scenario, each on its own UDP port.
+    """Emulated Crazyflies for every agent of a scenario, each on its own UDP port, and, when the scenario's
+    ``[hardware.mocap]`` is set, the motion-capture system that tracks them (an emulated QTM on its port,
+    :mod:`simworld.cfemu.qtm`; ``mocap_port`` overrides it, 0 lets the OS pick): each vehicle's estimator
+    then hears only the external positions it is sent.
 
     ``base_port`` 0 lets the OS pick each port (tests). ``latency`` [s] and ``loss`` (fraction) are
     applied to streaming traffic in both directions, seeded by ``seed``.
@@ -68,6 +73,7 @@ class Emulator:
         seed: int = 0,
         clock: Callable[[], float] = time.monotonic,
         host: str = "127.0.0.1",
+        mocap_port: int | None = None,
     ) -> None:
         """``host``: the address the vehicles' sockets bind (0.0.0.0 in a container, for the bridges'
         containers to reach them)."""
@@ -81,6 +87,7 @@ class Emulator:
         self.names = tuple(a.name for a in s.agents)
         lag = s.bodies.acceleration_lag  # the inner loop of simworld's bodies (τ of eq. 1 + lag)
         self.vehicles = [_firmware(s, a, self.dt, lag) for a in s.agents]
+        self.mocap: QtmServer | None = None
         self.leaders = [i for i, a in enumerate(s.agents) if a.role == "leader"]
         sensors = replace(s.sensors, beams=RANGER_BEAMS, range=min(s.sensors.range, RANGER_MAX), rate=10.0)
         self.ranger = MultiRanger(sensors, World.from_obstacles(s.obstacles), self.dt)
@@ -109,6 +116,20 @@ class Emulator:
             raise FcswarmError(
                 f"--base-port {base_port}: cannot bind udp {host}:{port}: {exc.strerror}"
             ) from None
+        mocap = s.hardware.mocap if s.hardware is not None else None
+        if mocap is not None:
+            try:
+                self.mocap = QtmServer(
+                    [_rigid_body(s, a) for a in s.agents],
+                    [a.id for a in s.agents],
+                    s.positioning,
+                    self.dt,
+                    host,
+                    mocap.port if mocap_port is None else mocap_port,
+                )
+            except FcswarmError:
+                self.close()
+                raise
 
     @property
     def ports(self) -> list[int]:
@@ -144,6 +165,8 @@ class Emulator:
     def close(self) -> None:
         for sock in self.sockets:
             sock.close()
+        if self.mocap is not None:
+            self.mocap.close()
 
     def __enter__(self) -> Emulator:
         return self.start()
@@ -234,6 +257,8 @@ class Emulator:
     def _tick(self, t: float, sense: bool) -> None:
         for v in self.vehicles:
             v.step(t)
+        if self.mocap is not None:  # the cameras see where the vehicles are
+            self.mocap.capture(t, np.array([v.p for v in self.vehicles]))
         if sense and self.leaders:
             positions = np.array([self.vehicles[i].p for i in self.leaders])
             for i, readings in zip(self.leaders, self.ranger.read(positions), strict=True):
@@ -249,17 +274,25 @@ class Emulator:
 def _firmware(s: Scenario, a: Agent, dt: float, lag: float) -> Firmware:
     """Agent ``a``'s emulated Crazyflie, standing at its start, with the decks its [hardware] entry lists:
     a multi-ranger as listed (without an entry, every leader has one: the planner's beams come from
-    them), and a Flow deck alone making its estimate relative."""
+    them), a Flow deck alone making its estimate relative; with motion capture its estimate comes from
+    the external positions it is sent, and its error is the tracking system's."""
     v = s.hardware.vehicle(a.name) if s.hardware is not None else None
+    tracked = s.hardware is not None and s.hardware.mocap is not None  # its error is the mocap's
     return Firmware(
         (a.position[0], a.position[1], 0.0) if a.position else (0.0, 0.0, 0.0),
         dt,
         lag,
         multiranger="multiranger" in v.decks if v is not None else a.role == "leader",
-        estimator=Estimator(s.positioning, [a.id], dt),
+        estimator=None if tracked else Estimator(s.positioning, [a.id], dt),
         decks=v.decks if v is not None else (),
-        relative=v is not None and relative_positioning(v),
+        relative=v is not None and relative_positioning(v, s.hardware),
+        external=tracked,
     )
+
+
+def _rigid_body(s: Scenario, a: Agent) -> str:
+    v = s.hardware.vehicle(a.name) if s.hardware is not None else None
+    return v.rigid_body if v is not None else a.name
 
 
 def _millimetres(readings: dict[str, float | None], height: float) -> dict[str, int]:

@@ -40,16 +40,20 @@ def test_cfemu_bodies_point_every_agent_at_its_own_emulated_port():
 
 
 @pytest.mark.slow
-def test_experiment1_with_emulated_crazyflies_completes_the_mission(tmp_path):
-    """The same mission, clearances and hull as simworld's (docs/crazyflie.md §3.4). It was flaky (1 contact in
-    about half the runs, a vertical oscillation of the whole team) while the bridge published the
-    estimator's acceleration; it publishes the reference's (``Hardware.acceleration``)."""
+def test_experiment1_with_emulated_crazyflies_completes_the_mission_under_motion_capture(tmp_path):
+    """The same mission, clearances and hull as simworld's (docs/crazyflie.md §3.4), with every vehicle
+    positioned by motion capture end to end (§1.11): the emulated QTM read by Qualisys's SDK in
+    ``fcswarm mocap``, each pose on the swarm's keys, forwarded by the bridges as extpose over cflib, the
+    emulated vehicles' only position source. It was flaky (1 contact in about half the runs, a vertical
+    oscillation of the whole team) while the bridge published the estimator's acceleration; it publishes
+    the reference's (``Hardware.acceleration``). The bridges tick at 50 Hz, the radio's state and
+    setpoint rates (on this loaded 2-core box 100 Hz ticks missed most of their deadlines)."""
     from fcswarm.launcher.launch import LaunchOptions, launch
 
     # This runs on a shared 2-core box where other runs stall whole processes for over a second (all six
     # links "lost" at once): give the watchdogs room; their own behaviour is tested in test_bridge.py.
     tolerant = ["hardware.lost_after=4.0", "hardware.agent_land_after=5.0"]
-    s = load("experiment1", tolerant)
+    s = load("experiment1", [*tolerant, "positioning.preset=mocap", "bodies.dt=0.02"])
     code, folder = launch(s, str(tmp_path / "cfemu"), LaunchOptions(clock="wall", bodies="cfemu"))
     m = json.loads((folder / "metrics.json").read_text())
     late = missed(m)
@@ -66,14 +70,19 @@ def test_experiment1_with_emulated_crazyflies_completes_the_mission(tmp_path):
     assert height < 0.05, f"the team left V's height by {height:.3f} m"  # 0.6 m with the estimator's a_i
     d = m["distributed"]
     assert d["bodies"] == "cfemu" and d["sense_to_act_latency_ms"]["n"] > 1000
-    assert set(d["exit_codes"].values()) == {0}
+    assert set(d["exit_codes"].values()) == {0} and "mocap" in d["exit_codes"]
     bridges = ("world-radio0", "world-radio1")  # experiment1's two Crazyradios: one bridge each
     assert set(bridges) <= set(d["exit_codes"]) and WORLD not in d["exit_codes"]
     for bridge in bridges:
-        summary = next(
-            r for r in reversed(read_records(folder / "records" / f"{bridge}.msgpack")) if r.get("summary")
-        )
-        assert not [e for e in summary["events"] if "lost" in e["event"]], bridge
+        records = read_records(folder / "records" / f"{bridge}.msgpack")
+        summary = next(r for r in reversed(records) if r.get("summary"))
+        assert not [e for e in summary["events"] if "lost" in e["event"] or "pose" in e["event"]], bridge
+        assert summary["heard"] and all(
+            any(k.endswith(f"/mocap/{n}/pose") for k in summary["heard"])
+            for n in worlds(s, "hardware")[bridge]
+        ), bridge
+    mocap = next(r for r in reversed(read_records(folder / "records" / "mocap.msgpack")) if r.get("summary"))
+    assert mocap["poses_published"] > 6 * 50 * 40, mocap  # 100 Hz for each of six bodies, most of the run
     # the avoidance filter is on for vehicles (hardware.avoidance): each bridge's relative sensors see
     # the other bridge's vehicles on their body keys, and the agents' filters act on what they report
     links = json.loads((folder / "links.json").read_text())["processes"]
@@ -104,7 +113,7 @@ def test_experiment1_with_emulated_crazyflies_completes_the_mission(tmp_path):
     ]
     common = sorted(set(ticks[0]) & set(ticks[1]))
     skew = np.median([abs(ticks[0][k] - ticks[1][k]) for k in common])
-    assert len(common) > 5000 and skew < 2 * s.bodies.dt, skew
+    assert len(common) > 0.8 * s.run.duration / s.bodies.dt and skew < 2 * s.bodies.dt, skew
     print(
         f"cfemu mission: goal at {m['time_to_goal']:.1f} s, collisions {m['collisions']}, clearance "
         f"{m['min_obstacle_clearance']:.3f} m, off V's height {height:.3f} m, hull {100 * m['fraction_followers_inside_hull_after_T']:.1f} %, "

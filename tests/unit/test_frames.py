@@ -20,6 +20,11 @@ from fcswarm.protocol.wire import COMPONENT, Decoder, Encoder, PymavlinkDecoder,
 STAMP = 123_456_789_000
 
 
+def _unit(rng: random.Random) -> list[float]:
+    q = [rng.gauss(0.0, 1.0) for _ in range(4)]
+    return [c / math.sqrt(sum(c * c for c in q)) for c in q]
+
+
 def _frames(enc: Encoder, rng: random.Random) -> list[tuple[str, str, bytes]]:
     """(key, kind, frame) of every message the encoder makes, with random values (zeros and negative
     zeros among them, so payloads end in zero bytes that the framing cuts)."""
@@ -43,6 +48,8 @@ def _frames(enc: Encoder, rng: random.Random) -> list[tuple[str, str, bytes]]:
         ("rep", "leader_report", enc.report("rep", t, rng.randint(0, 10**6), v3(), readings, x())),
         ("rep", "leader_report", enc.report("rep", t, 0, v3(), None, wire.UNKNOWN_ERROR)),
         ("tick", "tick", enc.tick("tick", t, rng.randint(0, 10**6))),
+        ("m/pose", "mocap_pose", enc.pose("m/pose", t, v3())),
+        ("m/pose", "mocap_pose", enc.pose("m/pose", t, v3(), _unit(rng))),
         *(
             ("b/nearby", "body_nearby", frame)
             for n in (0, rng.randint(1, 8), rng.randint(9, 20))

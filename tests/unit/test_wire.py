@@ -69,6 +69,27 @@ def test_every_message_round_trips():
     assert dec.decode("e", "estop", enc.heartbeat("e")) is None  # only the termination command stops
 
 
+def test_a_pose_is_frd_ned_on_the_wire_and_the_same_attitude_after_decoding():
+    """ATT_POS_MOCAP carries FRD in NED (MAVLink's convention); the pose decodes to FLU in ENU again. A
+    yaw of 90° in ENU (nose along +y, north) is a yaw of 0° in NED; an attitude that is no unit
+    quaternion is dropped."""
+    enc, dec = Encoder(254), Decoder()
+    h = math.sqrt(0.5)
+    yaw90 = (h, 0.0, 0.0, h)  # FLU in ENU, nose along +y
+    frame = enc.pose("m", 1.5, [1.0, 2.0, 0.5], yaw90)
+    raw = mav.MAVLink(None).decode(bytearray(frame))
+    assert (raw.x, raw.y, raw.z) == (2.0, 1.0, -0.5)
+    np.testing.assert_allclose(raw.q, [1.0, 0.0, 0.0, 0.0], atol=1e-7)  # heading north: yaw 0 in NED
+    pose = dec.decode("m", "mocap_pose", frame)
+    np.testing.assert_array_equal(pose.p, [1.0, 2.0, 0.5])
+    np.testing.assert_allclose(pose.q, yaw90, atol=1e-7)
+    assert (pose.t, pose.sysid) == (1.5, 254)
+    assert dec.decode("m", "mocap_pose", enc.pose("m", 1.6, [1.0, 2.0, 0.5])).q is None  # position only
+    assert dec.decode("m", "mocap_pose", enc.pose("m", 1.7, [0, 0, 0], (0.5, 0.5, 0.5, 0.0))) is None
+    assert dec.decode("m", "mocap_pose", enc.pose("m", 1.8, [math.nan, 0, 0])) is None
+    assert dec.dropped["non-finite values"] == 2
+
+
 def test_the_relative_sensor_spans_frames_of_eight_and_says_when_nobody_is_near():
     enc, dec = Encoder(251), Decoder()
     p, v = np.arange(33.0).reshape(11, 3), -np.arange(33.0).reshape(11, 3) / 10
@@ -251,6 +272,7 @@ def test_keys_are_under_the_swarm_prefix():
         keys.reference,
         keys.scale,
         keys.tick,
+        keys.mocap_pose("L1"),
         keys.heartbeat("planner"),
         keys.alive("planner"),
         keys.scenario,

@@ -29,6 +29,7 @@ MODULE = HERE / "fcswarm_v20.py"
 
 COMMON = (
     "HEARTBEAT",
+    "ATT_POS_MOCAP",
     "COMMAND_LONG",
     "DISTANCE_SENSOR",
     "LOCAL_POSITION_NED_COV",

@@ -1258,6 +1258,7 @@ MAVLINK_MSG_ID_COMMAND_LONG = 76
 MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED = 84
 MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED = 85
 MAVLINK_MSG_ID_DISTANCE_SENSOR = 132
+MAVLINK_MSG_ID_ATT_POS_MOCAP = 138
 
 
 class MAVLink_fcswarm_tick_message(MAVLink_message):
@@ -1744,6 +1745,49 @@ class MAVLink_distance_sensor_message(MAVLink_message):
 setattr(MAVLink_distance_sensor_message, "name", mavlink_msg_deprecated_name_property())
 
 
+class MAVLink_att_pos_mocap_message(MAVLink_message):
+    """
+    Motion capture attitude and position
+    """
+
+    id = MAVLINK_MSG_ID_ATT_POS_MOCAP
+    msgname = "ATT_POS_MOCAP"
+    fieldnames = ["time_usec", "q", "x", "y", "z", "covariance"]
+    ordered_fieldnames = ["time_usec", "q", "x", "y", "z", "covariance"]
+    fieldtypes = ["uint64_t", "float", "float", "float", "float", "float"]
+    fielddisplays_by_name: Dict[str, str] = {}
+    fieldenums_by_name: Dict[str, str] = {}
+    fieldunits_by_name: Dict[str, str] = {"time_usec": "us", "x": "m", "y": "m", "z": "m"}
+    native_format = bytearray(b"<Qfffff")
+    orders = [0, 1, 2, 3, 4, 5]
+    lengths = [1, 4, 1, 1, 1, 21]
+    array_lengths = [0, 4, 0, 0, 0, 21]
+    crc_extra = 109
+    unpacker = struct.Struct("<Q4ffff21f")
+    instance_field = None
+    instance_offset = -1
+
+    def __init__(self, time_usec: int, q: Sequence[float], x: float, y: float, z: float, covariance: Sequence[float] = (0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)):
+        MAVLink_message.__init__(self, MAVLink_att_pos_mocap_message.id, MAVLink_att_pos_mocap_message.msgname)
+        self._fieldnames = MAVLink_att_pos_mocap_message.fieldnames
+        self._instance_field = MAVLink_att_pos_mocap_message.instance_field
+        self._instance_offset = MAVLink_att_pos_mocap_message.instance_offset
+        self.time_usec = time_usec
+        self.q = q
+        self.x = x
+        self.y = y
+        self.z = z
+        self.covariance = covariance
+
+    def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.q[0], self.q[1], self.q[2], self.q[3], self.x, self.y, self.z, self.covariance[0], self.covariance[1], self.covariance[2], self.covariance[3], self.covariance[4], self.covariance[5], self.covariance[6], self.covariance[7], self.covariance[8], self.covariance[9], self.covariance[10], self.covariance[11], self.covariance[12], self.covariance[13], self.covariance[14], self.covariance[15], self.covariance[16], self.covariance[17], self.covariance[18], self.covariance[19], self.covariance[20]), force_mavlink1=force_mavlink1)
+
+
+# Define name on the class for backwards compatibility (it is now msgname).
+# Done with setattr to hide the class variable from mypy.
+setattr(MAVLink_att_pos_mocap_message, "name", mavlink_msg_deprecated_name_property())
+
+
 mavlink_map: Dict[int, Type[MAVLink_message]] = {
     MAVLINK_MSG_ID_FCSWARM_TICK: MAVLink_fcswarm_tick_message,
     MAVLINK_MSG_ID_FCSWARM_SCALE: MAVLink_fcswarm_scale_message,
@@ -1755,6 +1799,7 @@ mavlink_map: Dict[int, Type[MAVLink_message]] = {
     MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: MAVLink_set_position_target_local_ned_message,
     MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: MAVLink_position_target_local_ned_message,
     MAVLINK_MSG_ID_DISTANCE_SENSOR: MAVLink_distance_sensor_message,
+    MAVLINK_MSG_ID_ATT_POS_MOCAP: MAVLink_att_pos_mocap_message,
 }
 
 
@@ -2540,3 +2585,31 @@ class MAVLink(object):
 
         """
         self.send(self.distance_sensor_encode(time_boot_ms, min_distance, max_distance, current_distance, type, id, orientation, covariance, horizontal_fov, vertical_fov, quaternion, signal_quality), force_mavlink1=force_mavlink1)
+
+    def att_pos_mocap_encode(self, time_usec: int, q: Sequence[float], x: float, y: float, z: float, covariance: Sequence[float] = (0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)) -> MAVLink_att_pos_mocap_message:
+        """
+        Motion capture attitude and position
+
+        time_usec                 : Timestamp (UNIX Epoch time or time since system boot). The receiving end can infer timestamp format (since 1.1.1970 or since system boot) by checking for the magnitude of the number. [us] (type:uint64_t)
+        q                         : Attitude quaternion (w, x, y, z order, zero-rotation is 1, 0, 0, 0) (type:float)
+        x                         : X position (NED) [m] (type:float)
+        y                         : Y position (NED) [m] (type:float)
+        z                         : Z position (NED) [m] (type:float)
+        covariance                : Row-major representation of a pose 6x6 cross-covariance matrix upper right triangle (states: x, y, z, roll, pitch, yaw; first six entries are the first ROW, next five entries are the second ROW, etc.). If unknown, assign NaN value to first element in the array. (type:float)
+
+        """
+        return MAVLink_att_pos_mocap_message(time_usec, q, x, y, z, covariance)
+
+    def att_pos_mocap_send(self, time_usec: int, q: Sequence[float], x: float, y: float, z: float, covariance: Sequence[float] = (0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0), force_mavlink1: bool = False) -> None:
+        """
+        Motion capture attitude and position
+
+        time_usec                 : Timestamp (UNIX Epoch time or time since system boot). The receiving end can infer timestamp format (since 1.1.1970 or since system boot) by checking for the magnitude of the number. [us] (type:uint64_t)
+        q                         : Attitude quaternion (w, x, y, z order, zero-rotation is 1, 0, 0, 0) (type:float)
+        x                         : X position (NED) [m] (type:float)
+        y                         : Y position (NED) [m] (type:float)
+        z                         : Z position (NED) [m] (type:float)
+        covariance                : Row-major representation of a pose 6x6 cross-covariance matrix upper right triangle (states: x, y, z, roll, pitch, yaw; first six entries are the first ROW, next five entries are the second ROW, etc.). If unknown, assign NaN value to first element in the array. (type:float)
+
+        """
+        self.send(self.att_pos_mocap_encode(time_usec, q, x, y, z, covariance), force_mavlink1=force_mavlink1)
