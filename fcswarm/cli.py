@@ -1361,8 +1361,9 @@ def _preflight(args: argparse.Namespace) -> int:
     from simworld.cfemu.server import Emulator
 
     base = free_udp_base(len(s.agents))
+    s = emulated(s, base)  # with motion capture, on a free port of the emulator's QTM
     with Emulator(s, base):  # stopped on every path
-        rows, radios = check(emulated(s, base))
+        rows, radios = check(s)
     return report(rows, radios, sys.stdout)
 
 

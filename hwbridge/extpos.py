@@ -28,23 +28,31 @@ FORWARDING = ("connected", "configured", "taking-off", "formation", "landing")
 
 
 class Forwarder:
-    """Forwards the poses of ``vehicles`` (agent → vehicle) as ``mocap`` says."""
+    """Forwards the poses of ``vehicles`` (agent → vehicle) as ``mocap`` says: those of the swarm's keys
+    (:meth:`subscribe`; the bridge), or those handed to :meth:`forward` (preflight's own QTM stream)."""
 
-    def __init__(self, node: Node, vehicles: dict[str, Vehicle], mocap: Mocap) -> None:
+    def __init__(self, vehicles: dict[str, Vehicle], mocap: Mocap) -> None:
+        self.vehicles = vehicles
         self.period = JITTER / mocap.rate
         self.attitude = mocap.attitude
         self.last: dict[str, float] = {}
         self.skipped = 0
-        for name, v in vehicles.items():
-            node.subscribe_samples(node.keys.mocap_pose(name), "mocap_pose", MOCAP_SYSID, self._to(v))
 
-    def _to(self, v: Vehicle) -> Callable[[Any], None]:
-        return lambda pose: self._on_pose(v, pose)
+    def subscribe(self, node: Node) -> Forwarder:
+        for name in self.vehicles:
+            node.subscribe_samples(node.keys.mocap_pose(name), "mocap_pose", MOCAP_SYSID, self._of(name))
+        return self
 
-    def _on_pose(self, v: Vehicle, pose: Any) -> None:
+    def _of(self, agent: str) -> Callable[[Any], None]:
+        return lambda pose: self.forward(agent, pose.p, pose.q)
+
+    def forward(self, agent: str, p: Any, q: tuple[float, float, float, float] | None) -> None:
+        """Pose (position ``p``, attitude ``q`` or ``None``) of ``agent``'s vehicle, forwarded unless the
+        last one went less than a period ago or the vehicle is not in a phase that takes poses."""
+        v = self.vehicles[agent]
         now = time.monotonic()
-        if v.phase not in FORWARDING or now - self.last.get(v.agent, -1.0) < self.period:
+        if v.phase not in FORWARDING or now - self.last.get(agent, -1.0) < self.period:
             self.skipped += 1
             return
-        self.last[v.agent] = now
-        v.send_pose(pose.p, pose.q if self.attitude else None)
+        self.last[agent] = now
+        v.send_pose(p, q if self.attitude else None)

@@ -18,9 +18,12 @@ from __future__ import annotations
 
 import asyncio
 import math
+import threading
 import xml.etree.ElementTree as ET
+from collections.abc import Callable
 from typing import Any
 
+from fcswarm.config.hardware import Mocap
 from fcswarm.errors import FcswarmError
 from fcswarm.runtime.node import Node
 
@@ -73,12 +76,15 @@ def assign(tracked: list[str], wanted: dict[str, str]) -> dict[int, str]:
     return {index[body]: agent for agent, body in wanted.items()}
 
 
-class Publisher:
-    """Turns QTM 6D packets into pose frames on the swarm's keys."""
+Emit = Callable[[str, float, tuple[float, float, float], "tuple[float, float, float, float] | None"], None]
+"""Where a pose goes: (agent, QTM time [s], position [m], attitude (w, x, y, z) or ``None``)."""
 
-    def __init__(self, node: Node, bodies: dict[int, str], attitude: bool) -> None:
-        self.node, self.bodies, self.attitude = node, bodies, attitude
-        self.keys = {i: node.keys.mocap_pose(agent) for i, agent in bodies.items()}
+
+class Poses:
+    """Turns QTM 6D packets into each vehicle's pose, handed to ``emit``."""
+
+    def __init__(self, emit: Emit, bodies: dict[int, str], attitude: bool) -> None:
+        self.emit, self.bodies, self.attitude = emit, bodies, attitude
         self.frames = 0
         self.published = 0
         self.lost = 0
@@ -90,7 +96,7 @@ class Publisher:
         _, bodies = found
         t = packet.timestamp / 1e6
         self.frames += 1
-        for i, key in self.keys.items():
+        for i, agent in self.bodies.items():
             if i >= len(bodies):
                 continue
             position, rotation = bodies[i]
@@ -98,32 +104,35 @@ class Publisher:
             if not all(map(math.isfinite, p)):
                 self.lost += 1
                 continue
-            q = (
-                quaternion(rotation.matrix)
-                if self.attitude and all(map(math.isfinite, rotation.matrix))
-                else None
-            )
-            self.node.publish(key, self.node.encoder.pose(key, t, p, q))
+            tracked = self.attitude and all(map(math.isfinite, rotation.matrix))
+            self.emit(agent, t, p, quaternion(rotation.matrix) if tracked else None)
             self.published += 1
 
 
-def run(node: Node, rate: float = STREAM_RATE) -> int:
-    """Connect to the scenario's QTM, stream until stopped; exit 0 when stopped, 3 when QTM hangs up."""
-    hw = node.scenario.hardware
-    if hw is None or hw.mocap is None:
-        raise FcswarmError("fcswarm mocap: the scenario has no [hardware.mocap] section")
+def sdk() -> Any:
+    """Qualisys's SDK (``qtm_rt``), or a one-line error naming the extra that brings it."""
     try:
         import qtm_rt
     except ImportError:
-        raise FcswarmError('fcswarm mocap needs the Qualisys SDK: pip install -e ".[hw]"') from None
-    mocap = hw.mocap
-    wanted = {v.agent: v.rigid_body for v in hw.vehicles}
-    return asyncio.run(_stream(node, qtm_rt, mocap, wanted, rate))
+        raise FcswarmError('motion capture needs the Qualisys SDK: pip install -e ".[hw]"') from None
+    return qtm_rt
 
 
-async def _stream(node: Node, qtm_rt: Any, mocap: Any, wanted: dict[str, str], rate: float) -> int:
+async def stream(
+    mocap: Mocap,
+    wanted: dict[str, str],
+    emit: Emit,
+    stop: threading.Event,
+    rate: float = STREAM_RATE,
+    on_streaming: Callable[[Poses], None] | None = None,
+) -> Poses:
+    """Connect to QTM, check that it tracks every rigid body of ``wanted`` (agent → body name), then hand
+    every pose of every frame to ``emit`` until ``stop`` is set (returns) or QTM hangs up (raises);
+    ``on_streaming`` is called once frames are on their way. Connection problems are one-line errors."""
+    qtm_rt = sdk()
     gone = asyncio.Event()
     loop = asyncio.get_running_loop()
+    where = f"QTM at {mocap.host}:{mocap.port}"
     try:
         conn = await asyncio.wait_for(
             qtm_rt.connect(
@@ -138,34 +147,55 @@ async def _stream(node: Node, qtm_rt: Any, mocap: Any, wanted: dict[str, str], r
     except TimeoutError:
         conn = None
     if conn is None:
-        raise FcswarmError(
-            f"cannot connect to QTM at {mocap.host}:{mocap.port} (is QTM running, real time on?)"
-        )
+        raise FcswarmError(f"cannot connect to {where} (is QTM running, with real-time output on?)")
     try:
         xml = await conn.get_parameters(parameters=["6d"])
         tracked = body_names(xml.decode() if isinstance(xml, bytes) else str(xml))
-        publisher = Publisher(node, assign(tracked, wanted), mocap.attitude)
-        node.announce()
-        await conn.stream_frames(
-            frames=f"frequency:{rate:g}", components=["6d"], on_packet=publisher.on_packet
-        )
-        node.log.info(
-            "streaming %d rigid bodies from QTM at %s:%d (%g Hz)", len(wanted), mocap.host, mocap.port, rate
-        )
-        while not node.stop.is_set() and not gone.is_set():
-            await asyncio.sleep(0.1)
-        node.records.write(
-            {
-                **node.summary(),
-                "qtm_frames": publisher.frames,
-                "poses_published": publisher.published,
-                "bodies_lost": publisher.lost,
-            }
-        )
-        if gone.is_set() and not node.stop.is_set():
-            node.log.error("QTM at %s:%d closed the connection", mocap.host, mocap.port)
-            return 3
-        return 0
+        poses = Poses(emit, assign(tracked, wanted), mocap.attitude)
+        await conn.stream_frames(frames=f"frequency:{rate:g}", components=["6d"], on_packet=poses.on_packet)
+        if on_streaming is not None:
+            on_streaming(poses)
+        while not stop.is_set() and not gone.is_set():
+            await asyncio.sleep(0.05)
+        if gone.is_set() and not stop.is_set():
+            raise FcswarmError(f"{where} closed the connection")
+        return poses
     finally:
         if conn.has_transport():
             conn.disconnect()
+
+
+def run(node: Node, rate: float = STREAM_RATE) -> int:
+    """``fcswarm mocap``: the scenario's QTM to the swarm's pose keys until stopped (0), or until QTM hangs
+    up (3)."""
+    hw = node.scenario.hardware
+    if hw is None or hw.mocap is None:
+        raise FcswarmError("fcswarm mocap: the scenario has no [hardware.mocap] section")
+    mocap = hw.mocap
+    keys = {v.agent: node.keys.mocap_pose(v.agent) for v in hw.vehicles}
+
+    def publish(agent: str, t: float, p: tuple[float, float, float], q: Any) -> None:
+        key = keys[agent]
+        node.publish(key, node.encoder.pose(key, t, p, q))
+
+    seen: list[Poses] = []
+
+    def streaming(poses: Poses) -> None:
+        seen.append(poses)
+        node.announce()  # waits for nobody (fcswarm.launcher.mesh.command): the bridges wait for poses
+        node.log.info("streaming %d rigid bodies from %s:%d (%g Hz)", len(keys), mocap.host, mocap.port, rate)
+
+    wanted = {v.agent: v.rigid_body for v in hw.vehicles}
+    code = 0
+    try:
+        asyncio.run(stream(mocap, wanted, publish, node.stop, rate, streaming))
+    except FcswarmError as exc:
+        if not seen:  # at start-up: the one-line error of the process
+            raise
+        node.log.error("%s", exc)
+        code = 3
+    if seen:
+        poses = seen[0]
+        counts = {"qtm_frames": poses.frames, "poses_published": poses.published, "bodies_lost": poses.lost}
+        node.records.write({**node.summary(), **counts})
+    return code

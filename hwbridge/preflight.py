@@ -11,6 +11,7 @@ every vehicle is a go, 1 when any is not.
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import math
 import threading
@@ -20,6 +21,7 @@ from typing import Any, TextIO
 
 from fcswarm.config.hardware import DECKS, radio_loads, relative_positioning
 from fcswarm.config.scenario import Scenario
+from fcswarm.errors import FcswarmError
 from hwbridge.bridge import Bridge
 
 LATENCY_WAIT = 2.0
@@ -51,6 +53,7 @@ def check(s: Scenario, stop: threading.Event | None = None) -> tuple[list[Row], 
     stop = stop or threading.Event()
     logging.getLogger("cflib").setLevel(logging.CRITICAL)  # a refused link is its row's, not a traceback
     bridge = Bridge(s)
+    tracking = Tracking(bridge) if bridge.hw.mocap is not None else None
     try:
         failed = bridge.connect_each()
         connected = [n for n in bridge.vehicles if n not in failed]
@@ -67,6 +70,8 @@ def check(s: Scenario, stop: threading.Event | None = None) -> tuple[list[Row], 
             for name in bridge.vehicles
         ]
     finally:
+        if tracking is not None:
+            tracking.close()
         bridge.close()
     leaders = {a.name for a in s.leaders}
     assert s.hardware is not None
@@ -80,7 +85,58 @@ def check(s: Scenario, stop: threading.Event | None = None) -> tuple[list[Row], 
         )
         for radio, (up, down, n) in radio_loads(s.hardware, leaders).items()
     ]
-    return rows, radios or ["no Crazyradio: every link is udp:// (emulated Crazyflies), no radio budget"]
+    lines = radios or ["no Crazyradio: every link is udp:// (emulated Crazyflies), no radio budget"]
+    return rows, lines + ([tracking.summary()] if tracking is not None else [])
+
+
+class Tracking:
+    """Motion capture during preflight: this process reads the tracking system itself (the bridge will
+    hear ``fcswarm mocap`` on the swarm's keys) and forwards each pose straight to its vehicle, as the
+    bridge does, so the estimators converge on the poses they will fly with."""
+
+    def __init__(self, bridge: Bridge) -> None:
+        from hwbridge.extpos import Forwarder
+        from hwbridge.mocap import stream
+
+        mocap = bridge.hw.mocap
+        assert mocap is not None
+        self.where = f"{mocap.system} at {mocap.host}:{mocap.port}"
+        self.forwarder = Forwarder(bridge.vehicles, mocap)
+        self.error: str | None = None
+        self.poses: Any = None
+        self._stop = threading.Event()
+        wanted = {n: v.rigid_body for n in bridge.vehicles if (v := bridge.hw.vehicle(n)) is not None}
+
+        def emit(agent: str, t: float, p: Any, q: Any) -> None:
+            self.forwarder.forward(agent, p, q)
+
+        def run() -> None:
+            try:
+                asyncio.run(stream(mocap, wanted, emit, self._stop, on_streaming=self._streaming))
+            except FcswarmError as exc:
+                self.error = str(exc)
+
+        self._thread = threading.Thread(target=run, name="preflight-mocap", daemon=True)
+        self._thread.start()
+
+    def _streaming(self, poses: Any) -> None:
+        self.poses = poses
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+
+    def summary(self) -> str:
+        """One line: what the tracking system gave, or why it gave nothing."""
+        if self.error is not None:
+            return f"motion capture ({self.where}): {self.error}"
+        if self.poses is None:
+            return f"motion capture ({self.where}): no frame streamed"
+        p = self.poses
+        return (
+            f"motion capture ({self.where}): {len(p.bodies)} rigid bodies, {p.frames} frames, "
+            f"{p.lost} poses lost"
+        )
 
 
 def _unreachable(name: str, uri: str, why: str) -> Row:

@@ -70,7 +70,7 @@ def run(node: Node) -> int:
     for line in budget_warnings(mine, {a.name for a in s.leaders}):
         node.log.warning("radio budget: %s", line)
     if hw.mocap is not None:  # from the connect on: the estimators need poses before the arm check
-        Forwarder(node, bridge.vehicles, hw.mocap)
+        Forwarder(bridge.vehicles, hw.mocap).subscribe(node)
     bridge.connect()
     try:
         problems = bridge.arm_check(node.stop)

@@ -275,10 +275,11 @@ def _firmware(s: Scenario, a: Agent, dt: float, lag: float) -> Firmware:
     """Agent ``a``'s emulated Crazyflie, standing at its start, with the decks its [hardware] entry lists:
     a multi-ranger as listed (without an entry, every leader has one: the planner's beams come from
     them), a Flow deck alone making its estimate relative; with motion capture its estimate comes from
-    the external positions it is sent, and its error is the tracking system's."""
+    the external positions it is sent, and its error is the tracking system's. Its Kalman position variance
+    settles at the positioning model's error variance (white noise² + bias², at least 10⁻⁴ m²)."""
     v = s.hardware.vehicle(a.name) if s.hardware is not None else None
     tracked = s.hardware is not None and s.hardware.mocap is not None  # its error is the mocap's
-    return Firmware(
+    fw = Firmware(
         (a.position[0], a.position[1], 0.0) if a.position else (0.0, 0.0, 0.0),
         dt,
         lag,
@@ -288,6 +289,10 @@ def _firmware(s: Scenario, a: Agent, dt: float, lag: float) -> Firmware:
         relative=v is not None and relative_positioning(v, s.hardware),
         external=tracked,
     )
+    if not tracked:  # the filter's belief settles at its source's error: a Loco deck's stays above 0.001 m²
+        m = s.positioning
+        fw.variance = fw.variance_floor = max(fw.variance_floor, m.position_noise**2 + m.bias**2)
+    return fw
 
 
 def _rigid_body(s: Scenario, a: Agent) -> str:

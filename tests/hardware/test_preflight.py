@@ -103,3 +103,25 @@ def test_a_leader_without_its_multiranger_stops_a_launch_with_one_line_naming_it
     lines = r.err.strip().splitlines()
     assert r.code != 0 and len(lines) == 1 and lines[0].startswith("fcswarm: error: "), r.err
     assert "L2: no multiranger deck detected" in lines[0], lines[0]
+
+
+def test_under_motion_capture_preflight_reads_the_tracking_system_and_forwards_each_pose(fcswarm, tmp_path):
+    """With motion capture (the ``mocap`` preset: the launcher's and preflight's emulator tracks the
+    vehicles with an emulated QTM) preflight reads QTM through Qualisys's SDK itself and forwards the
+    poses as the bridge does; the estimators, whose only position source they are, converge on them. A
+    Flow-deck vehicle is tracked too, so it is no longer relative. The table's last line says what the
+    tracking system gave."""
+    s = load("experiment1", ["positioning.preset=mocap"])
+    hw = s.hardware
+    assert hw is not None
+    flow = tuple(dataclasses.replace(v, decks=("flow",)) if v.agent == "F1" else v for v in hw.vehicles)
+    path = tmp_path / "mocap.toml"
+    path.write_text(to_toml(s.replace(hardware=dataclasses.replace(hw, vehicles=flow))))
+    r = fcswarm("preflight", str(path), "--bodies", "cfemu")
+    assert r.code == 0, r.out + r.err
+    rows = _rows(r.out)
+    assert all(row.rstrip().endswith(" go") and "0.00 m off" in row for row in rows.values()), r.out
+    assert not any("(relative)" in row for row in rows.values()), r.out
+    assert re.search(r"motion capture \(qualisys at 127\.0\.0\.1:\d+\): 6 rigid bodies, \d+ frames", r.out), (
+        r.out
+    )
