@@ -1068,8 +1068,8 @@ def _add_process(sub: _Subparsers, name: str) -> None:
     if name == "mocap":
         p.add_argument(
             "--rate",
-            type=float,
-            default=100.0,
+            type=int,
+            default=100,
             metavar="HZ",
             help="frames per second asked of QTM (default 100; the bridges forward at hardware.mocap.rate)",
         )
@@ -1157,8 +1157,8 @@ def _process(args: argparse.Namespace) -> int:
         name, sysid = {"planner": (PLANNER, PLANNER_SYSID), "mocap": (MOCAP, MOCAP_SYSID)}.get(
             args.command, (WORLD, WORLD_SYSID)
         )
-    if args.command == "mocap" and not 0 < args.rate <= 1000:
-        raise FcswarmError(f"--rate {args.rate:g}: QTM streams 1..1000 frames per second")
+    if args.command == "mocap" and not 1 <= args.rate <= 1000:
+        raise FcswarmError(f"--rate {args.rate}: QTM streams 1..1000 frames per second")
     if args.command == "hwbridge" and args.bridge is not None:
         from fcswarm.config.hardware import bridge_groups
 

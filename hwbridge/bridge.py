@@ -138,6 +138,8 @@ class Bridge:
                 f"{name}: no motion-capture pose forwarded (nothing on mocap/{name}/pose: is fcswarm mocap "
                 f"running, and does the tracking system see rigid body {body!r}?)"
             )  # the cause, before the estimator it leaves without a position
+        elif name in self.untracked():
+            problems.append(f"{name}: no motion-capture pose for {time.monotonic() - s.pose_at:.1f} s")
         if not math.isnan(s.variance) and not self.converged(s):
             if s.variance > self.hw.max_settled_variance:
                 moving = f"and above hardware.max_settled_variance {self.hw.max_settled_variance}: is a "
@@ -165,6 +167,14 @@ class Bridge:
             )
         return problems
 
+    def untracked(self) -> list[str]:
+        """With motion capture, the vehicles whose newest pose went out more than ``hardware.lost_after``
+        ago: their estimators run on the IMU alone."""
+        if self.hw.mocap is None:
+            return []
+        now = time.monotonic()
+        return [n for n, v in self.vehicles.items() if now - v.snapshot().pose_at > self.hw.lost_after]
+
     def converged(self, s: Any) -> bool:
         """The estimator has converged: its position variance is below ``hardware.max_variance``, or it
         is below ``hardware.max_settled_variance`` and has stopped moving (STABLE_SPREAD over
@@ -179,6 +189,9 @@ class Bridge:
     def take_off(self, stop: threading.Event) -> bool:
         """Take off to the start heights, go to the start positions; ``False`` if stopped or a vehicle
         did not arrive (then everything lands)."""
+        if self.untracked():  # since the arm check
+            log.error("no motion-capture pose for %s; not taking off", ", ".join(self.untracked()))
+            return False
         for name, v in self.vehicles.items():
             v.takeoff(float(self.starts[name][2]), self.hw.takeoff_duration)
         if stop.wait(self.hw.takeoff_duration):
@@ -188,6 +201,10 @@ class Bridge:
         deadline = time.monotonic() + self.hw.goto_duration + 5.0
         stop.wait(self.hw.goto_duration)
         while not stop.is_set():
+            lost = self.untracked()
+            if lost:
+                log.error("no motion-capture pose for %s; landing", ", ".join(lost))
+                return False
             far = {
                 n: math.dist(v.snapshot().p, self.starts[n])
                 for n, v in self.vehicles.items()

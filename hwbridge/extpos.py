@@ -4,13 +4,14 @@ radio link, at most ``hardware.mocap.rate`` times a second (docs/crazyflie.md §
 
 A bridge owns its Crazyradio, so no other program can reach the vehicles: the bridge forwards the poses
 from the moment its vehicles are connected (their estimators need them before the arm check) until it
-closes. Each pose is forwarded on Zenoh's receiving thread as it arrives; a pose that comes sooner than
-the forwarding period after the last one forwarded is skipped (the next one is newer), so the radio
-carries ``rate`` packets per second per vehicle whatever the tracking system streams.
+closes. Each pose is forwarded on Zenoh's receiving thread as it arrives, in slots one period apart: a
+pose that comes before its vehicle's next slot is skipped (the next one is newer), so the radio carries
+at most ``rate`` packets per second per vehicle whatever the tracking system streams.
 """
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable
 from typing import Any
@@ -20,10 +21,9 @@ from fcswarm.protocol.keys import MOCAP_SYSID
 from fcswarm.runtime.node import Node
 from hwbridge.vehicle import Vehicle
 
-JITTER = 0.8
-"""A pose is forwarded once this fraction of the period has passed since the last: frames that arrive a
-little early (a stream at twice the rate, with jitter) still go at the rate."""
-FORWARDING = ("connected", "configured", "taking-off", "formation", "landing")
+log = logging.getLogger(__name__)
+
+FORWARDING = ("connected", "configured", "taking-off", "formation", "landing", "landed")
 """The phases in which a vehicle's estimator is given poses."""
 
 
@@ -33,10 +33,13 @@ class Forwarder:
 
     def __init__(self, vehicles: dict[str, Vehicle], mocap: Mocap) -> None:
         self.vehicles = vehicles
-        self.period = JITTER / mocap.rate
+        self.period = 1.0 / mocap.rate
         self.attitude = mocap.attitude
-        self.last: dict[str, float] = {}
+        self.due: dict[str, float] = {}
+        """When each vehicle's next pose may go (host monotonic time): a period after the last one's
+        slot, never more than a period back (a pause does not bank a burst)."""
         self.skipped = 0
+        self.failed = 0
 
     def subscribe(self, node: Node) -> Forwarder:
         for name in self.vehicles:
@@ -51,8 +54,14 @@ class Forwarder:
         last one went less than a period ago or the vehicle is not in a phase that takes poses."""
         v = self.vehicles[agent]
         now = time.monotonic()
-        if v.phase not in FORWARDING or now - self.last.get(agent, -1.0) < self.period:
+        due = self.due.get(agent, now)
+        if v.phase not in FORWARDING or v.lost is not None or now < due:
             self.skipped += 1
             return
-        self.last[agent] = now
-        v.send_pose(p, q if self.attitude else None)
+        self.due[agent] = max(due, now - self.period) + self.period
+        try:
+            v.send_pose(p, q if self.attitude else None)
+        except Exception as exc:  # cflib on a link going down (it drops its link under our feet)
+            self.failed += 1
+            if self.failed == 1:
+                log.warning("%s: pose not sent: %s: %s", agent, type(exc).__name__, exc)

@@ -28,7 +28,7 @@ from fcswarm.errors import FcswarmError
 from fcswarm.runtime.node import Node
 
 CONNECT_TIMEOUT = 5.0
-STREAM_RATE = 100.0
+STREAM_RATE = 100
 """Frames per second asked of QTM: twice the default forwarding rate, so a forwarded pose is at most
 10 ms older than the newest one."""
 
@@ -149,12 +149,19 @@ async def stream(
     if conn is None:
         raise FcswarmError(f"cannot connect to {where} (is QTM running, with real-time output on?)")
     try:
-        xml = await conn.get_parameters(parameters=["6d"])
-        tracked = body_names(xml.decode() if isinstance(xml, bytes) else str(xml))
-        poses = Poses(emit, assign(tracked, wanted), mocap.attitude)
-        await conn.stream_frames(frames=f"frequency:{rate:g}", components=["6d"], on_packet=poses.on_packet)
+        try:
+            xml = await conn.get_parameters(parameters=["6d"])
+            tracked = body_names(
+                xml.decode("utf-8", errors="replace") if isinstance(xml, bytes) else str(xml)
+            )
+            poses = Poses(emit, assign(tracked, wanted), mocap.attitude)
+            await conn.stream_frames(
+                frames=f"frequency:{round(rate)}", components=["6d"], on_packet=poses.on_packet
+            )
+        except (TimeoutError, OSError, qtm_rt.QRTCommandException) as exc:  # no answer, or an error packet
+            raise FcswarmError(f"{where}: {type(exc).__name__}: {exc}".rstrip(": ")) from None
         if on_streaming is not None:
-            on_streaming(poses)
+            await loop.run_in_executor(None, on_streaming, poses)  # it may block: frames keep coming
         while not stop.is_set() and not gone.is_set():
             await asyncio.sleep(0.05)
         if gone.is_set() and not stop.is_set():
@@ -165,7 +172,7 @@ async def stream(
             conn.disconnect()
 
 
-def run(node: Node, rate: float = STREAM_RATE) -> int:
+def run(node: Node, rate: int = STREAM_RATE) -> int:
     """``fcswarm mocap``: the scenario's QTM to the swarm's pose keys until stopped (0), or until QTM hangs
     up (3)."""
     hw = node.scenario.hardware

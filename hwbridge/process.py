@@ -39,7 +39,7 @@ import numpy as np
 
 from fcswarm.config.hardware import budget_warnings
 from fcswarm.errors import FcswarmError
-from fcswarm.protocol.keys import WORLD_SYSID, worlds
+from fcswarm.protocol.keys import MOCAP, WORLD_SYSID, worlds
 from fcswarm.protocol.limits import accepted
 from fcswarm.runtime import relative
 from fcswarm.runtime.node import Node
@@ -52,6 +52,8 @@ START_MARGIN = 0.5
 """Tick 0 of every bridge is this long [s] after the last of them was ready."""
 FIRST_COMMAND_TIMEOUT = 10.0
 """After the hand-over, how long [s] a vehicle hovers waiting for its agent's first command."""
+MOCAP_WAIT = 30.0
+"""With motion capture, how long [s] the arm check waits for ``fcswarm mocap`` to say it streams."""
 EXIT_ESTOP = 4
 EXIT_VEHICLE_LOST = 5
 
@@ -73,6 +75,10 @@ def run(node: Node) -> int:
         Forwarder(bridge.vehicles, hw.mocap).subscribe(node)
     bridge.connect()
     try:
+        if hw.mocap is not None:  # its token says it streams: the arm check's wait starts with the poses
+            deadline = time.monotonic() + MOCAP_WAIT
+            while not node.is_alive(MOCAP) and time.monotonic() < deadline and not node.stop.is_set():
+                node.stop.wait(0.1)
         problems = bridge.arm_check(node.stop)
         if problems:
             raise FcswarmError("arm check failed: " + "; ".join(problems))

@@ -251,7 +251,7 @@ def validate(hw: Hardware, agents: list[str], rangers: list[str] | tuple[str, ..
         if getattr(hw, name) <= 0:
             raise ScenarioError(f"hardware.{name}: must be > 0, got {getattr(hw, name)}")
     if hw.mocap is not None:
-        if not 0 < hw.mocap.rate <= 100:
+        if not 1 <= hw.mocap.rate <= 100:
             raise ScenarioError(
                 f"hardware.mocap.rate: external positions go at 1..100 Hz per vehicle, got {hw.mocap.rate}"
             )

@@ -33,7 +33,7 @@ from fcswarm.graph.topology import analyse
 from fcswarm.launcher.hwlaunch import CFEMU, DEFAULT_BASE_PORT, cfemu_command, emulated, flown
 from fcswarm.launcher.launch import check_distributable
 from fcswarm.launcher.mesh import ROUTER, command, make_plan, write_plan
-from fcswarm.protocol.keys import PLANNER, is_world, swarm_name
+from fcswarm.protocol.keys import MOCAP, PLANNER, is_world, swarm_name
 from fcswarm.protocol.wire import load_key, new_key, write_key
 from fcswarm.results.runfolder import new_folder
 from fcswarm.security import acl, operator
@@ -137,8 +137,11 @@ def compose(
     run_volumes = [f"./:{RUN}", {"type": "tmpfs", "target": f"{RUN}/secrets"}]
     if bodies == CFEMU:  # not a swarm process: it speaks UDP to the bridges, no Zenoh, no secrets
         vehicle_ports = list(range(DEFAULT_BASE_PORT, DEFAULT_BASE_PORT + len(s.agents)))
-        ready = "import sys; from fcswarm.launcher.hwlaunch import wait_ready; "
-        ready += f"sys.exit(not wait_ready({vehicle_ports}, 2))"  # each vehicle answers a null packet
+        checks = [f"wait_ready({vehicle_ports}, 2)"]  # each vehicle answers a null packet
+        if s.hardware is not None and s.hardware.mocap is not None:  # and the emulated QTM listens
+            checks.append(f"wait_listening({s.hardware.mocap.port}, 2)")
+        ready = "import sys; from fcswarm.launcher.hwlaunch import wait_listening, wait_ready; "
+        ready += f"sys.exit(not ({' and '.join(checks)}))"
         services[CFEMU] = {
             **image(),
             "init": True,
@@ -166,7 +169,8 @@ def compose(
             bodies=bodies,
         )
         cmd = ["fcswarm", *cmd[3:]] if cmd[:3] == [sys.executable, "-m", "fcswarm"] else cmd
-        bridge = bodies == CFEMU and is_world(name)  # starts once the emulated Crazyflies answer
+        # the bridges and the mocap adapter start once the emulated Crazyflies (and their QTM) answer
+        bridge = bodies == CFEMU and (is_world(name) or name == MOCAP)
         services[name] = {
             **image(),
             "init": True,  # a PID 1 that forwards SIGTERM and reaps: 'docker compose stop' is a clean stop

@@ -695,15 +695,19 @@ def _teardown(children: dict[str, subprocess.Popen[bytes]], spaces: Namespaces |
 
 def _stop_all(children: dict[str, subprocess.Popen[bytes]]) -> None:
     """SIGTERM whatever still runs, then SIGKILL what does not stop within the grace period, or at once
-    if the wait is interrupted (a second Ctrl-C: the interruption goes on once every child is gone)."""
-    for c in children.values():
-        if c.poll() is None:
-            c.send_signal(signal.SIGTERM)
+    if the wait is interrupted (a second Ctrl-C: the interruption goes on once every child is gone).
+    The swarm's processes go first and the sources they lean on (the emulated Crazyflies, the poses
+    of motion capture, the router) only once those have stopped: landing vehicles still need them."""
     deadline = time.monotonic() + STOP_GRACE
     try:
-        for c in children.values():
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                c.wait(max(0.1, deadline - time.monotonic()))
+        for sources in (False, True):
+            wave = [c for n, c in children.items() if (n in (hwlaunch.CFEMU, MOCAP, ROUTER)) == sources]
+            for c in wave:
+                if c.poll() is None:
+                    c.send_signal(signal.SIGTERM)
+            for c in wave:
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    c.wait(max(0.1, deadline - time.monotonic()))
     finally:
         for c in children.values():
             if c.poll() is None:

@@ -24,7 +24,7 @@ import zenoh
 
 from fcswarm.config.scenario import VIRTUAL_LEADER, Scenario, load, to_toml
 from fcswarm.errors import FcswarmError
-from fcswarm.protocol.keys import PLANNER, PLANNER_SYSID, WORLD_SYSID, Keys, is_world
+from fcswarm.protocol.keys import MOCAP, MOCAP_SYSID, PLANNER, PLANNER_SYSID, WORLD_SYSID, Keys, is_world
 from fcswarm.protocol.wire import ESTOP_REASONS, MAX_FRAME, Decoder, Encoder, Estop, load_key, swarm_tag
 from fcswarm.runtime import bus, lifetime
 from fcswarm.runtime.faults import Injector, load_faults
@@ -243,6 +243,8 @@ class Node:
     def _sysid_of(self, process: str) -> int | None:
         if process == PLANNER:
             return PLANNER_SYSID
+        if process == MOCAP:
+            return MOCAP_SYSID
         if is_world(process):  # every bridge sends as the one body system
             return WORLD_SYSID
         try:

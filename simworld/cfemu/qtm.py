@@ -22,6 +22,7 @@ frames where the body is lost), as a camera system measures it.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import math
 import selectors
@@ -29,6 +30,7 @@ import socket
 import struct
 import threading
 from typing import Any
+from xml.sax.saxutils import escape
 
 import numpy as np
 
@@ -67,7 +69,7 @@ class QtmServer:
     ) -> None:
         self._p = _sdk()
         self.names, self.dt = names, dt
-        self.estimator = Estimator(model, ids, dt)
+        self.estimator = Estimator(dataclasses.replace(model, dropout=0.0), ids, dt)  # a dropout: NaN
         self.dropout = model.dropout
         self._rng = np.random.default_rng([model.seed, 0x51544D])  # "QTM": apart from the model's draws
         self.listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -77,7 +79,7 @@ class QtmServer:
         except OSError as exc:
             self.listener.close()
             raise FcswarmError(
-                f"--mocap-port {port}: cannot listen on tcp {host}:{port}: {exc.strerror}"
+                f"hardware.mocap.port {port}: cannot listen on tcp {host}:{port}: {exc.strerror}"
             ) from None
         self.listener.listen(8)
         self.port = int(self.listener.getsockname()[1])
@@ -148,7 +150,7 @@ class QtmServer:
         return self._packet(p.QRTPacketType.PacketData, head + component + content)
 
     def parameters(self) -> str:
-        bodies = "".join(f"<Body><Name>{n}</Name><Enabled>true</Enabled></Body>" for n in self.names)
+        bodies = "".join(f"<Body><Name>{escape(n)}</Name><Enabled>true</Enabled></Body>" for n in self.names)
         return (
             f"<QTM_Parameters_Ver_1.25><The_6D><Bodies>{len(self.names)}</Bodies>{bodies}</The_6D>"
             "</QTM_Parameters_Ver_1.25>"
@@ -260,9 +262,11 @@ class QtmServer:
             with self._sending:
                 c.sendall(data)
                 self.frames_sent += 1
-        except OSError:  # gone or stuck: the reader sees the hang-up and drops it
+        except OSError:  # gone, or stuck mid-frame: hang up (a torn frame would misalign the client)
             with self._lock:
                 self._streams.pop(c, None)
+            with contextlib.suppress(OSError):
+                c.shutdown(socket.SHUT_RDWR)  # the server thread sees the end and drops it
 
     def _drop(self, c: socket.socket) -> None:
         with self._lock:

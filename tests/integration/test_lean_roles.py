@@ -127,9 +127,10 @@ def test_no_role_process_maps_scipy_or_matplotlib(tmp_path, mode):
 
 
 def test_hwbridge_imports_no_scipy_or_matplotlib():
-    """The bridge's whole import graph, as ``python -m hwbridge`` loads it before it opens a radio."""
+    """The bridge's whole import graph, as ``python -m hwbridge`` loads it before it opens a radio, and
+    the motion-capture adapter's with Qualisys's SDK."""
     code = (
-        "import sys, hwbridge.process, hwbridge.vehicle, hwbridge.bridge\n"
+        "import sys, hwbridge.process, hwbridge.vehicle, hwbridge.bridge, hwbridge.mocap, qtm_rt\n"
         f"print(','.join(m for m in {HEAVY!r} if m in sys.modules))\n"
     )
     env = {**os.environ, "PYTHONPATH": os.getcwd()}
