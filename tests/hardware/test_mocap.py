@@ -169,14 +169,18 @@ def test_extpos_and_extpose_are_the_estimate_of_a_tracked_vehicle_and_their_abse
 
 
 @pytest.mark.slow
-def test_a_tracked_vehicle_no_pose_reaches_fails_the_arm_check_naming_the_pose_key_and_its_body():
+def test_a_tracked_vehicle_no_pose_reaches_fails_the_arm_check_naming_the_pose_key_and_its_body(monkeypatch):
     """Motion capture with nothing forwarding poses (no ``fcswarm mocap``): every vehicle's estimator
-    has no position source, and the arm check says so, naming the key and the rigid body to look for."""
+    has no position source, and the arm check says so, naming the key and the rigid body to look for.
+    (The arm check's wait for convergence is cut to 2 s: nothing could converge here.)"""
     from fcswarm.config.hardware import Mocap
     from fcswarm.config.scenario import load
     from fcswarm.launcher.hwlaunch import emulated
+    from hwbridge import bridge as bridge_module
     from hwbridge.bridge import Bridge
     from simworld.cfemu.server import Emulator
+
+    monkeypatch.setattr(bridge_module, "ARM_WAIT", 2.0)
 
     s = emulated(load("experiment1", ["positioning.preset=mocap"]), 0, mocap_port=0)
     assert s.hardware.mocap == Mocap(port=0)  # the preset in a rehearsal: the emulator tracks them
