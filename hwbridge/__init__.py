@@ -9,7 +9,10 @@ cflib (docs/design.md §10).
   take-off, hand-over, landing, watchdogs, lost vehicles, emergency stop);
 * :mod:`hwbridge.process` — the process on the swarm's keys (``fcswarm hwbridge``);
 * :mod:`hwbridge.preflight` — every vehicle connected and checked as before take-off, as one table
-  (``fcswarm preflight``).
+  (``fcswarm preflight``);
+* :mod:`hwbridge.mocap` — the motion-capture adapter (``fcswarm mocap``): Qualisys QTM's rigid bodies as
+  each vehicle's pose on the swarm's keys;
+* :mod:`hwbridge.extpos` — those poses forwarded to each vehicle's estimator as external positions.
 
-cflib is imported lazily (``pip install -e ".[hw]"``).
+cflib and Qualisys's SDK are imported lazily (``pip install -e ".[hw]"``).
 """
