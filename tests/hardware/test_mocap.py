@@ -5,6 +5,7 @@ cflib's own extpos and extpose packets as its only position source."""
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import itertools
 import math
 import random
@@ -204,7 +205,88 @@ def test_a_tracked_vehicle_no_pose_reaches_fails_the_arm_check_naming_the_pose_k
 
 
 def with_ports(s, uris):
-    import dataclasses
-
     vehicles = tuple(dataclasses.replace(v, uri=u) for v, u in zip(s.hardware.vehicles, uris, strict=True))
     return dataclasses.replace(s.hardware, vehicles=vehicles)
+
+
+class _Cameras:
+    """A pose source on the swarm's keys (as system 254, with the adapter's liveliness token): each
+    emulated vehicle's true position at 50 Hz, except the hidden ones."""
+
+    def __init__(self, flight, emu) -> None:
+        from fcswarm.protocol.keys import MOCAP, MOCAP_SYSID
+        from fcswarm.protocol.wire import Encoder
+
+        self.flight, self.emu = flight, emu
+        self.encoder = Encoder(MOCAP_SYSID)
+        self.hidden: set[str] = set()
+        self.token = flight.session.liveliness().declare_token(flight.keys.alive(MOCAP))
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        k = 0
+        while not self.stop.wait(0.02):
+            k += 1
+            for name in self.emu.names:
+                if name not in self.hidden:
+                    key = self.flight.keys.mocap_pose(name)
+                    with self.flight.put_lock:
+                        if not self.flight.closed:
+                            pose = self.encoder.pose(key, 0.02 * k, self.emu.vehicle(name).p, (1.0, 0, 0, 0))
+                            self.flight.session.put(key, pose)
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(2.0)
+
+
+@pytest.mark.slow
+def test_a_vehicle_whose_poses_stop_in_formation_lands_and_the_others_fly_on(tmp_path):
+    """The bridge forwards each pose as extpose (the emulated vehicles' only position source: they arm,
+    take off and reach their starts on it), and when one vehicle's poses stop for ``lost_after`` in
+    formation it lands that vehicle, and the others (``continue``) fly on."""
+    from fcswarm.config.scenario import Run, load
+    from fcswarm.launcher.hwlaunch import emulated
+    from simworld.cfemu.server import Emulator
+    from tests.hardware.conftest import Flight, wait_for, with_uris
+    from tests.hardware.test_bridge import FAST, Agents, in_formation
+
+    s = emulated(load("experiment1", ["positioning.preset=mocap"]), 0, mocap_port=0)
+    emu = Emulator(s, base_port=0).start()
+    f = cameras = agents = None
+    try:
+        mocap = dataclasses.replace(s.hardware.mocap, port=emu.mocap.port)
+        s = with_uris(
+            s.replace(run=Run(30.0)),
+            emu.uris,
+            **FAST,
+            lost_after=1.0,
+            on_vehicle_lost="continue",
+            mocap=mocap,
+        )
+        f = Flight(s, tmp_path / "run")
+        cameras = _Cameras(f, emu)
+        f.start()
+        agents = Agents(f)
+        assert wait_for(lambda: in_formation(f) or not f.thread.is_alive(), 30.0), f.error
+        assert all(emu.vehicle(n).counts["extpose"] > 20 for n in emu.names)
+        l2 = emu.vehicle("L2")
+        cameras.hidden.add("L2")
+        assert wait_for(lambda: "land" in [e for _, e in l2.events], 5.0)
+        assert wait_for(lambda: not l2.motors, 5.0)
+        others = [emu.vehicle(n) for n in emu.names if n != "L2"]
+        before = [fw.counts["setpoint.full"] for fw in others]
+        time.sleep(0.5)
+        assert all(fw.counts["setpoint.full"] > b and fw.motors for fw, b in zip(others, before, strict=True))
+        with f.cond:
+            assert f.health["L2"]["phase"] in ("landing", "landed"), f.health["L2"]
+            assert f.health["L1"]["poses"] > 50
+    finally:
+        for part in (agents, cameras):
+            if part is not None:
+                part.close()
+        if f is not None:
+            f.stop()
+        emu.stop()
