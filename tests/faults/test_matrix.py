@@ -6,10 +6,10 @@ processes with one fault injected, and a pass criterion. Every row prints one li
 and the session's terminal summary collects them into the table docs/runtime.md §4.4 quotes. Reproduce with
 ``./dev.sh test tests/faults/test_matrix.py -s``.
 
-experiment1's mission rows (the baseline and delay, which last the whole run) fly the whole mission
-(given 75 s); its rows of a fault that ends (a dropped edge, a killed, restarted or frozen process) stop
-at SHORT = 30 s, long after the fault is over, and its loss rows at THROUGH = 40 s, past the choke
-point; they ask for the recovery and no collision, not for the goal; paper-sim is shortened to 16 s
+experiment1's delay row flies the whole mission (given 75 s); its rows of a fault that ends (a dropped
+edge, a killed, restarted or frozen process) stop at SHORT = 30 s, long after the fault is over, and its
+baseline and loss rows at THROUGH = 40 s, past the choke point (the whole mission on the wall clock,
+without a fault, is the emulated Crazyflies' test, tests/hardware/test_mission_cfemu.py); they ask for the recovery and no collision, not for the goal; paper-sim is shortened to 16 s
 with T = 2.5 s and ticks at 25 Hz, so that each fault falls after the fixed-time window and the recovery
 can be seen. Every row counts contacts from T on, after the start: the avoidance filter is off here,
 and on their way from the starts to the formation some cross within two body radii with no fault at all
@@ -51,8 +51,8 @@ and a row must not fail because the machine is busy."""
 SHORT = ("run.duration=30",)
 """experiment1's rows of a fault that ends by 20 s: the recovery is measured over the last 2 s."""
 THROUGH = ("run.duration=40",)
-"""experiment1's loss rows: through the choke point and out (the reference run passes at 23 s and
-leaves the gap's walls behind by 33 s), beside the whole missions' 75 s."""
+"""experiment1's baseline and loss rows: through the choke point and out (the reference run passes at
+23 s and leaves the gap's walls behind by 33 s), beside the delay row's whole mission of 75 s."""
 STALE_TICKS = 0.1
 """A fault-free run whose world missed more than this fraction of its ticks flew on stale information, as
 a lossy link gives it: its wall contacts are reported as the fault rows' are (seen once: a graze of the
@@ -293,7 +293,7 @@ def _frozen(o: Outcome) -> str:
 
 
 def _baseline(o: Outcome) -> str:
-    _mission(o)
+    _mission_or_short(o)
     d = o.metrics["distributed"]
     assert d["clock"] == "wall" and d["sense_to_act_latency_ms"]["n"] > 1000
     assert o.metrics["fraction_followers_inside_hull_after_T"] >= 0.99
@@ -336,7 +336,7 @@ PAPER_LEADERS = tuple(f"L{k}" for k in range(1, 9))
 ROWS = [
     # experiment1 runs two rows at a time (row i + 1 starts with row i): each whole mission beside a
     # shorter row, as two whole missions at once keep the wall clock only on an idle machine
-    Row("experiment1", "no fault (baseline)", "", _baseline),
+    Row("experiment1", "no fault (baseline)", "", _baseline, overrides=THROUGH),
     Row(
         "experiment1",
         "edge L2->L1 dropped 10-20 s (Assumption 1 kept)",
