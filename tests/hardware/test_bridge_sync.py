@@ -117,6 +117,13 @@ def test_a_peer_that_said_done_is_not_gone_and_one_that_lands_everything_is_hear
     a_node, b_node = bridges["world-radio0"], bridges["world-radio1"]
     pa, pb = _peers(a_node), _peers(b_node)
     assert pa.gone() == [] and pa.landing() == []  # world-radio1 is alive (and now seen)
+    # as in a flight, where the bridges said "ready" again and again before the formation: a's
+    # subscription has reached b before b says anything once (a sample before it would be lost)
+    deadline = time.monotonic() + 10.0
+    while "world-radio1" not in pa.ready_at and time.monotonic() < deadline:
+        pb.say("ready", time.time())
+        time.sleep(0.05)
+    assert "world-radio1" in pa.ready_at
     pb.say("land-all")
     deadline = time.monotonic() + 3.0
     while not pa.landing() and time.monotonic() < deadline:
