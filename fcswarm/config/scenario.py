@@ -16,7 +16,6 @@ import dataclasses
 import math
 import re
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
 
@@ -464,6 +463,8 @@ class Scenario:
 
 def shipped() -> dict[str, Path]:
     """The scenarios that ship with fcswarm, by name."""
+    from importlib import resources  # 1 MB resident: only a process that looks a name up pays it
+
     folder = resources.files("fcswarm.scenarios")
     return {
         Path(str(p)).stem: Path(str(p))

@@ -15,9 +15,6 @@ keeps the CRC extra of pymavlink's own ``common`` module.
 
 from __future__ import annotations
 
-import shutil
-import tempfile
-import xml.etree.ElementTree as ET
 from pathlib import Path
 
 from fcswarm.errors import FcswarmError
@@ -71,6 +68,8 @@ def _shipped() -> Path:
 def subset_xml() -> str:
     """The text of ``common_subset.xml``: :data:`COMMON` and the enums they and :data:`ENUMS` name, each
     element as the shipped XML has it, in the shipped order."""
+    import xml.etree.ElementTree as ET  # the generator's alone: a role process never loads it
+
     messages: dict[str, ET.Element] = {}
     enums: dict[str, ET.Element] = {}
     for name in SHIPPED:
@@ -111,6 +110,9 @@ def subset_xml() -> str:
 def generate(out: Path, subset: Path = SUBSET) -> None:
     """Write :func:`subset_xml` to ``subset``, then run mavgen (Python 3, wire protocol 2.0) on
     ``fcswarm.xml`` with it and write the module to ``out``."""
+    import shutil
+    import tempfile
+
     from pymavlink.generator import mavgen
 
     subset.write_text(subset_xml())
@@ -131,6 +133,8 @@ def install() -> Path:
     """Copy the generated module into the installed pymavlink's ``dialects/v20`` as ``fcswarm.py``, where
     ``mavutil.set_dialect("fcswarm")`` (and so every pymavlink tool's ``--dialect fcswarm``) imports it.
     The module is self-contained; the copy is replaced when it differs. Returns its path."""
+    import shutil
+
     target = _shipped() / f"{NAME}.py"
     if not target.exists() or target.read_bytes() != MODULE.read_bytes():
         try:
