@@ -194,17 +194,14 @@ class Bridge:
             return False
         for name, v in self.vehicles.items():
             v.takeoff(float(self.starts[name][2]), self.hw.takeoff_duration)
-        if stop.wait(self.hw.takeoff_duration):
+        if not self.hold(time.monotonic() + self.hw.takeoff_duration, stop):
             return False
         for name, v in self.vehicles.items():
             v.go_to(self.starts[name], self.hw.goto_duration)
         deadline = time.monotonic() + self.hw.goto_duration + 5.0
-        stop.wait(self.hw.goto_duration)
-        while not stop.is_set():
-            lost = self.untracked()
-            if lost:
-                log.error("no motion-capture pose for %s; landing", ", ".join(lost))
-                return False
+        if not self.hold(time.monotonic() + self.hw.goto_duration, stop):
+            return False
+        while self.hold(time.monotonic(), stop):
             far = {
                 n: math.dist(v.snapshot().p, self.starts[n])
                 for n, v in self.vehicles.items()
@@ -217,6 +214,21 @@ class Bridge:
                 log.error("%s did not reach its start position (%.2f m away); landing", worst, far[worst])
                 return False
             stop.wait(0.05)
+        return False
+
+    def hold(self, until: float, stop: threading.Event) -> bool:
+        """Wait, the vehicles hovering or flying what they were told, until the monotonic instant
+        ``until``; ``False`` (logged) as soon as a vehicle's motion-capture poses stop
+        (:meth:`untracked`: its estimator would drift on the IMU alone), or if stopped."""
+        while not stop.is_set():
+            lost = self.untracked()
+            if lost:
+                log.error("no motion-capture pose for %s; landing", ", ".join(lost))
+                return False
+            left = until - time.monotonic()
+            if left <= 0:
+                return True
+            stop.wait(min(0.05, left))
         return False
 
     def hand_over(self) -> None:

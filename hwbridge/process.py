@@ -89,11 +89,13 @@ def run(node: Node) -> int:
         if not bridge.take_off(node.stop):
             node.records.write({**node.summary(), "events": [{"t": 0.0, "event": "take-off aborted"}]})
             return 0 if node.stop.is_set() else 3
-        start = agree_start(node, peers) if peers is not None else time.monotonic()
+        start = agree_start(node, peers, bridge=bridge) if peers is not None else time.monotonic()
         if start is None:
             node.records.write({**node.summary(), "events": [{"t": 0.0, "event": "no common start"}]})
             return 0 if node.stop.is_set() else 3
-        node.stop.wait(max(0.0, start - time.monotonic()))
+        if not bridge.hold(start, node.stop):
+            node.records.write({**node.summary(), "events": [{"t": 0.0, "event": "take-off aborted"}]})
+            return 0 if node.stop.is_set() else 3
         bridge.hand_over()
         return _fly(node, bridge, start, peers, ticking=names is None or node.name == next(iter(served)))
     finally:
@@ -102,12 +104,15 @@ def run(node: Node) -> int:
         bridge.close()
 
 
-def agree_start(node: Node, peers: PeerBridges, timeout: float = SYNC_TIMEOUT) -> float | None:
+def agree_start(
+    node: Node, peers: PeerBridges, timeout: float = SYNC_TIMEOUT, bridge: Bridge | None = None
+) -> float | None:
     """With several bridges, the monotonic instant of tick 0, the same for all of them, so that their
     ticks (and the agents' clocks, t = k·dt) agree: each says ``ready`` when its vehicles stood at their
     starts (:mod:`hwbridge.peers`), and tick 0 is the latest of those plus ``START_MARGIN`` on the wall
-    clock (``time.time()``: one host, or hosts kept in step by NTP or PTP). ``None`` if stopped, or if a
-    peer bridge went away or said nothing for ``timeout``."""
+    clock (``time.time()``: one host, or hosts kept in step by NTP or PTP). ``None`` if stopped, if a
+    peer bridge went away or said nothing for ``timeout``, or if a vehicle of ``bridge`` hovering for it
+    loses its motion-capture poses (then this bridge leaves, and the others see it go)."""
     ready = time.time()
     deadline = time.monotonic() + timeout
     start: float | None = None
@@ -126,7 +131,10 @@ def agree_start(node: Node, peers: PeerBridges, timeout: float = SYNC_TIMEOUT) -
                     "no common start with the other bridges (%s within %g s); landing", why, timeout
                 )
             return None
-        node.stop.wait(0.05)
+        if bridge is None:
+            node.stop.wait(0.05)
+        elif not bridge.hold(time.monotonic() + 0.05, node.stop):
+            return None
     return time.monotonic() - (time.time() - start)
 
 

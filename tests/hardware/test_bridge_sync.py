@@ -113,6 +113,26 @@ def test_a_bridge_that_never_says_ready_gives_no_common_start(bridges):
     assert 1.0 <= time.monotonic() - start < 3.0
 
 
+def test_a_bridge_whose_vehicle_loses_its_poses_while_waiting_for_the_others_leaves(bridges):
+    """Hovering at its start for the common start, a vehicle tracked by motion capture whose poses stop
+    for ``hardware.lost_after`` ends the wait at once (its estimator would drift on the IMU alone), not
+    at the peers' timeout: the bridge lands, and the others see it go."""
+    import dataclasses
+
+    from fcswarm.launcher.hwlaunch import emulated
+    from hwbridge.bridge import Bridge
+
+    s = emulated(load("experiment1", ["positioning.preset=mocap"]), 0, mocap_port=0)
+    s = s.replace(hardware=dataclasses.replace(s.hardware, lost_after=0.3))
+    bridge = Bridge(s)  # never connected: only the poses' times matter here
+    now = time.monotonic()
+    for v in bridge.vehicles.values():
+        v.sample.pose_at = now
+    a_node = bridges["world-radio0"]
+    assert agree_start(a_node, _peers(a_node), timeout=10.0, bridge=bridge) is None
+    assert 0.3 <= time.monotonic() - now < 3.0
+
+
 def test_a_peer_that_said_done_is_not_gone_and_one_that_lands_everything_is_heard(bridges):
     a_node, b_node = bridges["world-radio0"], bridges["world-radio1"]
     pa, pb = _peers(a_node), _peers(b_node)
