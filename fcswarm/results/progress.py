@@ -1,10 +1,14 @@
-"""A one-line progress display on a terminal (stderr); silent when stderr is piped or redirected."""
+"""A one-line progress display on a terminal (stderr), redrawn in place; when stderr is piped or
+redirected (a log file, CI), a plain line every :data:`LOG_EVERY` seconds instead."""
 
 from __future__ import annotations
 
 import sys
 import time
 from typing import TextIO
+
+LOG_EVERY = 30.0
+"""Seconds between the plain progress lines written to a stream that is not a terminal."""
 
 
 class Progress:
@@ -17,27 +21,28 @@ class Progress:
         self.label = label
         self.total = total
         self.started = time.monotonic()
-        self._last = 0.0
+        self._last = 0.0 if self.enabled else self.started  # a log's first line after LOG_EVERY
 
     def __call__(self, t: float, status: str = "") -> None:
-        if not self.enabled:
-            return
         now = time.monotonic()
-        if now - self._last < 0.1:
+        if now - self._last < (0.1 if self.enabled else LOG_EVERY):
             return
         self._last = now
         frac = min(max(t / self.total, 0.0), 1.0) if self.total > 0 else 1.0
-        bar = "#" * int(24 * frac)
-        line = (
-            f"\r{self.label} [{bar:<24}] {100 * frac:5.1f}%  "
-            + (
-                f"t = {t:7.2f} / {self.total:g} s  "
-                if self.unit == "s"
-                else f"{t:g} / {self.total:g} {self.unit}  "
-            )
-            + f"{status}  ({now - self.started:.0f} s)"
+        width = 7 if self.enabled else 0  # the redrawn line keeps its columns
+        done = (
+            f"t = {t:{width}.2f} / {self.total:g} s"
+            if self.unit == "s"
+            else f"{t:g} / {self.total:g} {self.unit}"
         )
-        self.stream.write(line[:160].ljust(100))
+        elapsed = f"{now - self.started:.0f} s"
+        if not self.enabled:
+            parts = (f"{self.label}: {100 * frac:.0f} %", done, status, f"{elapsed} elapsed")
+            self.stream.write(", ".join(p for p in parts if p) + "\n")
+        else:
+            bar = "#" * int(24 * frac)
+            line = f"\r{self.label} [{bar:<24}] {100 * frac:5.1f}%  {done}  {status}  ({elapsed})"
+            self.stream.write(line[:160].ljust(100))
         self.stream.flush()
 
     def close(self) -> None:

@@ -1,0 +1,36 @@
+"""The progress display: redrawn in place on a terminal, a plain line now and then in a log."""
+
+from __future__ import annotations
+
+import io
+
+from fcswarm.results import progress
+from fcswarm.results.progress import Progress
+
+
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_a_log_gets_a_plain_line_every_log_every_seconds_and_none_before(monkeypatch):
+    log = io.StringIO()
+    bar = Progress("experiment1 sweep", 720, log, unit="runs")
+    bar(3, "1 failed")  # less than LOG_EVERY after the start: nothing yet
+    assert log.getvalue() == ""
+    monkeypatch.setattr(progress, "LOG_EVERY", 0.0)
+    bar(360, "1 failed")
+    bar.close()
+    lines = log.getvalue().splitlines()
+    assert len(lines) == 1 and "\r" not in log.getvalue()
+    assert lines[0].startswith("experiment1 sweep: 50 %, 360 / 720 runs, 1 failed, ")
+    assert lines[0].endswith(" s elapsed")
+
+
+def test_a_terminal_gets_one_line_redrawn_and_cleared_at_the_end():
+    tty = _Terminal()
+    bar = Progress("experiment1/paper", 60.0, tty)
+    bar(12.3456, "shrink")
+    assert tty.getvalue().startswith("\rexperiment1/paper [####") and "t =   12.35 / 60 s" in tty.getvalue()
+    bar.close()
+    assert tty.getvalue().endswith("\r") and "\n" not in tty.getvalue()
