@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import os
 import platform
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -172,6 +174,38 @@ def zenoh_floor(samples: int = 2000, size: int = 80) -> dict[str, float]:
     }
 
 
+ROLES = ("agent.process", "planner.process", "simworld.process", "hwbridge.process")
+"""The modules each role process imports at start-up."""
+
+
+def startup(module: str | None, repeat: int = 3) -> tuple[float, float]:
+    """A fresh interpreter importing ``module`` (``None``: nothing): its wall time from start to exit
+    [s], best of ``repeat``, and its resident memory once imported [MB] (``VmRSS``; NaN where there is
+    no ``/proc``)."""
+    code = (f"import {module}; " if module else "") + (
+        "import os; f = '/proc/self/status'; "
+        "print(open(f).read().split('VmRSS:')[1].split()[0] if os.path.exists(f) else 'nan')"
+    )
+    best, rss = float("inf"), float("nan")
+    for _ in range(repeat):
+        start = time.perf_counter()
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+        best = min(best, time.perf_counter() - start)
+        rss = float(out.split()[-1]) / 1024
+    return best, rss
+
+
+def startup_line(repeat: int = 3) -> str:
+    """One line: each role module's import in a fresh interpreter, next to the bare interpreter."""
+    bare, bare_rss = startup(None, repeat)
+    parts = [f"{m} {t:.2f} s {rss:.0f} MB" for m in ROLES for t, rss in [startup(m, repeat)]]
+    return (
+        f"start-up, a fresh interpreter importing each role (best of {repeat}; wall time, resident memory): "
+        + ", ".join(parts)
+        + f"; the bare interpreter {bare:.2f} s {bare_rss:.0f} MB"
+    )
+
+
 def distributed_table(scenarios: tuple[str, ...], out_root: str) -> Iterator[str]:
     """Lines of the distributed benchmark: each scenario launched as processes (lockstep, mesh) and run
     in the reference runner (delayed feedback, wire rounding) for the baseline; with the floor (one
@@ -185,6 +219,7 @@ def distributed_table(scenarios: tuple[str, ...], out_root: str) -> Iterator[str
         f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; "
         "lockstep clock, mesh profile, loopback"
     )
+    yield startup_line()
     yield (
         f"floor: one Zenoh hop between two processes, p50 {1e3 * floor['p50']:.0f} µs, "
         f"p99 {1e3 * floor['p99']:.0f} µs; a lockstep tick is at least {HOPS_PER_TICK} hops; "

@@ -36,3 +36,13 @@ def test_the_codec_bench_times_both_paths_for_every_row():
     for row in rows[1:]:
         figures = [float(x) for x in row.strip("|").split("|")[2:]]
         assert len(figures) == 4 and all(0.0 < f < 10_000.0 for f in figures)
+
+
+def test_the_start_up_line_times_and_weighs_each_role_against_the_bare_interpreter():
+    from simworld.bench import ROLES, startup, startup_line
+
+    bare_s, bare_mb = startup(None, repeat=1)
+    agent_s, agent_mb = startup("agent.process", repeat=1)
+    assert 0.0 < bare_s < agent_s and 0.0 < bare_mb < agent_mb  # numpy and Zenoh weigh something
+    line = startup_line(repeat=1)
+    assert all(f"{m} " in line for m in ROLES) and "the bare interpreter" in line
