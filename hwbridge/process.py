@@ -17,7 +17,9 @@ Failures and how they end (exit code):
   machine) does not count against agents or vehicles;
 * with motion capture, a vehicle in formation whose poses stop for ``hardware.lost_after`` (the cameras
   lost it, or ``fcswarm mocap`` stopped): it lands, and with ``on_vehicle_lost = "land-all"`` every
-  vehicle lands and the run ends (5);
+  vehicle lands and the run ends (5); the same loss from take-off to tick 0 (the climb, the move to the
+  starts, the wait for the other bridges) lands every vehicle of this bridge, tells the other bridges
+  ``land-all`` (before tick 0 they then land too) and ends the run (3);
 * a vehicle whose log stream stops for ``hardware.lost_after``: reported (log, health record); with
   ``on_vehicle_lost = "land-all"`` every other vehicle lands and the run ends (5); with "continue" the
   others fly on (the lost one's own firmware levels out after 0.5 s and stops its motors after 2 s);
@@ -90,11 +92,14 @@ def run(node: Node) -> int:
             node.records.write({**node.summary(), "events": [{"t": 0.0, "event": "take-off aborted"}]})
             return 0 if node.stop.is_set() else 3
         start = agree_start(node, peers, bridge=bridge) if peers is not None else time.monotonic()
-        if start is None:
-            node.records.write({**node.summary(), "events": [{"t": 0.0, "event": "no common start"}]})
-            return 0 if node.stop.is_set() else 3
-        if not bridge.hold(start, node.stop):
-            node.records.write({**node.summary(), "events": [{"t": 0.0, "event": "take-off aborted"}]})
+        if start is None or not bridge.hold(start, node.stop):
+            lost = bridge.untracked()
+            if lost and peers is not None:
+                peers.say("land-all")  # at once, not when this bridge's session closes after the landing
+            event = (
+                f"no motion-capture pose for {', '.join(lost)} before tick 0" if lost else "no common start"
+            )
+            node.records.write({**node.summary(), "events": [{"t": 0.0, "event": event}]})
             return 0 if node.stop.is_set() else 3
         bridge.hand_over()
         return _fly(node, bridge, start, peers, ticking=names is None or node.name == next(iter(served)))
@@ -122,11 +127,17 @@ def agree_start(
         if heard is not None:
             start = max([ready, *heard.values()]) + START_MARGIN
             node.log.info("bridges %s ready: tick 0 in %.2f s", ", ".join(peers.peers), start - time.time())
-        gone = peers.gone()
-        if node.stop.is_set() or gone or (start is None and time.monotonic() > deadline):
+        gone, landing = peers.gone(), peers.landing()
+        if node.stop.is_set() or gone or landing or (start is None and time.monotonic() > deadline):
             if not node.stop.is_set():
                 silent = sorted(set(peers.peers) - set(peers.ready_at))
-                why = f"{', '.join(gone)} went away" if gone else f"no word from {', '.join(silent)}"
+                why = (
+                    f"{', '.join(gone)} went away"
+                    if gone
+                    else f"{', '.join(landing)} lands every vehicle"
+                    if landing
+                    else f"no word from {', '.join(silent)}"
+                )
                 node.log.error(
                     "no common start with the other bridges (%s within %g s); landing", why, timeout
                 )

@@ -3,6 +3,7 @@ redirected (a log file, CI), a plain line every :data:`LOG_EVERY` seconds instea
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import time
 from typing import TextIO
@@ -38,14 +39,20 @@ class Progress:
         elapsed = f"{now - self.started:.0f} s"
         if not self.enabled:
             parts = (f"{self.label}: {100 * frac:.0f} %", done, status, f"{elapsed} elapsed")
-            self.stream.write(", ".join(p for p in parts if p) + "\n")
+            text = ", ".join(p for p in parts if p) + "\n"
         else:
             bar = "#" * int(24 * frac)
-            line = f"\r{self.label} [{bar:<24}] {100 * frac:5.1f}%  {done}  {status}  ({elapsed})"
-            self.stream.write(line[:160].ljust(100))
-        self.stream.flush()
+            text = f"\r{self.label} [{bar:<24}] {100 * frac:5.1f}%  {done}  {status}  ({elapsed})"[
+                :160
+            ].ljust(100)
+        try:
+            self.stream.write(text)
+            self.stream.flush()
+        except (OSError, ValueError):  # a closed pipe or file (`| head`, a log reader gone): the run goes on
+            self._last = float("inf")
 
     def close(self) -> None:
-        if self.enabled:
-            self.stream.write("\r" + " " * 120 + "\r")
-            self.stream.flush()
+        if self.enabled and self._last != float("inf"):
+            with contextlib.suppress(OSError, ValueError):
+                self.stream.write("\r" + " " * 120 + "\r")
+                self.stream.flush()

@@ -133,6 +133,15 @@ def test_a_bridge_whose_vehicle_loses_its_poses_while_waiting_for_the_others_lea
     assert 0.3 <= time.monotonic() - now < 3.0
 
 
+def test_a_peer_that_lands_everything_before_tick_0_ends_the_wait_for_a_common_start(bridges):
+    a_node, b_node = bridges["world-radio0"], bridges["world-radio1"]
+    pa, pb = _peers(a_node), _peers(b_node)
+    pb.say("land-all")  # e.g. its vehicle lost its motion-capture poses while hovering at its start
+    start = time.monotonic()
+    assert agree_start(a_node, pa, timeout=10.0) is None
+    assert time.monotonic() - start < 3.0
+
+
 def test_a_peer_that_said_done_is_not_gone_and_one_that_lands_everything_is_heard(bridges):
     a_node, b_node = bridges["world-radio0"], bridges["world-radio1"]
     pa, pb = _peers(a_node), _peers(b_node)

@@ -34,3 +34,16 @@ def test_a_terminal_gets_one_line_redrawn_and_cleared_at_the_end():
     assert tty.getvalue().startswith("\rexperiment1/paper [####") and "t =   12.35 / 60 s" in tty.getvalue()
     bar.close()
     assert tty.getvalue().endswith("\r") and "\n" not in tty.getvalue()
+
+
+class _ClosedPipe(io.StringIO):
+    def write(self, text: str) -> int:
+        raise BrokenPipeError(32, "Broken pipe")
+
+
+def test_a_closed_pipe_ends_the_display_not_the_run(monkeypatch):
+    monkeypatch.setattr(progress, "LOG_EVERY", 0.0)
+    bar = Progress("experiment1 sweep", 720, _ClosedPipe(), unit="runs")
+    bar(1)  # `fcswarm sweep ... 2>&1 | head` after head has exited
+    bar(2)
+    bar.close()
