@@ -462,7 +462,9 @@ def _sweep(args: argparse.Namespace) -> int:
         args.out, f"{s.name}-sweep" if len(refs) == 1 else f"{s.name}-and-{len(refs) - 1}-sweep"
     )
     total = len(points) * len(seeds)
-    bar = Progress(f"{s.name} sweep", total, unit="runs")
+    bar = Progress(
+        f"{s.name} sweep" if len(refs) == 1 else f"sweep of {len(refs)} scenarios", total, unit="runs"
+    )
     interrupted = False
     try:
         rows = sweep.run(

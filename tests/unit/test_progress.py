@@ -27,6 +27,23 @@ def test_a_log_gets_a_plain_line_every_log_every_seconds_and_none_before(monkeyp
     assert lines[0].endswith(" s elapsed")
 
 
+def test_a_log_ends_on_the_last_state_once_it_got_progress_lines(monkeypatch):
+    log = io.StringIO()
+    bar = Progress("experiment1 sweep", 720, log, unit="runs")
+    monkeypatch.setattr(progress, "LOG_EVERY", 0.0)
+    bar(360, "1 failed")
+    monkeypatch.setattr(progress, "LOG_EVERY", 1e9)
+    bar(720, "2 failed")  # within LOG_EVERY of the last line: not written yet
+    bar.close()
+    lines = log.getvalue().splitlines()
+    assert len(lines) == 2 and lines[1].startswith("experiment1 sweep: 100 %, 720 / 720 runs, 2 failed, ")
+    quiet = io.StringIO()
+    short = Progress("experiment1 sweep", 720, quiet, unit="runs")
+    short(720)  # a run shorter than LOG_EVERY leaves a log untouched, at the end too
+    short.close()
+    assert quiet.getvalue() == ""
+
+
 def test_a_terminal_gets_one_line_redrawn_and_cleared_at_the_end():
     tty = _Terminal()
     bar = Progress("experiment1/paper", 60.0, tty)
