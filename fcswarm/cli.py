@@ -419,7 +419,8 @@ def _add_sweep(sub: _Subparsers, name: str) -> None:
         "reference runner for every seed and every point of a grid of --set values, in parallel, and "
         "write runs.csv, summary.md / summary.csv (success rate = goal reached with 0 contacts, worst "
         "obstacle clearance and agent separation, median time to goal and path of the virtual leader) "
-        "and sweep.png; failed runs keep a full run folder under failures/. Seed k sets "
+        "and sweep.png (with several scenarios and a grid, also sweep-NAME.png for each scenario's "
+        "points); failed runs keep a full run folder under failures/. Seed k sets "
         "positioning.seed, sensors.seed and start.seed.",
         epilog="examples: fcswarm sweep experiment1 --seeds 20 --grid positioning.preset=none,lighthouse,uwb "
         "--grid positioning.delay=0,0.03 --grid controller.law=paper,prescribed;  fcswarm sweep room "

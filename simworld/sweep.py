@@ -212,10 +212,16 @@ def write(folder: Path, points: list[Point], rows: list[dict[str, Any]], radius:
         _csv(folder / "summary.csv", list(summary[0]), summary)
     (folder / "summary.md").write_text(markdown(summary), encoding="utf-8")
     if summary:
-        keys = ["scenario"] * (points[0].scenario is not None) + [
-            part.split("=", 1)[0] for part in points[0].overrides
-        ]
-        plot(folder / "sweep.png", summary, keys, radius)
+        keys = [part.split("=", 1)[0] for part in points[0].overrides]
+        several = points[0].scenario is not None
+        plot(folder / "sweep.png", summary, ["scenario"] * several + keys, radius)
+        for name in dict.fromkeys(p.scenario for p in points if several and p.overrides):
+            # each scenario's points alone too: 36 bars in one plot are hard to read
+            own = [Point(p.overrides) for p in points if p.scenario == name]
+            labels = {Point(p.overrides, name).label: p.label for p in own}
+            mine = [{**r, "point": labels[r["point"]]} for r in ordered if r["point"] in labels]
+            if mine:
+                plot(folder / f"sweep-{_slug(Path(str(name)).stem)}.png", summarise(own, mine), keys, radius)
 
 
 def markdown(summary: list[dict[str, Any]]) -> str:

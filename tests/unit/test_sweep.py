@@ -84,6 +84,8 @@ def test_a_sweep_over_several_scenarios_makes_the_scenario_its_first_axis(fcswar
     assert lengths["paper-sim"] != lengths["experiment1"]  # each point flew its own scenario
     summary = (out / "summary.md").read_text()
     assert "| experiment1, controller.law=paper | 1 |" in summary and (out / "sweep.png").exists()
+    for name in ("paper-sim", "experiment1"):  # and each scenario's points in a plot of their own
+        assert (out / f"sweep-{name}.png").stat().st_size > 10_000
     bad = fcswarm("sweep", "paper-sim", "no-such-scenario", *BASE, "--out", str(tmp_path / "bad"))
     lines = bad.err.strip().splitlines()
     assert bad.code == 2 and len(lines) == 1 and "no-such-scenario" in lines[0], bad.err
