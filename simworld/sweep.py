@@ -10,7 +10,8 @@ contact of any kind. The folder gets
     runs.csv       one row per run: the point, the seed, success, goal, contacts, clearance, separation
     summary.md     per point: runs, success rate, worst clearance and separation, median time to goal
     summary.csv    the same, for a spreadsheet
-    sweep.png      success rate, worst clearance and worst separation per point
+    sweep.png      success rate, time to goal, path of V, worst clearance and separation per point
+    sweep-NAME.png with several scenarios and a grid, the same for each scenario's points alone
     failures/      a full run folder (scenario.toml to repeat it, metrics, plots) for each failed run
 
 The runs already finished are kept when the sweep is interrupted.
@@ -215,13 +216,21 @@ def write(folder: Path, points: list[Point], rows: list[dict[str, Any]], radius:
         keys = [part.split("=", 1)[0] for part in points[0].overrides]
         several = points[0].scenario is not None
         plot(folder / "sweep.png", summary, ["scenario"] * several + keys, radius)
-        for name in dict.fromkeys(p.scenario for p in points if several and p.overrides):
-            # each scenario's points alone too: 36 bars in one plot are hard to read
-            own = [Point(p.overrides) for p in points if p.scenario == name]
-            labels = {Point(p.overrides, name).label: p.label for p in own}
-            mine = [{**r, "point": labels[r["point"]]} for r in ordered if r["point"] in labels]
-            if mine:
-                plot(folder / f"sweep-{_slug(Path(str(name)).stem)}.png", summarise(own, mine), keys, radius)
+        if several and keys:  # each scenario's points alone too: 36 bars in one plot are hard to read
+            names = list(dict.fromkeys(p.scenario or "" for p in points))
+            for name, stem in zip(names, _plot_names(names), strict=True):
+                own = [Point(p.overrides) for p in points if p.scenario == name]
+                labels = {Point(p.overrides, name).label: p.label for p in own}
+                mine = [{**r, "point": labels[r["point"]]} for r in ordered if r["point"] in labels]
+                if mine:
+                    plot(folder / f"sweep-{stem}.png", summarise(own, mine), keys, radius)
+
+
+def _plot_names(refs: list[str]) -> list[str]:
+    """A file-name stem per scenario: a shipped name as it is, a path by its file's stem; a stem taken
+    already (``a/x.toml`` and ``b/x.toml``) gets the scenario's place in the sweep after it."""
+    stems = [_slug(Path(r).stem if r.endswith(".toml") else r) for r in refs]
+    return [stem if stems.index(stem) == k else f"{stem}-{k + 1}" for k, stem in enumerate(stems)]
 
 
 def markdown(summary: list[dict[str, Any]]) -> str:

@@ -89,3 +89,30 @@ def test_a_sweep_over_several_scenarios_makes_the_scenario_its_first_axis(fcswar
     bad = fcswarm("sweep", "paper-sim", "no-such-scenario", *BASE, "--out", str(tmp_path / "bad"))
     lines = bad.err.strip().splitlines()
     assert bad.code == 2 and len(lines) == 1 and "no-such-scenario" in lines[0], bad.err
+
+
+def test_each_scenario_gets_a_plot_of_its_own_points_under_a_name_of_its_own(tmp_path, monkeypatch):
+    from simworld import sweep
+
+    drawn: dict[str, list[tuple[str, int]]] = {}
+    monkeypatch.setattr(
+        sweep,
+        "plot",
+        lambda path, summary, keys, radius: drawn.update(
+            {path.name: [(r["point"], r["runs"]) for r in summary]}
+        ),
+    )
+    refs = ["experiment1", "a/x.toml", "b/x.toml"]
+    points = sweep.parse_grid(["controller.law=paper,prescribed"], refs)
+    rows = [
+        {"point": p.label, "seed": k, "success": True, "agent_agent_contacts": 0, "min_obstacle_clearance": 0.1,
+         "min_agent_separation": 0.2, "time_to_goal": 40.0 + k, "path_length": 7.0}
+        for n, p in enumerate(points) for k in range(n + 1)  # a point's run count tells which rows it got
+    ]  # fmt: skip
+    sweep.write(tmp_path, points, rows, 0.05)
+    laws = ["controller.law=paper", "controller.law=prescribed"]
+    assert drawn["sweep.png"] == [(p.label, n + 1) for n, p in enumerate(points)]
+    assert drawn["sweep-experiment1.png"] == [(laws[0], 1), (laws[1], 2)]
+    assert drawn["sweep-x.png"] == [(laws[0], 3), (laws[1], 4)]
+    assert drawn["sweep-x-3.png"] == [(laws[0], 5), (laws[1], 6)]  # b/x.toml: the stem was taken
+    assert len(drawn) == 4
