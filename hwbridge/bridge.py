@@ -201,20 +201,17 @@ class Bridge:
         deadline = time.monotonic() + self.hw.goto_duration + 5.0
         if not self.hold(time.monotonic() + self.hw.goto_duration, stop):
             return False
-        while self.hold(time.monotonic(), stop):
-            far = {
-                n: math.dist(v.snapshot().p, self.starts[n])
-                for n, v in self.vehicles.items()
-                if math.dist(v.snapshot().p, self.starts[n]) > ARRIVE_TOLERANCE
-            }
+        while True:
+            away = {n: math.dist(v.snapshot().p, self.starts[n]) for n, v in self.vehicles.items()}
+            far = {n: d for n, d in away.items() if d > ARRIVE_TOLERANCE}
             if not far:
                 return True
             if time.monotonic() > deadline:
                 worst = max(far, key=lambda n: far[n])
                 log.error("%s did not reach its start position (%.2f m away); landing", worst, far[worst])
                 return False
-            stop.wait(0.05)
-        return False
+            if not self.hold(time.monotonic() + 0.05, stop):
+                return False
 
     def hold(self, until: float, stop: threading.Event) -> bool:
         """Wait, the vehicles hovering or flying what they were told, until the monotonic instant

@@ -130,14 +130,12 @@ def agree_start(
         gone, landing = peers.gone(), peers.landing()
         if node.stop.is_set() or gone or landing or (start is None and time.monotonic() > deadline):
             if not node.stop.is_set():
-                silent = sorted(set(peers.peers) - set(peers.ready_at))
-                why = (
-                    f"{', '.join(gone)} went away"
-                    if gone
-                    else f"{', '.join(landing)} lands every vehicle"
-                    if landing
-                    else f"no word from {', '.join(silent)}"
-                )
+                if gone:
+                    why = f"{', '.join(gone)} went away"
+                elif landing:
+                    why = f"{', '.join(landing)} lands every vehicle"
+                else:
+                    why = f"no word from {', '.join(sorted(set(peers.peers) - set(peers.ready_at)))}"
                 node.log.error(
                     "no common start with the other bridges (%s within %g s); landing", why, timeout
                 )

@@ -219,11 +219,10 @@ def write(folder: Path, points: list[Point], rows: list[dict[str, Any]], radius:
         if several and keys:  # each scenario's points alone too: 36 bars in one plot are hard to read
             names = list(dict.fromkeys(p.scenario or "" for p in points))
             for name, stem in zip(names, _plot_names(names), strict=True):
-                own = [Point(p.overrides) for p in points if p.scenario == name]
-                labels = {Point(p.overrides, name).label: p.label for p in own}
-                mine = [{**r, "point": labels[r["point"]]} for r in ordered if r["point"] in labels]
+                short = {p.label: Point(p.overrides).label for p in points if p.scenario == name}
+                mine = [{**r, "point": short[r["point"]]} for r in summary if r["point"] in short]
                 if mine:
-                    plot(folder / f"sweep-{stem}.png", summarise(own, mine), keys, radius)
+                    plot(folder / f"sweep-{stem}.png", mine, keys, radius)
 
 
 def _plot_names(refs: list[str]) -> list[str]:

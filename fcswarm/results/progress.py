@@ -25,11 +25,12 @@ class Progress:
         self._last = 0.0 if self.enabled else self.started  # a log's first line after LOG_EVERY
         self._latest: tuple[float, str] = (0.0, "")
         self._written: tuple[float, str] | None = None  # the state of the last line written
+        self._broken = False  # the stream failed (a closed pipe or file): nothing more is written
 
     def __call__(self, t: float, status: str = "") -> None:
         self._latest = (t, status)
         now = time.monotonic()
-        if now - self._last < (0.1 if self.enabled else LOG_EVERY):
+        if self._broken or now - self._last < (0.1 if self.enabled else LOG_EVERY):
             return
         self._last = now
         self._write(self._line(now, t, status))
@@ -57,12 +58,12 @@ class Progress:
             self.stream.flush()
             self._written = self._latest
         except (OSError, ValueError):  # a closed pipe or file (`| head`, a log reader gone): the run goes on
-            self._last = float("inf")
+            self._broken = True
 
     def close(self) -> None:
         """A terminal's line is cleared; a log that got progress lines gets the last state as its final
         line, so it ends on how the run ended rather than up to LOG_EVERY before."""
-        if self._last == float("inf"):
+        if self._broken:
             return
         if self.enabled:
             with contextlib.suppress(OSError, ValueError):
