@@ -1159,6 +1159,7 @@ def _process(args: argparse.Namespace) -> int:
     )
     from fcswarm.runtime.lifetime import tie
     from fcswarm.runtime.node import Node, NodeOptions, parse_list
+    from fcswarm.runtime.threads import profiled
 
     tie()  # started by 'fcswarm launch': end with it
     if not valid_swarm_name(args.swarm):
@@ -1224,27 +1225,33 @@ def _process(args: argparse.Namespace) -> int:
     node.install_signal_handlers()
     try:
         node.open()
-        if args.command == "agent":
-            from agent.process import run as run_agent
-
-            return run_agent(node, agent.name)
-        if args.command == "planner":
-            from planner.process import run as run_planner
-
-            return run_planner(node)
-        if args.command == "hwbridge":
-            from hwbridge.process import run as run_bridge
-
-            return run_bridge(node)
-        if args.command == "mocap":
-            from hwbridge.mocap import run as run_mocap
-
-            return run_mocap(node, args.rate)
-        from simworld.process import run as run_world
-
-        return run_world(node)
+        with profiled(name):  # $FCSWARM_PROFILE: the main thread's profile, for the benchmark
+            return _role(args, node, agent.name if args.command == "agent" else "")
     finally:
         node.close()
+
+
+def _role(args: argparse.Namespace, node: Any, agent: str) -> int:
+    """Run the process's role on its open node (``agent``: the agent's name, for an agent)."""
+    if args.command == "agent":
+        from agent.process import run as run_agent
+
+        return run_agent(node, agent)
+    if args.command == "planner":
+        from planner.process import run as run_planner
+
+        return run_planner(node)
+    if args.command == "hwbridge":
+        from hwbridge.process import run as run_bridge
+
+        return run_bridge(node)
+    if args.command == "mocap":
+        from hwbridge.mocap import run as run_mocap
+
+        return run_mocap(node, args.rate)
+    from simworld.process import run as run_world
+
+    return run_world(node)
 
 
 def _add_cfemu(sub: _Subparsers, name: str) -> None:

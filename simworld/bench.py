@@ -84,10 +84,10 @@ def table(sizes: tuple[int, ...], neighbour_sweep: tuple[int, ...], sweep_agents
                 )
 
 
-HOPS_PER_TICK = 4
-"""The lockstep tick's critical path, one Zenoh hop each: world → leader (body state), leader → planner
-(report), planner → leader (reference and s), leader → world (command). A follower's path (world →
-leader → follower → world) is one hop shorter."""
+HOPS_PER_TICK = 2
+"""The lockstep tick's critical path, one Zenoh hop each: world → agent (its body's sample), agent → world
+(its command). The planner's reference and s and the neighbours' states of a tick leave with the
+commands of the tick before (docs/theory.md §9), so they travel while the world steps."""
 
 _ECHO = """
 import sys, threading
@@ -206,12 +206,20 @@ def startup_line(repeat: int = 3) -> str:
     )
 
 
-def model_steps(s: Any, swarm: str) -> dict[str, list[dict[str, Any]]]:
+PROTOCOLS = ("pipelined", "chained")
+"""The lockstep protocols the transport model can play: fcswarm's (``pipelined``: one sample per
+receiver from the world, the planner a tick behind its leaders' reports, each agent's state for the next
+tick sent with its command: docs/theory.md §9) and the one it replaced (``chained``: a sample per frame,
+the planner and the neighbours' states of the same tick, so world → leader → planner → leader → world)."""
+
+
+def model_steps(s: Any, swarm: str, protocol: str = "pipelined") -> dict[str, list[dict[str, Any]]]:
     """Each process's steps per tick in the transport model (:mod:`simworld.transport_model`) of a
-    lockstep run of ``s``: what it publishes and what it waits for, in order, taken from the agent's own
-    wiring (:class:`agent.process.Wiring`) and the world's and planner's loops. A step is ``{"put":
-    [keys]}`` or ``{"wait": {key: samples}}``, ``"every": n`` for one made on every n-th tick only (the
-    sensor ticks)."""
+    lockstep run of ``s`` under ``protocol`` (:data:`PROTOCOLS`): what it publishes and what it waits
+    for, in order, taken from the agent's own wiring (:class:`agent.process.Wiring`) and the world's and
+    planner's loops. A step is ``{"put": [keys]}`` or ``{"wait": {key: samples}}``, with ``"every": n``
+    for one made on every n-th tick only (the sensor ticks) and ``"lag": 1`` for a wait for the samples
+    of the tick before."""
     from types import SimpleNamespace
 
     from agent.process import Wiring
@@ -222,32 +230,39 @@ def model_steps(s: Any, swarm: str) -> dict[str, list[dict[str, Any]]]:
     ws = list(wiring.values())
     beams, every = ws[0].beams, ws[0].sensor_every
     sensing = [w for w in ws if w.sensing]
+    pipelined = protocol == "pipelined"
     world: list[dict[str, Any]] = [{"put": [w.body for w in ws]}]
-    if s.safety.avoidance:
+    if not pipelined and s.safety.avoidance:
         world.append({"put": [w.nearby for w in ws]})
-    if s.goal is not None:  # the world casts every leader's beams; a sensing leader waits for them
+    if not pipelined and s.goal is not None:  # the world casts every leader's beams
         world.append({"put": [w.range for w in ws if w.leader for _ in range(beams)], "every": every})
     world.append({"wait": {w.command: 1 for w in ws}})
+    reports = {"wait": {w.report: 1 for w in ws if w.leader}, **({"lag": 1} if pipelined else {})}
     out: dict[str, list[dict[str, Any]]] = {
         WORLD: world,
-        PLANNER: [{"wait": {w.report: 1 for w in ws if w.leader}}, {"put": [keys.reference, keys.scale]}],
+        PLANNER: [reports, {"put": [keys.reference, keys.scale]}],
     }
     for w in ws:
-        inputs = {**{key: 1 for key in w.neighbours.values()}, **{k: 1 for k in (w.reference, w.scale) if k}}
+        states = {key: 1 for key in w.neighbours.values()}
+        planner = {k: 1 for k in (w.reference, w.scale) if k}
         steps: list[dict[str, Any]] = [{"wait": {w.body: 1}}]
-        if w in sensing:
-            steps.append({"wait": {w.range: beams}, "every": every})
-        steps += [{"put": [w.state, *([w.report] if w.leader else [])]}, {"wait": inputs}]
-        if w.nearby is not None:
-            steps.append({"wait": {w.nearby: 1}})
-        steps.append({"put": [w.command]})
+        if pipelined:  # the body's sample carries the beams and the relative sensor
+            steps += [{"wait": states, "lag": 1}, {"wait": planner}]
+            steps.append({"put": [w.command, w.state, *([w.report] if w.leader else [])]})  # one burst
+        else:
+            if w in sensing:
+                steps.append({"wait": {w.range: beams}, "every": every})
+            steps += [{"put": [w.state, *([w.report] if w.leader else [])]}, {"wait": {**states, **planner}}]
+            if w.nearby is not None:
+                steps.append({"wait": {w.nearby: 1}})
+            steps.append({"put": [w.command]})
         out[AGENT.format(w.name)] = steps
     return out
 
 
-def transport_model(s: Any, folder: str, ticks: int = 2000) -> dict[str, float]:
-    """Time the transport model of a lockstep run of ``s`` (its own processes on loopback, the mesh
-    plan's links): the model's tick [s] and the world's CPU over it [s]."""
+def transport_model(s: Any, folder: str, ticks: int = 2000, protocol: str = "pipelined") -> dict[str, float]:
+    """Time the transport model of a lockstep run of ``s`` under ``protocol`` (its own processes on
+    loopback, the mesh plan's links): the model's tick [s] and the world's CPU over it [s]."""
     import json
     import secrets
     import shutil
@@ -269,7 +284,7 @@ def transport_model(s: Any, folder: str, ticks: int = 2000) -> dict[str, float]:
             "endpoints": {p: plan.endpoint(p) for p in plan.processes},
             "processes": {
                 p: {"dials": plan.dials(p), "peers": plan.peers(p), "steps": steps}
-                for p, steps in model_steps(s, swarm).items()
+                for p, steps in model_steps(s, swarm, protocol).items()
             },
         }
         (root / "spec.json").write_text(json.dumps(spec))
@@ -326,19 +341,22 @@ def distributed_table(scenarios: tuple[str, ...], out_root: str) -> Iterator[str
     yield ""
     yield (
         "| scenario | security | agent processes | ticks | wall [s] | real-time factor | tick [ms] | "
-        "model tick [ms] | tick / model | tick / floor | reference [s] | distributed / reference | "
-        "bytes per agent per tick | CPU s per process | "
+        "model tick [ms] | tick / model | chained model tick [ms] | chained / model | tick / floor | "
+        "reference [s] | distributed / reference | bytes per agent per tick | CPU s per process | "
         "CPU per agent-tick [ms] |"
     )
-    yield "| --- | --- |" + " ---: |" * 13
+    yield "| --- | --- |" + " ---: |" * 15
     import json
 
     roles: list[str] = []
-    models: dict[str, float] = {}
+    models: dict[tuple[str, str], float] = {}
     for name, security in ((n, m) for n in scenarios for m in SECURITY):
         s = load(name)
-        if name not in models:  # the same run's floor: its transport model, timed just before it
-            models[name] = transport_model(s, f"{out_root}/{name}-model")["tick"]
+        for protocol in PROTOCOLS:  # the same run's floor: its transport models, timed just before it
+            if (name, protocol) not in models:
+                where = f"{out_root}/{name}-model-{protocol}"
+                models[name, protocol] = transport_model(s, where, protocol=protocol)["tick"]
+        model, chained = models[name, "pipelined"], models[name, "chained"]
         code, folder = launch(s, f"{out_root}/{name}-{security}", LaunchOptions(**SECURITY[security]))
         d = json.loads((folder / "metrics.json").read_text())["distributed"]
         links = json.loads((folder / "links.json").read_text())["processes"]
@@ -352,7 +370,8 @@ def distributed_table(scenarios: tuple[str, ...], out_root: str) -> Iterator[str
         yield (
             f"| {name} | {security} | {len(s.agents)} | {ticks} | {d['wall_seconds']:.1f} | "
             f"{d['real_time_factor']:.2f} | "
-            f"{tick_ms:.2f} | {1e3 * models[name]:.2f} | {tick_ms / (1e3 * models[name]):.1f}× | "
+            f"{tick_ms:.2f} | {1e3 * model:.2f} | {tick_ms / (1e3 * model):.1f}× | "
+            f"{1e3 * chained:.2f} | {chained / model:.1f}× | "
             f"{tick_ms / (HOPS_PER_TICK * floor['p50']):.1f}× | "
             f"{ref:.2f} | {d['wall_seconds'] / ref:.0f}× | {d['bytes_per_agent_per_tick']:.0f} | "
             f"{per_process:.1f} | {1e3 * per_process / ticks:.2f} |"

@@ -12,7 +12,8 @@ once what it waits for is complete.
 
 Run as ``python -m simworld.transport_model SPEC NAME``: SPEC is the JSON file the benchmark writes
 (every process's endpoint, the endpoints it dials, its steps, the number of ticks, a folder to mark
-readiness in); the process named ``world`` also writes the tick time to ``world.json`` in that folder.
+readiness in; a step may wait for the samples of the tick before, ``"lag": 1``); the process named
+``world`` also writes the tick time to ``world.json`` in that folder.
 """
 
 from __future__ import annotations
@@ -109,8 +110,9 @@ def run(spec: dict[str, Any], name: str) -> None:
                     continue
                 for key in step.get("put", []):
                     pubs[key].put(payload)
-                if "wait" in step and not counter.wait(k, step["wait"]):
-                    raise SystemExit(f"{name}: tick {k} never completed {step['wait']}")
+                tick = k - step.get("lag", 0)  # a wait for the tick before's samples starts at tick 1
+                if "wait" in step and tick >= 0 and not counter.wait(tick, step["wait"]):
+                    raise SystemExit(f"{name}: tick {tick} never completed {step['wait']}")
         elapsed = time.perf_counter() - start
         if name == "world":
             result = {"tick": elapsed / ticks, "cpu": time.process_time() - cpu}

@@ -10,7 +10,10 @@ empty.
 
 from __future__ import annotations
 
+import contextlib
+import cProfile
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 ZENOH_POOLS = ("rx", "tx", "net", "acc", "app")
@@ -39,3 +42,28 @@ def cpu_by_thread() -> dict[str, float]:
             group = "other"
         out[group] = out.get(group, 0.0) + seconds
     return out
+
+
+PROFILE = "FCSWARM_PROFILE"
+"""An environment variable naming a folder: each process then profiles its main thread with cProfile and
+writes ``<folder>/<process>.pstats`` when its loop ends (``fcswarm bench --distributed`` sets it for the
+profile of the tick's own Python; cProfile slows that Python about twofold, so profiled runs are not
+timed)."""
+
+
+@contextlib.contextmanager
+def profiled(process: str) -> Iterator[None]:
+    """Profile what runs inside on this thread when $FCSWARM_PROFILE names a folder; else nothing."""
+    folder = os.environ.get(PROFILE)
+    if not folder:
+        yield
+        return
+    profile = cProfile.Profile()
+    profile.enable()
+    try:
+        yield
+    finally:
+        profile.disable()
+        with contextlib.suppress(OSError):  # a profile is a measurement aid: never an error of the run
+            Path(folder).mkdir(parents=True, exist_ok=True)
+            profile.dump_stats(str(Path(folder) / f"{process}.pstats"))

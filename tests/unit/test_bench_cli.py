@@ -66,15 +66,18 @@ def test_each_process_reports_its_cpu_by_thread_and_its_samples_for_the_per_role
     ticks = round(2 / s.bodies.dt) + 1
     for name in ("world", "planner", "agent-L1", "agent-F1"):
         audit = links[name]
-        assert audit["cpu"]["main"] > 0 and audit["cpu"].get("rx", 0) > 0, (name, audit["cpu"])
-        assert audit["samples"] >= ticks and audit["waits"] >= ticks, name  # at least one of each a tick
+        # Zenoh's receive threads are there, if cheap (lockstep's main loop drains their channels)
+        assert audit["cpu"]["main"] > 0 and "rx" in audit["cpu"], (name, audit["cpu"])
+        # at least one of each a tick (the planner does not wait at tick 0: it steps on the tick before's)
+        assert audit["samples"] >= ticks and audit["waits"] >= ticks - 1, name
     rows = role_rows(s, "experiment1 | signed", links)
     assert [r.split(" | ")[2] for r in rows] == ["world", "planner", "leader", "follower"]
     assert rows[2].split(" | ")[3] == "4"  # four leaders
 
 
+@pytest.mark.parametrize("protocol", ["pipelined", "chained"])
 @pytest.mark.parametrize("scenario", ["experiment1", "paper-sim"])
-def test_every_wait_of_the_transport_model_has_its_samples_published(scenario):
+def test_every_wait_of_the_transport_model_has_its_samples_published(scenario, protocol):
     """The model's steps are a protocol that can complete: each key a model process waits for is
     published by another, as many times per tick (on the ticks it is waited for) as it is awaited."""
     from collections import Counter
@@ -83,7 +86,7 @@ def test_every_wait_of_the_transport_model_has_its_samples_published(scenario):
     from simworld.bench import model_steps
 
     s = load(scenario)
-    steps = model_steps(s, "m")
+    steps = model_steps(s, "m", protocol)
     for every in (1, 10):  # an ordinary tick, a sensor tick
         published = Counter(
             key
@@ -105,5 +108,6 @@ def test_the_transport_model_of_experiment1_runs_its_ticks(tmp_path):
     from fcswarm.config.scenario import load
     from simworld.bench import transport_model
 
-    result = transport_model(load("experiment1"), str(tmp_path / "model"), ticks=200)
-    assert 0 < result["tick"] < 0.1 and result["cpu"] > 0
+    for protocol in ("pipelined", "chained"):  # fcswarm's protocol, and the one it replaced
+        result = transport_model(load("experiment1"), str(tmp_path / protocol), ticks=200, protocol=protocol)
+        assert 0 < result["tick"] < 0.1 and result["cpu"] > 0
