@@ -62,10 +62,14 @@ def scale_rearms(old: Any, new: Any, old_rate: Any, new_rate: Any, elapsed: floa
     During a smooth change the δ̂̇ feed-forward of eqs. (3)-(6) follows the moving offsets and the running
     window's gains stay the law's; restarting the window every tick would hold them at the values a
     fresh window starts with."""
-    step = float(np.max(np.abs(np.asarray(new, float) - np.asarray(old, float))))
+    step = max(abs(a - b) for a, b in zip(_floats(new), _floats(old), strict=True))  # 3 floats: no numpy
     jumped = step > max_rate * max(elapsed, 0.0) * (1.0 + 1e-3) + 1e-6
-    ended = bool(np.any(old_rate)) and not np.any(new_rate)
+    ended = any(_floats(old_rate)) and not any(_floats(new_rate))
     return jumped or ended
+
+
+def _floats(x: Any) -> list[float]:
+    return x.tolist() if isinstance(x, np.ndarray) else [float(c) for c in x]
 
 
 class ScaleWatch:

@@ -38,9 +38,11 @@ from fcswarm.config.scenario import VIRTUAL_LEADER
 from fcswarm.errors import FcswarmError
 from fcswarm.graph import proximity
 from fcswarm.graph.topology import Topology
+from fcswarm.protocol.forecast import forecast
 from fcswarm.protocol.keys import AGENT, PLANNER, PLANNER_SYSID, WORLD_SYSID
 from fcswarm.protocol.wire import UNKNOWN_ERROR
 from fcswarm.runtime import health
+from fcswarm.runtime.bus import Inbox
 from fcswarm.runtime.node import Node
 
 TIMEOUT = 30.0
@@ -175,14 +177,15 @@ class Agent:
         self.walls = avoidance.Walls(self.s.sensors.beams) if sensing else None
         self.walls_tick = -1  # the newest sensor sample the wall barriers have seen
         self.blind = False  # the wall clock: the relative sensor has been silent for links.stale_after
+        self.report: bytes | None = None  # lockstep: a leader's report of this tick, sent with its command
 
     def _subscribe(self) -> None:
         node, w = self.node, self.w
-        node.subscribe(w.body, "body_state", sender=WORLD_SYSID)  # the world, or the body's bridge
-        if w.sensing:
-            node.subscribe(w.range, "body_range", multi=True, sender=WORLD_SYSID)
-        if w.nearby is not None:
-            node.subscribe(w.nearby, "body_nearby", multi=True, sender=WORLD_SYSID)
+        carried = [  # in the body's samples (wire.CARRIES): the agent wakes once for them all
+            *([Inbox(w.range, "body_range", multi=True, sender=WORLD_SYSID)] if w.sensing else []),
+            *([Inbox(w.nearby, "body_nearby", multi=True, sender=WORLD_SYSID)] if w.nearby else []),
+        ]
+        node.subscribe(w.body, "body_state", sender=WORLD_SYSID, carried=carried)  # the world or a bridge
         for n, key in w.neighbours.items():
             node.subscribe(key, "agent_state", source=n)
         if w.reference is not None:
@@ -232,6 +235,8 @@ class Agent:
                 mode = "avoid" if acted and mode == "normal" else mode  # a degraded mode stays visible
                 record["avoided"] = acted
             self._send(t, u, {**record, "u": u.tolist(), "mode": mode}, mode)
+            if not self.wall and k < ticks:
+                self._forecast(k, got.body, u)
             if k % 100 == 0:
                 node.mail.forget_before(k - 2)
         node.records.write(node.summary())
@@ -262,8 +267,12 @@ class Agent:
         node, w = self.node, self.w
         box = node.mail.by_tick
         sensor_tick = w.sensing and k % w.sensor_every == 0
-        if not self.wall and not node.wait(
-            lambda: k in box[w.body] and (not sensor_tick or len(box[w.range].get(k, [])) >= w.beams),
+        if not self.wall and not node.wait_for(
+            lambda: (
+                None
+                if k in box[w.body] and (not sensor_tick or len(box[w.range].get(k, [])) >= w.beams)
+                else w.body
+            ),
             TIMEOUT,
         ):
             return None
@@ -294,12 +303,20 @@ class Agent:
         self.walls_tick = j
 
     def _share(self, k: int, body: Any, readings: dict[str, float | None] | None) -> None:
-        """Publish the body's sample as this agent's shared state and, for a leader, its report to the
-        planner (position, readings, ‖ξ̄_i‖ of the tick before), before waiting for the neighbours."""
+        """A leader's report to the planner (position, readings, ‖ξ̄_i‖ of the tick before) and, on the
+        wall clock or at tick 0, the body's sample as this agent's shared state, before waiting for the
+        neighbours. In lockstep the report waits for the command, to go out with it (the planner uses it
+        for the tick after), and the state of a later tick went out with the command before it
+        (:meth:`_forecast`)."""
         node, w, t = self.node, self.w, k * self.dt
-        node.publish(w.state, node.encoder.state(w.state, t, body.p, body.v, body.a))
+        if self.wall or k == 0:
+            node.publish(w.state, node.encoder.state(w.state, t, body.p, body.v, body.a))
         if w.leader:
-            node.publish(w.report, node.encoder.report(w.report, t, k, body.p, readings, self.last_error))
+            report = node.encoder.report(w.report, t, k, body.p, readings, self.last_error)
+            if self.wall:
+                node.publish(w.report, report)
+            else:  # sent with the command: one burst of samples a tick (docs/runtime.md §5.3)
+                self.report = report
 
     def _inputs(self, k: int, body: Any) -> Inputs | None:
         """The in-neighbours' states, V's reference and s for tick k: in lockstep those of tick k (waited
@@ -311,7 +328,7 @@ class Agent:
             with node.mail.cond:
                 pick = {key: latest.get(key) for key in needed}
         else:
-            if not node.wait(lambda: all(k in box[key] for key in needed), TIMEOUT):
+            if not node.wait_for(lambda: next((key for key in needed if k not in box[key]), None), TIMEOUT):
                 return None
             with node.mail.cond:
                 pick = {key: box[key][k] for key in needed}
@@ -453,7 +470,7 @@ class Agent:
         node, w, c = self.node, self.w, self.s.controller
         assert self.avoidance is not None and w.nearby is not None
         box = node.mail.by_tick[w.nearby]
-        if not self.wall and not node.wait(lambda: _complete(box.get(k)), TIMEOUT):
+        if not self.wall and not node.wait_for(lambda: None if _complete(box.get(k)) else w.nearby, TIMEOUT):
             return None
         with node.mail.cond:
             oldest = k - round(self.s.links.stale_after / self.dt)  # the wall clock: older is forgotten
@@ -478,8 +495,20 @@ class Agent:
         """u_i to the body; the tick's record; the link table when it is due."""
         node, w = self.node, self.w
         node.publish(w.command, node.encoder.command(w.command, t, u, node.encoder.sysid))
+        if self.report is not None:  # lockstep: this tick's report, built before the law ran
+            node.publish(w.report, self.report)
+            self.report = None
         node.records.write(record)
         self._health(t, mode)
+
+    def _forecast(self, k: int, body: Any, u: np.ndarray) -> None:
+        """Lockstep: the shared state of tick k + 1, forecast from the body's sample of tick k and the
+        command just sent (eq. (1) over the tick, :func:`fcswarm.protocol.forecast.forecast`), so the
+        out-neighbours have it when their tick k + 1 begins and nobody waits on another agent within a
+        tick (docs/theory.md §9)."""
+        node, w, dt = self.node, self.w, self.dt
+        p, v, a = forecast(body.p, body.v, body.a, u, dt, self.s.bodies.acceleration_lag)
+        node.publish(w.state, node.encoder.state(w.state, (k + 1) * dt, p, v, a))
 
     def _health(self, t: float, mode: str) -> None:
         node = self.node

@@ -90,6 +90,11 @@ def limit_command(u: np.ndarray, v: np.ndarray, dt: float, u_max: float, v_max: 
         return saturate(u, u_max) if np.isfinite(u_max) else u
 
     u = bounded(np.asarray(u, float))
+    if u.shape == (3,) and math.isfinite(v_max):  # one agent: the same steps in float arithmetic
+        v_next = v + u * dt
+        x, y, z = v_next.tolist()
+        speed = math.sqrt(x * x + y * y + z * z)
+        return bounded((v_next * (v_max / max(speed, 1e-300)) - v) / dt) if speed > v_max else u
     if np.isfinite(v_max):
         v_next = v + u * dt
         speed = np.linalg.norm(v_next, axis=-1, keepdims=True)
@@ -107,6 +112,8 @@ def fence_command(
     brake back towards the nearest point inside, -kp (p - clip(p)) - kv v; inside (or with no fence) u is
     kept. Returns (command, whether the fence acted). Apply :func:`limit_command` after it."""
     if low is None or high is None:
+        return u, False
+    if all(lo <= c <= hi for c, lo, hi in zip(p.tolist(), low, high, strict=True)):  # inside: no numpy
         return u, False
     inside = np.clip(p, low, high)
     if np.array_equal(inside, p):
@@ -156,10 +163,15 @@ class SwarmOperator:
         )
 
     def errors(
-        self, p: np.ndarray, v: np.ndarray, h_hat: np.ndarray, h_hat_dot: np.ndarray | None = None
+        self,
+        p: np.ndarray,
+        v: np.ndarray,
+        h_hat: np.ndarray,
+        h_hat_dot: np.ndarray | None = None,
+        shared: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """(ξ, ζ), each (N, 3), of eqs. (3)–(6): :meth:`fcswarm.graph.topology.Topology.errors`."""
-        return self.topology.errors(p, v, h_hat, h_hat_dot)
+        return self.topology.errors(p, v, h_hat, h_hat_dot, shared)
 
     def commands(
         self, xi: np.ndarray, zeta: np.ndarray, accel: np.ndarray, k1: float, k2: float

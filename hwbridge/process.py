@@ -284,34 +284,40 @@ class Flight:
         return code
 
     def _publish(self, t: float, k: int, published: float, samples: dict[str, Any]) -> None:
-        """Each vehicle's state on its body key (the acceleration per ``Hardware.acceleration``), the
-        leaders' ranges at sensor ticks, the tick, and once a second each vehicle's link health."""
+        """Each vehicle's state on its body key (the acceleration per ``Hardware.acceleration``) with its
+        relative sensor and, for leaders at sensor ticks, its ranges in the same sample
+        (:data:`fcswarm.protocol.wire.CARRIES`), the tick, and once a second each vehicle's link health."""
         node, s, hw, keys, vehicles = self.node, self.s, self.hw, self.keys, self.bridge.vehicles
+        out: dict[str, list[bytes]] = {}
         for n in self.names:
             if vehicles[n].phase != "lost":
-                key = keys.body_state(n)
                 smp = samples[n]
                 flown = hw.acceleration == "reference" and vehicles[n].phase == "formation"
                 a = self.u[n] if flown else smp.a  # off formation the HL commander flies
-                node.publish(key, node.encoder.state(key, t, smp.p, smp.v, a))
+                out[n] = [node.encoder.state(keys.body_state(n), t, smp.p, smp.v, a)]
         if self.nearby is not None:
-            self._publish_nearby(self.nearby, t, k, samples)
+            for n, frames in self._nearby(self.nearby, t, k, samples).items():
+                out[n] += frames
         if s.goal is not None and k % self.sensor_every == 0:
             for n in self.leaders:
                 smp = samples[n]
-                if vehicles[n].phase == "lost" or smp.range_count == 0:
+                if n not in out or smp.range_count == 0:
                     continue
                 key = keys.body_range(n)
                 for beam, distance in convert.ranges(smp.ranges, s.sensors.beams, s.sensors.range).items():
-                    node.publish(key, node.encoder.range(key, t, beam, distance, s.sensors.range))
+                    out[n].append(node.encoder.range(key, t, beam, distance, s.sensors.range))
+        for n, frames in out.items():
+            node.publish(keys.body_state(n), *frames)
         if self.ticking:
             node.publish(keys.tick, node.encoder.tick(keys.tick, t, k))
         if k % self.health_every == 0:
             for v in vehicles.values():
                 _publish_health(node, v, published)
 
-    def _publish_nearby(self, nearby: relative.Sensor, t: float, k: int, samples: dict[str, Any]) -> None:
-        """Each flying vehicle's relative sensor: every vehicle within range, this bridge's at their
+    def _nearby(
+        self, nearby: relative.Sensor, t: float, k: int, samples: dict[str, Any]
+    ) -> dict[str, list[bytes]]:
+        """Each flying vehicle's relative sensor frames: every vehicle within range, this bridge's at their
         estimates of this tick, the other bridges' at their newest body state, carried to this tick at
         its velocity (forward, or back when this bridge runs late). A lost vehicle, this bridge's or
         another's, stays at its last estimate carried forward for ``links.stale_after``, then is left out."""
@@ -332,7 +338,7 @@ class Flight:
         names = [a.name for a in s.agents if a.name in estimates]
         p = np.array([estimates[n][0] for n in names], float).reshape(-1, 3)
         v = np.array([estimates[n][1] for n in names], float).reshape(-1, 3)
-        nearby.publish(t, k, names, p, v, flying)
+        return nearby.frames(t, k, names, p, v, flying)
 
     def _stopped(self, t: float) -> int | None:
         """An emergency stop (a valid frame on the estop key; the node also sets its stop flag) stops

@@ -1,8 +1,9 @@
 """The planner process: hosts the virtual leader (node N+1) and hears only the leaders.
 
-``lockstep``: each tick it waits for every leader's report (position, beam readings at sensor ticks,
-formation error), advances Algorithms 1 and 2 (or the constant-velocity reference of Sec. IV) and
-publishes the virtual leader's reference and the scaling vector s.
+``lockstep``: for tick k it waits for every leader's report of tick k − 1 (position, beam readings at
+sensor ticks, formation error), advances Algorithms 1 and 2 (or the constant-velocity reference of
+Sec. IV) and publishes the virtual leader's reference and the scaling vector s of tick k: one tick
+behind the reports, so the leaders find them waiting (docs/theory.md §9).
 
 ``wall``: it steps whenever a newer tick shows up in any leader's report, with the newest reports it
 has; a new sensor sample is used once every leader has reported one.
@@ -67,19 +68,9 @@ def run(node: Node) -> int:
                 used_sample = sample
         else:
             k += 1
-            if not node.wait(lambda k=k: all(k in box[key] for key in report_keys.values()), TIMEOUT):
+            arrived, reports = _previous_reports(node, report_keys, k)
+            if not arrived:
                 break
-            with node.mail.cond:
-                got = {n: box[key][k] for n, key in report_keys.items()}
-            sensed = all(r.ranges is not None for r in got.values())
-            reports = (
-                [
-                    LeaderReport(n, got[n].position, got[n].ranges or {}, got[n].formation_error)
-                    for n in leaders
-                ]
-                if sensed
-                else None
-            )
         t = k * dt
         virtual.step(t, max(1, k - stepped) * dt, reports)  # on the wall clock ticks may be skipped
         stepped = k
@@ -93,3 +84,24 @@ def run(node: Node) -> int:
             node.mail.forget_before(k - 20)
     node.records.write({**node.summary(), "events": list(getattr(virtual, "events", []))})
     return 0 if node.stop.is_set() or k >= ticks else 3
+
+
+def _previous_reports(
+    node: Node, report_keys: dict[str, str], k: int
+) -> tuple[bool, list[LeaderReport] | None]:
+    """Lockstep: whether the leaders' reports of tick k − 1 arrived (waited for), and those reports for
+    the step of tick k, ``None`` when that tick was no sensor tick (or k = 0). The planner runs one tick
+    behind its leaders' reports, so its reference and s of tick k are out while the leaders are still at
+    tick k − 1, and no leader waits on the planner within a tick (docs/theory.md §9)."""
+    if k == 0:
+        return True, None
+    box = node.mail.by_tick
+    if not node.wait_for(
+        lambda: next((key for key in report_keys.values() if k - 1 not in box[key]), None), TIMEOUT
+    ):
+        return False, None
+    with node.mail.cond:
+        got = {n: box[key][k - 1] for n, key in report_keys.items()}
+    if not all(r.ranges is not None for r in got.values()):
+        return True, None
+    return True, [LeaderReport(n, r.position, r.ranges or {}, r.formation_error) for n, r in got.items()]

@@ -1,8 +1,9 @@
 """Simulated bodies: eq. (1), ṗ = v, v̇ = a, with the inner loop as a first-order lag ȧ = (u − a)/τ.
 
 With τ = 0 the body is the paper's double integrator (a = u). Commands are held over a tick (zero-order
-hold), and the step below is the exact solution over the tick, so no integration error enters the
-sampled loop however large the gains.
+hold), and each step is the exact solution over the tick (:func:`fcswarm.protocol.forecast.hold_step`,
+the step the agents forecast their bodies with), so no integration error enters the sampled loop however
+large the gains.
 
 :class:`Bodies` is the one body model of every simulated world: the world process, the reference runner
 and the emulated Crazyflie all hold their bodies in it, step them with :meth:`Bodies.step` and read what
@@ -18,24 +19,8 @@ from typing import Any
 
 import numpy as np
 
+from fcswarm.protocol.forecast import hold_step
 from simworld.positioning import Estimator
-
-
-def hold_step(
-    p: np.ndarray, v: np.ndarray, a: np.ndarray, u: np.ndarray, dt: float, lag: float = 0.0
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Advance (p, v, a) by ``dt`` under a command ``u`` held constant, exactly.
-
-    ``lag`` is τ [s] of ȧ = (u − a)/τ; 0 means a = u at once. Arrays are (…, 3).
-    """
-    if lag <= 0.0:
-        return p + v * dt + 0.5 * u * dt * dt, v + u * dt, np.array(u, float, copy=True)
-    e = math.exp(-dt / lag)
-    gap = a - u
-    a_next = u + gap * e
-    v_next = v + u * dt + gap * lag * (1.0 - e)
-    p_next = p + v * dt + 0.5 * u * dt * dt + gap * lag * (dt - lag * (1.0 - e))
-    return p_next, v_next, a_next
 
 
 def cap_speed(v: np.ndarray, v_max: float) -> np.ndarray:

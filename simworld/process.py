@@ -19,6 +19,7 @@ for tick k.
 from __future__ import annotations
 
 import time
+from functools import partial
 
 import numpy as np
 
@@ -55,8 +56,15 @@ def run(node: Node) -> int:
     u_max = s.controller.u_max  # a bound on every command applied, whoever sent it
 
     def arrived(k: int) -> bool:
-        with node.mail.cond:  # re-entrant: also called from inside node.wait
+        with node.mail.cond:  # re-entrant: also called from inside node.wait_for
             return all(k in box[key] for key in cmd_keys)
+
+    def missing(k: int) -> str | None:
+        """The first agent's command of tick k not yet here (none: all are, or the run's agents have
+        ended before its last tick's came)."""
+        if k == ticks and _agents_gone(node):
+            return None
+        return next((key for key in cmd_keys if k not in box[key]), None)
 
     missed = 0
     start = time.monotonic()
@@ -65,17 +73,22 @@ def run(node: Node) -> int:
         published = time.monotonic()
         p, v = bodies.p, bodies.v  # the truth: beams are cast from it, and it is recorded
         measured = bodies.measure()  # what each body's positioning system reports: what agents hear
-        for i, name in enumerate(names):
-            key = keys.body_state(name)
-            node.publish(key, node.encoder.state(key, t, *(x[i] for x in measured)))
+        out = {
+            n: [node.encoder.state(keys.body_state(n), t, *(x[i] for x in measured))]
+            for i, n in enumerate(names)
+        }
         if nearby is not None:
-            nearby.publish(t, k, names, measured[0], measured[1], names)
+            for name, frames in nearby.frames(t, k, names, measured[0], measured[1], names).items():
+                out[name] += frames
         if ranger is not None and ranger.due(k):
             readings = ranger.read(p[leader_idx])
             for i, ranges in zip(leader_idx, readings, strict=True):
                 key = keys.body_range(names[i])
-                for beam, distance in ranges.items():
-                    node.publish(key, node.encoder.range(key, t, beam, distance, s.sensors.range))
+                out[names[i]] += [
+                    node.encoder.range(key, t, b, r, s.sensors.range) for b, r in ranges.items()
+                ]
+        for name, frames in out.items():  # one sample per agent: its state, relative sensor and beams
+            node.publish(keys.body_state(name), *frames)
         node.publish(keys.tick, node.encoder.tick(keys.tick, t, k))
         if wall:
             late = start + (k + 1) * dt - time.monotonic()
@@ -83,10 +96,7 @@ def run(node: Node) -> int:
                 node.stop.wait(late)
             if node.stop.is_set():
                 break
-        elif not node.wait(
-            lambda k=k: arrived(k) or (k == ticks and _agents_gone(node)),
-            FIRST_TIMEOUT if k == 0 else TIMEOUT,
-        ) or not arrived(k):
+        elif not node.wait_for(partial(missing, k), FIRST_TIMEOUT if k == 0 else TIMEOUT) or not arrived(k):
             if node.stop.is_set():
                 break
             missed += 1

@@ -10,14 +10,18 @@ in one of two modes chosen by the scenario's ``controller.acceleration_feedback`
              longer than :meth:`GainSchedule.step_bound`, which shrink with 1/k and with the time left
              in the window, and a step always ends on the window's end, so the integration stays
              accurate as the gains grow.
-``delayed``  the sampled loop the agent processes run: at each tick t_k every agent computes u_i from the
-             states measured at t_k and its neighbours' accelerations of that same sample (one tick old,
-             Remark 2), and the body holds u_i until t_k+1 (exact zero-order-hold step).
+``delayed``  the sampled loop the agent processes run, with their pipelined timing (docs/theory.md §9):
+             at each tick t_k every agent computes u_i from its own state measured at t_k and the
+             states its in-neighbours shared for t_k (each one's forecast from its sample of t_k−1 and
+             its command then), with their accelerations (one tick old, Remark 2), and the body holds
+             u_i until t_k+1 (exact zero-order-hold step); the planner steps on the leaders' reports of
+             t_k−1.
 
-Each tick: the leaders' beams are sampled (at the sensor rate) and reported to the planner with their
-formation errors; the planner advances the virtual leader and may change the scale s of eq. (39); a
-jump of s or the end of a change re-arms the fixed-time window, a change in progress is fed forward
-(docs/theory.md §2.7); then every agent's command is computed and the bodies move.
+Each tick: the leaders' beams are sampled (at the sensor rate) and reported with their formation
+errors; the planner advances the virtual leader on those reports (``delayed``: on the tick before's)
+and may change the scale s of eq. (39); a jump of s or the end of a change re-arms the fixed-time window,
+a change in progress is fed forward (docs/theory.md §2.7); then every agent's command is computed and the
+bodies move.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ from agent.gains import GainSchedule, ScaleWatch
 from agent.protocol import SettlingError, SwarmOperator, limit_command, scaled_offsets
 from fcswarm.config.scenario import Scenario
 from fcswarm.graph.topology import Topology
+from fcswarm.protocol.forecast import hold_step
 from fcswarm.protocol.wire import UNKNOWN_ERROR, quantise, quantise_range
 from fcswarm.results.trajectory import Trajectory
 from planner.planner import Planner
@@ -96,10 +101,16 @@ class ReferenceRunner:
             self.h_hat = scaled_offsets(self.offsets, scale)
         self.h_hat_dot = scaled_offsets(self.offsets, rate) if np.any(rate) else None
 
-    def _errors(self, t: float, p: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """ξ, ζ (N, 3) of eqs. (3)–(6) for agent states p, v at time t."""
+    def _errors(
+        self, t: float, p: np.ndarray, v: np.ndarray, shared: tuple[np.ndarray, ...] | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """ξ, ζ (N, 3) of eqs. (3)–(6) for agent states p, v at time t; ``shared``: the (p, v) the agents
+        hear of each other when it is not their own state (lockstep's forecasts, docs/theory.md §9)."""
         p_v, v_v, _ = (self.q(x) for x in self.virtual.reference.at(t))
-        return self.operator.errors(np.vstack([p, p_v]), np.vstack([v, v_v]), self.h_hat, self.h_hat_dot)
+        heard = None if shared is None else (np.vstack([shared[0], p_v]), np.vstack([shared[1], v_v]))
+        return self.operator.errors(
+            np.vstack([p, p_v]), np.vstack([v, v_v]), self.h_hat, self.h_hat_dot, heard
+        )
 
     def _gains(self, t: float) -> tuple[Any, Any]:
         """(k1, k2), per agent when the leaders' window was re-armed and the followers' was not."""
@@ -237,19 +248,25 @@ class ReferenceRunner:
         every = max(1, ticks // 100)
         errors = np.full(n, UNKNOWN_ERROR)  # what leaders report before their first command
         settling = SettlingError(dt, s.planner.settle_filter)
+        sensed: list[LeaderReport] | None = None  # the leaders' reports of the tick before
         try:
             for k in range(ticks + 1):
                 t = k * dt
                 p, v = bodies.p, bodies.v
-                p_meas, v_meas, accel = bodies.measure()
-                p_meas, v_meas = self.q(p_meas), self.q(v_meas)
-                if self.ranger is not None and self.ranger.due(k):
-                    self.virtual.step(t, dt, self._sense(p, p_meas, errors))
-                else:
-                    self.virtual.step(t, dt, None)
+                p_meas, v_meas, accel = (self.q(x) for x in bodies.measure())
+                if k == 0:  # what the agents share at tick 0: their first samples
+                    shared = (p_meas, v_meas, accel)
+                due = self.ranger is not None and self.ranger.due(k)
+                now = self._sense(p, p_meas, errors) if due else None
+                self.virtual.step(t, dt, now if solve else sensed)  # sampled: the reports of tick k − 1
+                sensed = now
                 self._follow_scale(t)
-                measured = self._errors(t, p_meas, v_meas)
-                u = self.q(self._command(t, measured, p_meas, v_meas, None if solve else self.q(accel)))
+                measured = self._errors(t, p_meas, v_meas, None if solve else shared)
+                u = self.q(self._command(t, measured, p_meas, v_meas, None if solve else shared[2]))
+                if not solve:  # what each agent shares for the next tick: its forecast
+                    shared = tuple(
+                        self.q(x) for x in hold_step(p_meas, v_meas, accel, u, dt, b.acceleration_lag)
+                    )
                 xi, zeta = measured if bodies.exact else self._errors(t, p, v)
                 errors = settling.update(measured[0])
                 row = k if record else 0

@@ -92,16 +92,29 @@ class Topology:
         return sp.csr_matrix(keep @ self.laplacian)
 
     def errors(
-        self, p: np.ndarray, v: np.ndarray, h_hat: np.ndarray, h_hat_dot: np.ndarray | None = None
+        self,
+        p: np.ndarray,
+        v: np.ndarray,
+        h_hat: np.ndarray,
+        h_hat_dot: np.ndarray | None = None,
+        shared: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """(ξ, ζ), each (N, 3), of eqs. (3)–(6) over the whole graph.
 
         ``p``, ``v``: (N+1, 3) with the virtual leader last; ``h_hat``: (N+1, 3) scaled offsets ĥ with
         zero rows for followers and the virtual leader. ``h_hat_dot``: their rate ṡ ∘ h while s changes;
         it enters ζ as Σ a_ij (v_i − v_j − δ̂̇_ij), the term the paper omits (docs/theory.md §3.4, item 4).
+        ``shared``: the (p_j, v_j), (N+1, 3), each agent hears of its in-neighbours when that is not
+        their own state (the forecasts of lockstep's pipelined tick, docs/theory.md §9): then
+        ξ_i = γ_i p_i − Σ_j a_ij p_j − (ĥ terms), and so for ζ_i.
         """
-        xi = self.laplacian @ p - self.leader_laplacian @ h_hat
-        zeta = self.laplacian @ v
+        if shared is None:
+            xi, zeta = self.laplacian @ p, self.laplacian @ v
+        else:
+            gamma = self.in_degree[:, None]
+            xi = gamma * p[: self.n] - self.adjacency @ shared[0]
+            zeta = gamma * v[: self.n] - self.adjacency @ shared[1]
+        xi = xi - self.leader_laplacian @ h_hat
         if h_hat_dot is not None:
             zeta = zeta - self.leader_laplacian @ h_hat_dot
         return xi, zeta

@@ -148,3 +148,28 @@ def parse(frame: bytes) -> Parsed | None:
     (crc,) = CRC.unpack_from(frame, end - CRC.size)
     ok = crc == crc16(frame[1 : end - CRC.size] + lay.crc_extra, 0xFFFF)
     return Parsed(msgid, seq, sysid, compid, bool(incompat & SIGNED), frame[HEADER.size : end - CRC.size], ok)
+
+
+def split(data: bytes) -> list[bytes] | None:
+    """The frames of a run of whole MAVLink 2 frames (one Zenoh sample of several, docs/wire.md §1), by
+    the lengths in their headers alone; ``None`` when ``data`` is not such a run (a frame cut short,
+    another magic byte, nothing at all). Nothing is checked but the lengths: each frame is decoded on
+    its own afterwards."""
+    out = []
+    at, end = 0, len(data)
+    while at < end:
+        if data[at] != MAGIC or at + HEADER.size > end:
+            return None
+        n = HEADER.size + data[at + 1] + CRC.size + (SIGNATURE_LEN if data[at + 2] & SIGNED else 0)
+        if at + n > end:
+            return None
+        out.append(data[at : at + n])
+        at += n
+    return out or None
+
+
+def message_id(frame: bytes) -> int | None:
+    """The message id in a MAVLink 2 frame's header, ``None`` for anything shorter than a header."""
+    if len(frame) < HEADER.size or frame[0] != MAGIC:
+        return None
+    return frame[7] | frame[8] << 8 | frame[9] << 16

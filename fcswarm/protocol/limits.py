@@ -9,6 +9,7 @@ stays equal to the reference runner's.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -18,8 +19,12 @@ WIRE_SLACK = 1e-6
 
 
 def saturate(u: Any, limit: float) -> np.ndarray:
-    """u scaled down to ‖u‖ ≤ limit, direction kept: one command (3,) or many (N, 3), row by row."""
+    """u scaled down to ‖u‖ ≤ limit, direction kept: one command (3,) or many (N, 3), row by row (one
+    command in float arithmetic: numpy's calls cost more than the sum, to the same bits)."""
     u = np.asarray(u, float)
+    if u.shape == (3,):
+        x, y, z = u.tolist()
+        return u * min(1.0, limit / max(math.sqrt(x * x + y * y + z * z), 1e-300))  # type: ignore[no-any-return]
     norm = np.linalg.norm(u, axis=-1, keepdims=True)
     return u * np.minimum(1.0, limit / np.maximum(norm, 1e-300))  # type: ignore[no-any-return]
 

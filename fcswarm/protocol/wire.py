@@ -2,7 +2,9 @@
 well-formed, parsed with its layouts as precompiled structs (:mod:`fcswarm.protocol.frames`); any other frame
 is handed to pymavlink's ``decode()``, which names its fault (docs/wire.md §1.7).
 
-Every telemetry sample on a key of :mod:`fcswarm.protocol.keys` is exactly one frame. The controller works in
+Every telemetry sample on a key of :mod:`fcswarm.protocol.keys` is one frame, except that a body's sample
+to its agent also carries its relative sensor's and its beams' frames (:data:`CARRIES`, docs/wire.md
+§4.1), each still the frame of its own key. The controller works in
 one world frame (ENU, z up); this module is the only place that converts to and from MAVLink's local NED
 frame: (x, y, z)_NED = (y, x, −z)_ENU for positions, velocities and accelerations. MAVLink carries float32, so
 every value crosses the wire rounded to float32 (:func:`quantise`); ranges travel in whole centimetres
@@ -150,6 +152,9 @@ def link_id(key: str) -> int:
 
 MAX_FRAME = 280
 """The longest MAVLink 2 frame [bytes]: 10 header + 255 payload + 2 checksum + 13 signature."""
+MAX_SAMPLE = 64 * MAX_FRAME
+"""The longest Zenoh sample of telemetry [bytes]: a body server's sample for one agent carries at most
+its state, 32 FCSWARM_NEARBY frames (255 agents) and one frame per beam (:data:`CARRIES`)."""
 
 
 def signing_time() -> int:
@@ -180,13 +185,13 @@ MODES: tuple[str, ...] = tuple(
 
 
 def enu_to_ned(v: Any) -> tuple[float, float, float]:
-    x, y, z = (float(c) for c in v)
-    return y, x, -z
+    x, y, z = v.tolist() if isinstance(v, np.ndarray) else v  # one call, not three numpy scalars
+    return float(y), float(x), -float(z)
 
 
 def ned_to_enu(v: Any) -> np.ndarray:
-    n, e, d = (float(c) for c in v)
-    return np.array([e, n, -d])
+    n, e, d = v
+    return np.array((float(e), float(n), -float(d)))
 
 
 def flu_enu_to_frd_ned(q: Any) -> tuple[float, float, float, float]:
@@ -559,6 +564,21 @@ _EXPECTED = {
     "estop": "COMMAND_LONG",
     "heartbeat": "HEARTBEAT",
 }
+_MESSAGE_IDS: dict[str, int] = {cls.msgname: msgid for msgid, cls in mav.mavlink_map.items()}
+
+
+CARRIES: dict[str, tuple[str, ...]] = {"body_state": ("body_nearby", "body_range")}
+"""What else a sample of a kind carries, after its own frame: a body server sends an agent, in one
+sample on its body key, its state, its relative sensor's frames and, at sensor ticks, its beams, so the
+agent wakes once for all it hears from its body (docs/wire.md §1). Each frame keeps the signing stream,
+sequence numbers and message of its own key (``body/<name>/nearby``, ``body/<name>/range``): a frame is
+bound to the key it was signed for wherever it travels. A receiver skips, unread, the carried frames it
+does not use (another body server hears only the states)."""
+
+
+def message_id(kind: str) -> int:
+    """The MAVLink message id of a payload kind's frames (:data:`_EXPECTED`)."""
+    return _MESSAGE_IDS[_EXPECTED[kind]]
 
 
 def signature_matches(secret: bytes, msgbuf: bytearray) -> bool:

@@ -15,7 +15,7 @@ import logging
 import signal
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -46,6 +46,9 @@ from fcswarm.runtime.tlog import Tlog
 from fcswarm.security import operator
 from fcswarm.security.credentials import load as load_credentials
 
+CHANNEL_DEPTH = 4096
+"""Samples a lockstep subscription's FIFO channel holds before Zenoh's receive waits for room: far more
+than arrive between two waits of the main loop (a few a tick, every channel drained at each wait)."""
 LINK_GRACE = 5.0
 """On the wall clock, how long [s] a process that has heard every linked process's ``alive`` token waits
 for all its links before it goes on with those it has: a process restarted into a running swarm may
@@ -209,6 +212,7 @@ class Node:
         for cond in (self.mail.cond, self._alive_cond):
             with cond:
                 cond.notify_all()
+        self.mail.ring()
 
     def _on_estop(self, sample: zenoh.Sample) -> None:
         with self.mail.cond:
@@ -224,6 +228,10 @@ class Node:
 
     def open(self) -> zenoh.Session:
         self.session = bus.open_session(self.options.session_config())
+        if self.options.clock == "lockstep":  # the inputs' channels drained by the main loop
+            self.mail.alarm = bus.Alarm(self.session)
+            if threading.current_thread() is threading.main_thread():
+                self.mail.alarm.catch_signals()
         self._subscribers.append(
             self.session.liveliness().declare_subscriber(self.keys.alive_all, self._on_token, history=True)
         )
@@ -240,6 +248,10 @@ class Node:
         self._subscribers.append(serve(session, keys, reply))
 
     def close(self) -> None:
+        if self.mail.alarm is not None:
+            self.mail.alarm.close()
+            if threading.current_thread() is threading.main_thread():
+                signal.set_wakeup_fd(-1)
         try:
             if self.session is not None:  # first: no callback can write records after this
                 self.session.close()  # type: ignore[no-untyped-call]
@@ -267,6 +279,7 @@ class Node:
             if sysid is not None:  # restarted (or reconnected): its sequence numbers start afresh
                 self.decoder.restart(sysid)
             self.mail.cond.notify_all()
+        self.mail.ring()  # a wait may depend on who is alive (the world's last tick)
 
     def _sysid_of(self, process: str) -> int | None:
         if process == PLANNER:
@@ -325,19 +338,28 @@ class Node:
         multi: bool = False,
         source: str | None = None,
         sender: int | None = None,
+        carried: Sequence[bus.Inbox] = (),
     ) -> None:
         """Subscribe to ``key``; ``source`` names the graph node it comes from (for fault injection).
         A frame on it must carry the system id of the process that publishes the key: ``sender``, else
-        that of the ``source`` node (a frame moved from another process's key is dropped)."""
+        that of the ``source`` node (a frame moved from another process's key is dropped). ``carried``:
+        the other keys' frames its samples bring (:data:`fcswarm.protocol.wire.CARRIES`)."""
         assert self.session is not None
         if source == VIRTUAL_LEADER:
             sender = PLANNER_SYSID
         elif source is not None:
             sender = self.scenario.agent(source).id
-        handler = self.mail.handler(key, kind, multi, source, self.injector, sender)
-        # run on Zenoh's receiving thread: no Python thread per subscription and no hand-off per sample
-        direct = zenoh.handlers.Callback(handler, indirect=False)
-        self._subscribers.append(self.session.declare_subscriber(key, direct))
+        inboxes = [bus.Inbox(key, kind, multi, source, sender), *carried]
+        handler = self.mail.handler(inboxes, self.injector)
+        subscriber: Any
+        if self.mail.alarm is not None:  # lockstep: a FIFO channel the main loop drains as it waits
+            subscriber = self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(CHANNEL_DEPTH))
+            self.mail.listen(key, subscriber, handler, inboxes)
+        else:  # on Zenoh's receiving thread: no Python thread per subscription and no hand-off per sample
+            subscriber = self.session.declare_subscriber(
+                key, zenoh.handlers.Callback(handler, indirect=False)
+            )
+        self._subscribers.append(subscriber)
 
     def subscribe_samples(self, key: str, kind: str, sender: int, on_sample: Callable[[Any], None]) -> None:
         """Every sample of ``kind`` on ``key`` from system ``sender`` to ``on_sample``, on Zenoh's receiving
@@ -379,13 +401,16 @@ class Node:
 
         self._subscribers.append(self.session.declare_subscriber(key, handler))
 
-    def publish(self, key: str, frame: bytes) -> None:
+    def publish(self, key: str, *frames: bytes) -> None:
+        """One sample on ``key`` of the frames given, in order (a body server's frames for one agent
+        travel together: :data:`fcswarm.protocol.wire.CARRIES`); each frame to the tlog."""
         assert self.session is not None
         pub = self._publishers.get(key)
         if pub is None:
             pub = self._publishers[key] = self.session.declare_publisher(key)
-        pub.put(frame)
-        self.tlog.write(frame)
+        pub.put(frames[0] if len(frames) == 1 else b"".join(frames))
+        for frame in frames:
+            self.tlog.write(frame)
         self.heartbeat()
 
     def heartbeat(self) -> None:
@@ -457,6 +482,11 @@ class Node:
 
     def wait(self, ready: Any, timeout: float) -> bool:
         return self.mail.wait(ready, timeout, self.stop)
+
+    def wait_for(self, missing: Callable[[], str | None], timeout: float) -> bool:
+        """Wait until ``missing()``, the key of an input still missing, is ``None``
+        (:meth:`fcswarm.runtime.bus.Mailbox.wait_for`); False on timeout or stop."""
+        return self.mail.wait_for(missing, timeout, self.stop)
 
     def summary(self) -> dict[str, Any]:
         """What this process heard and dropped (the receive audit), for its last record."""

@@ -1,5 +1,6 @@
-"""The relative sensor on the wire: what a body server (the world, a hardware bridge) publishes on each
-of its agents' ``body/<name>/nearby`` keys (:mod:`fcswarm.graph.proximity`, docs/theory.md §8)."""
+"""The relative sensor on the wire: what a body server (the world, a hardware bridge) sends each of its
+agents as the frames of its ``body/<name>/nearby`` key (:mod:`fcswarm.graph.proximity`, docs/theory.md
+§8), in the agent's body sample."""
 
 from __future__ import annotations
 
@@ -21,16 +22,19 @@ class Sensor:
         self.range = proximity.sensing_range(node.scenario)
         self.ids = {a.name: a.id for a in node.scenario.agents}
 
-    def publish(
+    def frames(
         self, t: float, k: int, names: Sequence[str], p: np.ndarray, v: np.ndarray, served: Collection[str]
-    ) -> None:
-        """For each agent of ``served``, the agents of ``names`` (at estimates ``p``, ``v`` (N, 3)) within
-        range of it, as the agents hear them (rounded to float32), in the order of ``names``."""
+    ) -> dict[str, list[bytes]]:
+        """For each agent of ``served``, the frames of its ``body/<name>/nearby`` key: the agents of
+        ``names`` (at estimates ``p``, ``v`` (N, 3)) within range of it, as the agents hear them (rounded
+        to float32), in the order of ``names``. They travel in the agent's body sample
+        (:data:`fcswarm.protocol.wire.CARRIES`)."""
         node = self.node
         p, v = quantise(p), quantise(v)
         ids = np.array([self.ids[n] for n in names])
+        out = {}
         for name, near in zip(names, proximity.within(p, self.range), strict=True):
             if name in served:
                 key = node.keys.body_nearby(name)
-                for frame in node.encoder.nearby(key, t, k, ids[near], p[near], v[near]):
-                    node.publish(key, frame)
+                out[name] = node.encoder.nearby(key, t, k, ids[near], p[near], v[near])
+        return out

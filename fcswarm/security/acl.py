@@ -108,10 +108,8 @@ def grants(s: Scenario, swarm: str, monitored: bool = True) -> dict[str, Grant]:
         leader = a.role == "leader"
         sources = heard_by[a.name]
         subscribes = [
-            k.body_state(a.name),
-            k.body_range(a.name),
+            k.body_state(a.name),  # with its relative sensor and beams (wire.CARRIES)
             k.body_health(a.name),
-            *([k.body_nearby(a.name)] if s.safety.avoidance else []),
             *(k.agent_state(j) for j in sources if j != VIRTUAL_LEADER),
             *([k.reference] if VIRTUAL_LEADER in sources else []),
             *([k.scale] if leader else []),
@@ -142,13 +140,11 @@ def grants(s: Scenario, swarm: str, monitored: bool = True) -> dict[str, Grant]:
     bridges = [w for w in servers if w != WORLD]  # several bridges agree on their start (hwbridge)
     for world, names in servers.items():
         others = [b for b in bridges if b != world] if world != WORLD else []
-        nearby = [k.body_nearby(n) for n in names] if s.safety.avoidance else []
         # a bridge's relative sensors also see the vehicles of the other bridges (hwbridge.process)
         theirs = [k.body_state(n) for b in others for n in servers[b]] if s.safety.avoidance else []
         out[world] = Grant(
             publishes=(
-                *(key for n in names for key in (k.body_state(n), k.body_range(n), k.body_health(n))),
-                *nearby,
+                *(key for n in names for key in (k.body_state(n), k.body_health(n))),
                 k.tick,
                 k.heartbeat(world),
                 *([k.bridge_ready(world)] if world != WORLD else []),

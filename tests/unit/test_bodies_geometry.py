@@ -7,7 +7,8 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from fcswarm.graph.geometry import hull_distance, min_pairwise_distance
-from simworld.bodies import cap_speed, hold_step
+from fcswarm.protocol.forecast import hold_step
+from simworld.bodies import cap_speed
 
 
 @pytest.mark.parametrize("lag", [0.0, 0.05, 0.3])

@@ -7,8 +7,8 @@ import pytest
 
 from agent.gains import GainSchedule
 from fcswarm.config.scenario import loop_clips as default_clips
+from fcswarm.protocol.forecast import hold_step
 from simworld import scalar
-from simworld.bodies import hold_step
 
 PAPER = dict(T=20.0, alpha=0.05, beta=0.4, h=5.0, k1_max=1e4, k2_max=1e4)
 

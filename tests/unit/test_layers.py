@@ -7,7 +7,7 @@ layer  package         what it holds
 0      ``errors``      the one-line errors every layer raises
 1      ``config``      the scenario: schema, TOML, validation, generated swarms, the [hardware] section
 2      ``graph``       eq. (2), Assumption 1, Lemma 1, W, hull geometry
-3      ``protocol``    keys and system ids, the MAVLink codec and dialect, the bodies' command bound
+3      ``protocol``    keys and system ids, the MAVLink codec and dialect, the bodies' command bound and step
 4      ``security``    credentials, the router's ACL, the operator's scenario signature
 5      ``results``     trajectories, metrics, plots, run folders, the progress line
 6      ``runtime``     one process on the swarm: session, mailbox, records, link health, faults, lifetime

@@ -7,7 +7,7 @@ import time
 from types import SimpleNamespace
 
 from fcswarm.protocol.wire import Decoder, Encoder
-from fcswarm.runtime.bus import Mailbox
+from fcswarm.runtime.bus import Inbox, Mailbox
 from fcswarm.runtime.threads import cpu_by_thread
 from tests.unit.test_wire import _Payload
 
@@ -41,7 +41,7 @@ def test_cpu_is_split_between_the_main_thread_and_the_others():
 
 def test_the_mailbox_counts_samples_waits_and_the_wake_ups_inside_them():
     box = Mailbox(Decoder(), 0.01)
-    on_sample = box.handler("k", "agent_state")
+    on_sample = box.handler([Inbox("k", "agent_state")])
     enc = Encoder(1)
     stop = threading.Event()
     assert box.wait(lambda: True, 1.0, stop)  # ready at once: a wait without a wake-up
@@ -58,3 +58,56 @@ def test_the_mailbox_counts_samples_waits_and_the_wake_ups_inside_them():
     feeder.join()
     assert box.samples == 3 and box.waits == 2
     assert box.wakeups == 1  # a stored sample wakes the waiter only once what it waits for holds
+
+
+def _channel_mailbox():
+    """A mailbox in channel mode on a loopback session, and a second session that publishes to it."""
+    import zenoh
+
+    from fcswarm.runtime import bus
+    from fcswarm.runtime.ports import free_port
+
+    port = free_port()
+    mine = bus.open_session(bus.config([bus.endpoint(port)], []))
+    theirs = bus.open_session(bus.config([], [bus.endpoint(port)]))
+    box = Mailbox(Decoder(), 0.01)
+    box.alarm = bus.Alarm(mine)
+    inbox = Inbox("t/agent/L1/state", "agent_state", sender=1)
+    subscriber = mine.declare_subscriber(inbox.key, zenoh.handlers.FifoChannel(64))
+    box.listen(inbox.key, subscriber, box.handler([inbox]), [inbox])
+    deadline = time.monotonic() + 10
+    while not list(theirs.info.peers_zid()) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return mine, theirs, box, inbox, subscriber
+
+
+def test_a_channel_wait_is_woken_by_its_sample_by_its_deadline_and_by_a_ring():
+    """Lockstep's receive path (bus.Mailbox.wait_for in channel mode): the main thread blocks in the
+    channel's receive with the GIL released; a sample from another session ends it, and so does the
+    alarm, at the deadline or when rung after a stop, without a sample."""
+    mine, theirs, box, inbox, subscriber = _channel_mailbox()
+    stop = threading.Event()
+    missing = lambda: None if 3 in box.by_tick[inbox.key] else inbox.key  # noqa: E731
+    try:
+        start = time.monotonic()
+        assert not box.wait_for(missing, 0.5, stop)  # nothing comes: the alarm ends it at its deadline
+        assert 0.45 <= time.monotonic() - start < 3.0
+        frame = Encoder(1).state(inbox.key, 0.03, [1, 2, 3], [0, 0, 0], [0, 0, 0])
+        threading.Timer(0.3, lambda: theirs.put(inbox.key, frame)).start()
+        assert box.wait_for(missing, 10.0, stop)  # the sample of tick 3 ends it
+        assert box.by_tick[inbox.key][3].p.tolist() == [1, 2, 3] and box.samples == 1  # wake-ups skipped
+        later = lambda: None if 4 in box.by_tick[inbox.key] else inbox.key  # noqa: E731
+
+        def halt() -> None:
+            stop.set()
+            box.ring()
+
+        threading.Timer(0.3, halt).start()
+        start = time.monotonic()
+        assert not box.wait_for(later, 20.0, stop)  # a halt ends a wait long before its deadline
+        assert time.monotonic() - start < 3.0
+    finally:
+        box.alarm.close()
+        subscriber.undeclare()
+        theirs.close()
+        mine.close()

@@ -5,21 +5,25 @@ from __future__ import annotations
 
 import math
 import random
+from types import SimpleNamespace
+from typing import Any
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from fcswarm.protocol import frames as framing
 from fcswarm.protocol.dialect import MODULE, SUBSET, generate
 from fcswarm.protocol.dialect import fcswarm_v20 as mav
-from fcswarm.protocol.keys import Keys
+from fcswarm.protocol.keys import WORLD_SYSID, Keys
 from fcswarm.protocol.wire import (
     MAX_FRAME,
     Decoder,
     Encoder,
     enu_to_ned,
     link_id,
+    message_id,
     ned_to_enu,
     new_key,
     quantise,
@@ -433,10 +437,10 @@ def test_a_restarted_sender_starts_a_new_stream_not_a_gap():
 def test_a_sample_on_a_key_from_another_system_id_is_dropped():
     from types import SimpleNamespace
 
-    from fcswarm.runtime.bus import Mailbox
+    from fcswarm.runtime.bus import Inbox, Mailbox
 
     box = Mailbox(Decoder(), 0.01)
-    handler = box.handler("fcswarm/s/agent/L3/state", "agent_state", source="L3", sender=3)
+    handler = box.handler([Inbox("fcswarm/s/agent/L3/state", "agent_state", source="L3", sender=3)])
 
     def sample(frame: bytes) -> SimpleNamespace:
         return SimpleNamespace(payload=_Payload(frame), key_expr="fcswarm/s/agent/L3/state")
@@ -448,6 +452,104 @@ def test_a_sample_on_a_key_from_another_system_id_is_dropped():
     handler(sample(l3.state("k", 0.02, [1, 2, 3], [0, 0, 0], [0, 0, 0])))
     assert box.latest["fcswarm/s/agent/L3/state"].p.tolist() == [1, 2, 3]
     assert box.decoder.lost["fcswarm/s/agent/L3/state"] == 0
+
+
+def _body_sample(enc: Encoder, keys: dict[str, str], tick: int, beams: bool = True) -> bytes:
+    """What the world sends an agent for one tick: its state, its relative sensor, its beams."""
+    t = 0.01 * tick
+    frames = [enc.state(keys["body"], t, [1, 2, 3], [0.5, 0, 0], [0, 0, 0])]
+    frames += enc.nearby(keys["nearby"], t, tick, [2], np.array([[1.5, 2, 3]]), np.zeros((1, 3)))
+    if beams:
+        frames += [enc.range(keys["range"], t, b, 1.0 + i, 4.0) for i, b in enumerate(("front", "left"))]
+    return b"".join(frames)
+
+
+def _body_inboxes(keys: dict[str, str]) -> list[Any]:
+    from fcswarm.runtime.bus import Inbox
+
+    return [
+        Inbox(keys["body"], "body_state", sender=WORLD_SYSID),
+        Inbox(keys["range"], "body_range", multi=True, sender=WORLD_SYSID),
+        Inbox(keys["nearby"], "body_nearby", multi=True, sender=WORLD_SYSID),
+    ]
+
+
+BODY_KEYS = {
+    "body": "fcswarm/s/body/L1/state",
+    "range": "fcswarm/s/body/L1/range",
+    "nearby": "fcswarm/s/body/L1/nearby",
+}
+
+
+@pytest.mark.parametrize("secret", [None, b"k" * 32], ids=["unsigned", "signed"])
+def test_one_body_sample_fills_the_state_the_relative_sensor_and_the_beams_and_wakes_once(secret):
+    """wire.CARRIES: the world's sample for one agent holds three keys' frames; each lands in its own
+    inbox with its own sequence numbers, and a waiter for all three wakes once."""
+    import threading
+
+    from fcswarm.runtime.bus import Mailbox
+
+    box = Mailbox(Decoder(secret), 0.01)
+    handler = box.handler(_body_inboxes(BODY_KEYS))
+    enc = Encoder(WORLD_SYSID, secret)
+    stop = threading.Event()
+    for k in range(3):
+        payload = _body_sample(enc, BODY_KEYS, k, beams=k != 1)
+        handler(SimpleNamespace(payload=_Payload(payload), key_expr=BODY_KEYS["body"]))
+    assert box.samples == 3 and not box.decoder.dropped
+    assert box.by_tick[BODY_KEYS["body"]][2].p.tolist() == [1, 2, 3]
+    assert [r.distance for r in box.by_tick[BODY_KEYS["range"]][2]] == [1.0, 2.0]
+    assert 1 not in box.by_tick[BODY_KEYS["range"]]  # no beams that tick
+    assert box.by_tick[BODY_KEYS["nearby"]][0][0].ids == (2,)
+    assert box.decoder.received == {BODY_KEYS["body"]: 3, BODY_KEYS["nearby"]: 3, BODY_KEYS["range"]: 4}
+    assert not any(box.decoder.lost.values())
+    assert set(box.heard) == set(BODY_KEYS.values())
+    assert box.wait(lambda: all(2 in box.by_tick[key] for key in BODY_KEYS.values()), 1.0, stop)
+    assert box.wakeups == 0  # everything had come in whole samples: nothing left to wait for
+
+
+def test_frames_carried_for_others_are_skipped_and_moved_frames_are_refused():
+    """Another body server subscribes to an agent's body key for the states only: the carried frames
+    are skipped unread. A range frame signed for L2's key and spliced into L1's sample is refused as
+    signed for another stream, and L1's own frames around it still arrive."""
+    from fcswarm.runtime.bus import Inbox, Mailbox
+
+    secret = b"k" * 32
+    enc = Encoder(WORLD_SYSID, secret)
+    states = Mailbox(Decoder(secret), 0.01)
+    states_only = states.handler([Inbox(BODY_KEYS["body"], "body_state", sender=WORLD_SYSID)])
+    states_only(
+        SimpleNamespace(payload=_Payload(_body_sample(enc, BODY_KEYS, 0)), key_expr=BODY_KEYS["body"])
+    )
+    assert states.decoder.received == {BODY_KEYS["body"]: 1} and not states.decoder.dropped
+
+    box = Mailbox(Decoder(secret), 0.01)
+    handler = box.handler(_body_inboxes(BODY_KEYS))
+    other = enc.range("fcswarm/s/body/L2/range", 0.01, "front", 0.3, 4.0)
+    spliced = _body_sample(enc, BODY_KEYS, 1) + other
+    handler(SimpleNamespace(payload=_Payload(spliced), key_expr=BODY_KEYS["body"]))
+    assert box.decoder.dropped == {"wrong key": 1}
+    assert [r.distance for r in box.by_tick[BODY_KEYS["range"]][1]] == [1.0, 2.0]
+    cut = _body_sample(enc, BODY_KEYS, 2)[:-5]  # not a run of whole frames: refused as one frame
+    handler(SimpleNamespace(payload=_Payload(cut), key_expr=BODY_KEYS["body"]))
+    assert 2 not in box.by_tick[BODY_KEYS["body"]] and box.decoder.total_dropped == 2
+
+
+def test_split_finds_the_frames_of_a_sample_by_their_lengths():
+    enc = Encoder(7, b"k" * 32)
+    frames_ = [
+        enc.tick("a", 0.0, 0),
+        enc.state("b", 0.0, [1, 2, 3], [0, 0, 0], [0, 0, 0]),
+        Encoder(7).tick("c", 0, 1),
+    ]
+    assert framing.split(b"".join(frames_)) == frames_
+    assert [framing.message_id(f) for f in frames_] == [
+        message_id("tick"),
+        message_id("body_state"),
+        message_id("tick"),
+    ]
+    assert framing.split(b"".join(frames_)[:-1]) is None
+    assert framing.split(b"") is None and framing.split(b"\x00" * 20) is None
 
 
 class _Payload:
