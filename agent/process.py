@@ -1,14 +1,16 @@
 """The agent process: one UAV's outer loop, hearing only its in-neighbours (Sec. III, docs/design.md §3).
 
-Each tick k of the lockstep clock:
+Each tick k of the lockstep clock (docs/theory.md §9):
 
-1. its body's state for tick k arrives (p_i, v_i, a_i); the agent publishes it as its shared state, and a
-   leader sends the planner its report (position, beam readings at sensor ticks, ‖ξ_i‖ of tick k−1);
-2. it waits for the shared states of its in-neighbours for tick k, and, as needed, the virtual leader's
-   reference (if V is an in-neighbour) and the scaling vector s (leaders);
+1. its body's sample for tick k arrives (p_i, v_i, a_i; with the relative sensor and, at sensor ticks,
+   the beams); a leader builds its report (position, beam readings, ‖ξ_i‖ of tick k−1);
+2. it takes the shared states of its in-neighbours for tick k (each one's forecast, sent with its
+   command of tick k−1; at tick 0 their samples), and, as needed, the virtual leader's reference (if V
+   is an in-neighbour) and the scaling vector s (leaders), which the planner computed from the reports
+   of tick k−1: all usually there already;
 3. it computes ξ_i, ζ_i (eqs. 3–6) and u_i (eq. 15/23 or the prescribed-time law) with the neighbours'
-   accelerations of tick k (their bodies' measured accelerations: one sample late, Remark 2) and sends
-   u_i to its body.
+   accelerations of tick k (their bodies' accelerations: one sample late, Remark 2) and sends, together,
+   u_i to its body, its report, and its forecast state for tick k+1 (eq. (1) over the tick).
 
 On the wall clock an agent uses the newest samples it has, clips its gains for their age, and once its
 in-neighbour agents' samples are on average over DELAYED_LINK ticks old feeds none of their

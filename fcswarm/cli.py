@@ -1328,7 +1328,7 @@ def _add_bench(sub: _Subparsers, name: str) -> None:
     p.add_argument(
         "--wall",
         action="store_true",
-        help="instead: generated swarms of 6, 16 and 64 agent processes on the wall clock at 50 Hz: "
+        help="instead: generated swarms of 6, 16, 32 and 64 agent processes on the wall clock at 50 Hz: "
         "neighbour-state age, sense-to-act latency, missed ticks, CPU and memory",
     )
     p.add_argument(
@@ -1360,7 +1360,7 @@ def _bench(args: argparse.Namespace) -> int:
         return 0
     if args.wall:
         stamp = time.strftime("%Y%m%d-%H%M%S")
-        for line in bench.wall_table((6, 16, 64), f"{args.out}/{stamp}"):
+        for line in bench.wall_table((6, 16, 32, 64), f"{args.out}/{stamp}"):
             print(line, flush=True)
         return 0
     if args.codec:

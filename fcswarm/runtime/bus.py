@@ -256,7 +256,6 @@ class Mailbox:
         if key not in self.latest or decoded.t >= self.latest[key].t:  # a late sample stays late
             self.latest[key] = decoded
         self.arrival[key][tick] = time.monotonic()
-        self.heard.add(key)
 
     def _stored_late(self, box: Inbox, decoded: Any) -> None:
         with self.cond:

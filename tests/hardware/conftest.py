@@ -19,7 +19,8 @@ pytest.importorskip("cflib")
 from fcswarm.config.hardware import Crazyflie, Hardware
 from fcswarm.config.scenario import Scenario, load, to_toml
 from fcswarm.protocol.keys import WORLD, Keys
-from fcswarm.protocol.wire import Decoder, Encoder
+from fcswarm.protocol import frames
+from fcswarm.protocol.wire import Decoder, Encoder, message_id
 from fcswarm.runtime import bus
 from fcswarm.runtime.node import Node, NodeOptions
 from simworld.cfemu.server import Emulator
@@ -95,8 +96,7 @@ class Flight:
         self.node.open()
         self.session = bus.open_session(bus.config([], [bus.endpoint(port)]))
         for a in s.agents:
-            self.session.declare_subscriber(self.keys.body_state(a.name), self._on_state)
-            self.session.declare_subscriber(self.keys.body_range(a.name), self._on_range)
+            self.session.declare_subscriber(self.keys.body_state(a.name), self._on_body)
             self.session.declare_subscriber(self.keys.body_health(a.name), self._on_health)
         self.encoders = {a.name: Encoder(a.id) for a in s.agents}
         self.thread = threading.Thread(target=self._run, daemon=True)
@@ -111,18 +111,20 @@ class Flight:
         finally:
             self.node.close()
 
-    def _on_state(self, sample: Any) -> None:
+    def _on_body(self, sample: Any) -> None:
+        """A vehicle's sample: its state, then the frames it carries (wire.CARRIES), of which the ranges."""
         name = str(sample.key_expr).split("/")[-2]
-        state = self.decoder.decode(str(sample.key_expr), "body_state", sample.payload.to_bytes())
-        with self.cond:
-            self.states[name] = state
-            self.cond.notify_all()
-
-    def _on_range(self, sample: Any) -> None:
-        name = str(sample.key_expr).split("/")[-2]
-        r = self.decoder.decode(str(sample.key_expr), "body_range", sample.payload.to_bytes())
-        with self.cond:
-            self.ranges.setdefault(name, {})[r.beam] = r.distance
+        for frame in frames.split(sample.payload.to_bytes()) or []:
+            msgid = frames.message_id(frame)
+            if msgid == message_id("body_state"):
+                state = self.decoder.decode(self.keys.body_state(name), "body_state", frame)
+                with self.cond:
+                    self.states[name] = state
+                    self.cond.notify_all()
+            elif msgid == message_id("body_range"):
+                r = self.decoder.decode(self.keys.body_range(name), "body_range", frame)
+                with self.cond:
+                    self.ranges.setdefault(name, {})[r.beam] = r.distance
 
     def _on_health(self, sample: Any) -> None:
         name = str(sample.key_expr).split("/")[-2]

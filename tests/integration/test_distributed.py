@@ -92,10 +92,8 @@ def _expected_heard(s, keys: Keys) -> dict[str, set[str]]:
         for src, dst, _ in s.directed_edges():
             if dst == a.name:
                 heard.add(keys.reference if src == VIRTUAL_LEADER else keys.agent_state(src))
-        if a.role == "leader":
-            heard |= {keys.scale, keys.body_range(a.name)}
-        if s.safety.avoidance:
-            heard.add(keys.body_nearby(a.name))
+        if a.role == "leader":  # (the beams and the relative sensor come in the body's samples)
+            heard.add(keys.scale)
         expected[AGENT.format(a.name)] = heard
     expected["planner"] = {keys.leader_report(a.name) for a in s.leaders}
     expected["world"] = {keys.agent_command(a.name) for a in s.agents}

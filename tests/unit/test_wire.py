@@ -503,7 +503,7 @@ def test_one_body_sample_fills_the_state_the_relative_sensor_and_the_beams_and_w
     assert box.by_tick[BODY_KEYS["nearby"]][0][0].ids == (2,)
     assert box.decoder.received == {BODY_KEYS["body"]: 3, BODY_KEYS["nearby"]: 3, BODY_KEYS["range"]: 4}
     assert not any(box.decoder.lost.values())
-    assert set(box.heard) == set(BODY_KEYS.values())
+    assert box.heard == {BODY_KEYS["body"]}  # the Zenoh keys heard: the carried ones travel inside
     assert box.wait(lambda: all(2 in box.by_tick[key] for key in BODY_KEYS.values()), 1.0, stop)
     assert box.wakeups == 0  # everything had come in whole samples: nothing left to wait for
 
