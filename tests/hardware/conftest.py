@@ -18,8 +18,8 @@ pytest.importorskip("cflib")
 
 from fcswarm.config.hardware import Crazyflie, Hardware
 from fcswarm.config.scenario import Scenario, load, to_toml
-from fcswarm.protocol.keys import WORLD, Keys
 from fcswarm.protocol import frames
+from fcswarm.protocol.keys import WORLD, Keys
 from fcswarm.protocol.wire import Decoder, Encoder, message_id
 from fcswarm.runtime import bus
 from fcswarm.runtime.node import Node, NodeOptions
