@@ -280,11 +280,12 @@ def _launch(s: Scenario, out: str | None, o: LaunchOptions) -> tuple[int, Path]:
             expected = set(plan.processes) - others
             deadline = time.monotonic() + START_TIMEOUT
             with cond:
-                while not expected <= alive:
-                    failed = [n for n, c in children.items() if c.poll() is not None]
+                # a child that has ended well was up (a short lockstep run may end before its token is seen)
+                while not expected <= alive | {n for n, c in children.items() if c.poll() == 0}:
+                    failed = [n for n, c in children.items() if c.poll() not in (None, 0)]
                     if failed:
                         log_path = folder / "logs" / f"{failed[0]}.log"
-                        why = _error_line(log_path)
+                        why = _error_line(log_path) or f" ({_exit_reason(children[failed[0]].returncode)})"
                         raise FcswarmError(f"{failed[0]} exited during start-up{why}; see {log_path}")
                     if time.monotonic() > deadline:
                         missing = ", ".join(sorted(expected - alive))

@@ -9,10 +9,13 @@ Profiles (docs/design.md §4):
 ``router``  every process is a client of one router (``fcswarm router``: a Python session in router
             mode, so no external binary is needed; or zenohd in a container).
 
-Sample callbacks run on Zenoh's receiving thread (no Python thread per subscription): they only decode a
-frame and store the sample under the mailbox's lock, which the main loop holds only briefly. The main loop
-waits on the mailbox's condition for what a tick needs, and a stored sample wakes it only once that holds
-(one wake-up per wait, not one per sample: docs/runtime.md §5.3).
+A sample's handler splits it into frames, decodes each and stores it under the mailbox's lock, by key
+and tick (:class:`Inbox`). In lockstep the handlers run on the main loop: each subscription is a Zenoh FIFO
+channel that the loop drains as it waits, blocking on the channel of the input it still misses, so
+Zenoh's receiving threads never take the GIL (:meth:`Mailbox.wait_for`, :class:`Alarm`). On the wall clock
+the handlers run on Zenoh's receiving thread (no Python thread per subscription), and a stored sample
+wakes the main loop only once what it waits for holds (one wake-up per wait, not one per sample:
+docs/runtime.md §5.1, §5.3).
 """
 
 from __future__ import annotations

@@ -51,4 +51,4 @@ def test_fifty_parallel_launches_never_share_a_port(tmp_path):
         for process, endpoint in plan["endpoints"].items():
             assert endpoint not in owner, f"{endpoint}: {owner.get(endpoint)} and {out.name}/{process}"
             owner[endpoint] = f"{out.name}/{process}"
-    assert len(owner) == LAUNCHES * 4  # the launcher, the world, the planner and two agents each
+    assert len(owner) == LAUNCHES * 5  # the launcher, the world, the planner and two agents each
