@@ -180,6 +180,7 @@ class Agent:
         self.walls_tick = -1  # the newest sensor sample the wall barriers have seen
         self.blind = False  # the wall clock: the relative sensor has been silent for links.stale_after
         self.report: bytes | None = None  # lockstep: a leader's report of this tick, sent with its command
+        self.ticks = round(self.s.run.duration / self.dt)
 
     def _subscribe(self) -> None:
         node, w = self.node, self.w
@@ -200,7 +201,7 @@ class Agent:
         self._subscribe()
         node.announce()
         node.watch_heartbeats({process for _, process in self.w.sources.values()})
-        ticks = round(self.s.run.duration / dt)
+        ticks = self.ticks
         k = -1
         while k < ticks:
             following = self._next_tick(k)
@@ -236,9 +237,7 @@ class Agent:
                 u, acted = avoided
                 mode = "avoid" if acted and mode == "normal" else mode  # a degraded mode stays visible
                 record["avoided"] = acted
-            self._send(t, u, {**record, "u": u.tolist(), "mode": mode}, mode)
-            if not self.wall and k < ticks:
-                self._forecast(k, got.body, u)
+            self._send(k, u, got.body, {**record, "u": u.tolist(), "mode": mode}, mode)
             if k % 100 == 0:
                 node.mail.forget_before(k - 2)
         node.records.write(node.summary())
@@ -493,13 +492,16 @@ class Agent:
         av, dt = self.avoidance, self.dt
         return avoidance.command(u, body.p, body.v, p, v, self.walls, av, dt, c.u_max, c.v_max)
 
-    def _send(self, t: float, u: np.ndarray, record: dict[str, Any], mode: str) -> None:
-        """u_i to the body; the tick's record; the link table when it is due."""
-        node, w = self.node, self.w
+    def _send(self, k: int, u: np.ndarray, body: Any, record: dict[str, Any], mode: str) -> None:
+        """u_i to the body and, in lockstep, the report and the forecast with it (one burst of sends);
+        then the tick's record, and the link table when it is due."""
+        node, w, t = self.node, self.w, k * self.dt
         node.publish(w.command, node.encoder.command(w.command, t, u, node.encoder.sysid))
         if self.report is not None:  # lockstep: this tick's report, built before the law ran
             node.publish(w.report, self.report)
             self.report = None
+        if not self.wall and k < self.ticks:
+            self._forecast(k, body, u)
         node.records.write(record)
         self._health(t, mode)
 

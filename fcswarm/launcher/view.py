@@ -214,7 +214,8 @@ def _live(
                 for n in fresh:
                     server.log(f"/agents/{n}/pose", got[n].t, fox.pose_message(got[n].t, got[n].p))
                     shown[n] = got[n].t
-                if ref is not None and scale is not None:
-                    server.log("/planner", t, fox.planner_message(mode, scale.scale, ref.v))
+                if ref is not None and scale is not None:  # at the planner's own time: the agents'
+                    # newest states may be a tick ahead of it (lockstep's forecasts, docs/theory.md §9)
+                    server.log("/planner", scale.t, fox.planner_message(mode, scale.scale, ref.v))
             tick += 1.0 / LIVE_RATE
             time.sleep(max(0.0, tick - time.monotonic()))
