@@ -178,7 +178,6 @@ class Mailbox:
         """Calls of :meth:`wait`: how often the main loop waited for inputs."""
         self.wakeups = 0
         """How often a thread in :meth:`wait` was woken (by a stored sample, a notify or its timeout)."""
-        self._mark: tuple[int | None, int, int] = (None, 0, 0)
         self.alarm: Alarm | None = None
         """Channel mode (lockstep): subscriptions are FIFO channels drained by the thread that waits
         (:meth:`listen`, :meth:`wait_for`), and this wakes it out of a blocking receive."""
@@ -217,12 +216,13 @@ class Mailbox:
                     if msgid in others:
                         continue
                     box = by_id.get(msgid, own)  # another message: the decoder counts it for this key
-                    decoded = self._decoded(box, frame)
+                    mark = self.decoder.mark(box.key)  # what an injected loss undoes back to
+                    decoded = self._decoded(box, frame, mark)
                     if decoded is None:
                         continue
                     verdict = injector.verdict(box.source, decoded.t) if injector and box.source else 0.0
                     if verdict is None:  # an injected loss: as if the frame never arrived
-                        self.decoder.forget(box.key, self._mark)
+                        self.decoder.forget(box.key, mark)
                     elif verdict > 0:
                         late.append((verdict, box, decoded))
                     else:
@@ -237,13 +237,12 @@ class Mailbox:
 
         return on_sample
 
-    def _decoded(self, box: Inbox, frame: bytes) -> Any:
-        """One frame of ``box`` decoded (the counters before it kept in :attr:`_mark`, for a fault to
-        undo), or ``None``: dropped by the decoder, or not from the inbox's sender."""
-        self._mark = self.decoder.mark(box.key)
+    def _decoded(self, box: Inbox, frame: bytes, mark: tuple[int | None, int, int]) -> Any:
+        """One frame of ``box`` decoded, or ``None``: dropped by the decoder, or not from the inbox's
+        sender (its counters then go back to ``mark``, taken before it)."""
         decoded = self.decoder.decode(box.key, box.kind, frame)
         if decoded is not None and box.sender is not None and decoded.sysid != box.sender:
-            self.decoder.forget(box.key, self._mark)  # not from this key's process
+            self.decoder.forget(box.key, mark)  # not from this key's process
             self.decoder.dropped["wrong sender"] += 1
             return None
         return decoded
